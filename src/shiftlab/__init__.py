@@ -1,0 +1,30 @@
+"""shiftlab: adjoint-based identification and feedforward control of gear shifts.
+
+Importing shiftlab enables float64 in JAX (gradients are checked to 1e-9).
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from shiftlab.data import Experiment, Scales  # noqa: E402
+from shiftlab.errors import (  # noqa: E402
+    ConfigError,
+    DataError,
+    ModelError,
+    ShiftlabError,
+    SimulationError,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ConfigError",
+    "DataError",
+    "Experiment",
+    "ModelError",
+    "Scales",
+    "ShiftlabError",
+    "SimulationError",
+    "__version__",
+]
