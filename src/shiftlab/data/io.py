@@ -1,0 +1,290 @@
+"""Canonical shift files: one shift per CSV or Parquet file plus a JSON sidecar.
+
+The table has the canonical columns of :mod:`shiftlab.data.experiment` (``time_s``,
+``engine_speed_rpm``, ...); extra columns are kept.  The sidecar ``<file>.json`` (e.g.
+``shift_001.csv.json``) holds ``name``, ``units`` and ``metadata``.  CSV floats are written
+with 17 significant digits and parsed with a round-trip parser, so float64 values come
+back bit for bit; Parquet stores float64 natively.
+
+Writes are atomic (temporary file in the same folder, then ``os.replace``) and refuse to
+overwrite unless ``overwrite=True``.  Reads never modify the input and validate it: every
+error is a :class:`~shiftlab.errors.DataError` naming the file, channel and row.
+"""
+
+from __future__ import annotations
+
+import glob as _glob
+import json
+import os
+import re
+import tempfile
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from shiftlab.data import units as _units
+from shiftlab.data import validate as _validate
+from shiftlab.data.experiment import CANONICAL_COLUMNS, REQUIRED_COLUMNS, Experiment
+from shiftlab.errors import DataError
+
+FORMATS = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet"}
+SIDECAR_FORMAT = "shiftlab-experiment"
+SIDECAR_VERSION = 1
+# pandas >= 3.1 always parses floats exactly and deprecates the option
+_ROUND_TRIP = ({} if tuple(int(v) for v in pd.__version__.split(".")[:2]) >= (3, 1)
+               else {"float_precision": "round_trip"})
+
+
+def sidecar_path(path) -> Path:
+    """The JSON sidecar of a data file: ``<file>.json``."""
+    p = Path(path)
+    return p.with_name(p.name + ".json")
+
+
+def _format_of(path: Path, format: str | None) -> str:
+    if format is not None:
+        f = str(format).lower().lstrip(".")
+        if f not in ("csv", "parquet"):
+            raise DataError(f"unknown format `{format}`; use `csv` or `parquet`")
+        return f
+    f = FORMATS.get(path.suffix.lower())
+    if f is None:
+        raise DataError(
+            f"{path}: cannot tell the format from the suffix `{path.suffix}`; use .csv or "
+            ".parquet, or pass format='csv' / 'parquet'"
+        )
+    return f
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+def _atomic_write(path: Path, write) -> None:
+    """Call ``write(tmp_path)`` on a temporary file next to ``path``, then replace."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_experiment(exp: Experiment, path, format: str | None = None,
+                     overwrite: bool = False) -> Path:
+    """Write ``exp`` to ``path`` (CSV or Parquet, from the suffix) and its JSON sidecar.
+
+    Refuses to replace an existing file unless ``overwrite=True``.  All channels must be
+    finite and the required canonical channels present, so the file reads back.
+    """
+    path = Path(path)
+    fmt = _format_of(path, format)
+    side = sidecar_path(path)
+    if not overwrite:
+        for p in (path, side):
+            if p.exists():
+                raise DataError(
+                    f"{p} already exists; pass overwrite=True to replace it, or choose "
+                    "another path"
+                )
+    if not path.parent.is_dir():
+        raise DataError(f"{path}: folder {path.parent} does not exist; create it first")
+    exp.require()
+    for k, v in exp.channels.items():
+        if not np.all(np.isfinite(v)):
+            r = int(np.argmax(~np.isfinite(v)))
+            raise DataError(
+                f"{exp.name}: channel `{k}` is not finite at row {r}; a file with NaN/inf "
+                "would not read back: fix or drop those samples before writing"
+            )
+    df = exp.to_frame()
+    units = {c: CANONICAL_COLUMNS.get(c, "") for c in df.columns}
+    units.update({k: v for k, v in exp.metadata.get("units", {}).items() if k in units})
+    meta = {k: v for k, v in exp.metadata.items() if k != "units"}
+    sidecar = {
+        "format": SIDECAR_FORMAT,
+        "version": SIDECAR_VERSION,
+        "name": exp.name,
+        "units": units,
+        "metadata": _jsonable(meta),
+    }
+    text = json.dumps(sidecar, indent=2, allow_nan=True)
+
+    if fmt == "csv":
+        def write(tmp):
+            df.to_csv(tmp, index=False, float_format="%.17g", lineterminator="\n")
+    else:
+        def write(tmp):
+            df.to_parquet(tmp, engine="pyarrow", index=False)
+
+    _atomic_write(path, write)
+    _atomic_write(side, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+    return path
+
+
+def read_sidecar(path) -> dict:
+    """The sidecar dict of a data file (empty if there is none)."""
+    side = sidecar_path(path)
+    if not side.exists():
+        return {}
+    try:
+        d = json.loads(side.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DataError(f"{side}: not valid JSON ({e}); fix or delete the sidecar") from None
+    if not isinstance(d, dict):
+        raise DataError(f"{side}: must hold a JSON object with `name`, `units`, `metadata`")
+    return d
+
+
+def read_table(path) -> tuple[pd.DataFrame, bool]:
+    """Read a CSV or Parquet file as a DataFrame (no checks); (frame, is_csv)."""
+    path = Path(path)
+    if not path.exists():
+        raise DataError(f"{path}: no such file")
+    fmt = _format_of(path, None)
+    if fmt == "csv":
+        try:
+            df = pd.read_csv(path, skipinitialspace=True, **_ROUND_TRIP)
+        except pd.errors.EmptyDataError:
+            raise DataError(
+                f"{path}: the file is empty; expected a header line with the column names "
+                "(time_s, engine_speed_rpm, ...) and one line per sample"
+            ) from None
+        except (pd.errors.ParserError, UnicodeDecodeError) as e:
+            raise DataError(f"{path}: not a readable CSV file ({e})") from None
+        return df, True
+    import pyarrow as pa
+
+    if path.stat().st_size == 0:
+        raise DataError(f"{path}: the file is empty; expected a Parquet table")
+    try:
+        df = pd.read_parquet(path, engine="pyarrow")
+    except (pa.ArrowException, OSError, ValueError) as e:
+        raise DataError(
+            f"{path}: not a readable Parquet file ({type(e).__name__}: {e}); it may be "
+            "truncated or corrupt: write it again"
+        ) from None
+    return df, False
+
+
+def read_experiment(path, check_plausibility: bool = True) -> Experiment:
+    """Read one canonical shift file (CSV or Parquet, with its optional sidecar).
+
+    Validates the table (see module docstring) and, unless ``check_plausibility=False``,
+    the physical plausibility of the channels (:func:`shiftlab.data.validate.plausibility`).
+    """
+    path = Path(path)
+    df, csv = read_table(path)
+    side = read_sidecar(path)
+    src = str(path)
+    df.columns = [str(c).strip() for c in df.columns]
+    df = _validate.check_table(df, src, csv)
+    units = dict(side.get("units", {}))
+    for c in df.columns:
+        u = units.get(c)
+        cu = CANONICAL_COLUMNS.get(c)
+        if u is None or cu is None or _units.normalize_unit(u) == _units.normalize_unit(cu):
+            continue
+        try:
+            df[c] = _units.convert(df[c].to_numpy(), u, cu)
+        except DataError as e:
+            raise DataError(f"{sidecar_path(path)}: column `{c}`: {e}") from None
+        units[c] = cu
+    meta = dict(side.get("metadata", {}))
+    meta["source"] = src
+    name = str(side.get("name", path.stem))
+    exp = Experiment.from_frame(df, metadata=meta, name=name)
+    if check_plausibility:
+        _validate.check_plausibility(exp, src, csv)
+    return exp
+
+
+def expand_paths(paths, suffixes: Iterable[str] = (".csv", ".parquet", ".pq")) -> list[Path]:
+    """Files named by a path, folder, glob pattern or a list of them (sorted, no sidecars)."""
+    if isinstance(paths, str | os.PathLike):
+        paths = [paths]
+    sfx = tuple(s.lower() for s in suffixes)
+    out: list[Path] = []
+    for p in paths:
+        s = str(p)
+        if Path(s).is_dir():
+            found = sorted(q for q in Path(s).iterdir() if q.suffix.lower() in sfx)
+            if not found:
+                raise DataError(f"{s}: folder has no {'/'.join(sfx)} files")
+            out.extend(found)
+        elif re.search(r"[*?\[]", s) and not Path(s).exists():
+            found = sorted(Path(q) for q in _glob.glob(s, recursive=True)
+                           if not q.endswith(".json"))
+            if not found:
+                raise DataError(f"{s}: pattern matches no files")
+            out.extend(found)
+        else:
+            out.append(Path(s))
+    if not out:
+        raise DataError("no files given")
+    return out
+
+
+def read_experiments(paths, check_plausibility: bool = True) -> list[Experiment]:
+    """Read several canonical shift files: a list, a folder, or a glob pattern."""
+    return [read_experiment(p, check_plausibility) for p in expand_paths(paths)]
+
+
+def _safe_name(name: str) -> str:
+    s = re.sub(r"[^A-Za-z0-9._-]+", "_", str(name)).strip("._")
+    return s or "shift"
+
+
+def write_ensemble(exps, out_dir, format: str = "csv", overwrite: bool = False) -> list[Path]:
+    """Write each experiment to ``out_dir/<name>.<format>`` (names made unique)."""
+    fmt = _format_of(Path("x"), format)
+    exps = list(exps)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    seen: dict[str, int] = {}
+    paths = []
+    for e in exps:
+        base = _safe_name(e.name)
+        k = seen.get(base, 0)
+        seen[base] = k + 1
+        stem = base if k == 0 else f"{base}_{k}"
+        paths.append(out / f"{stem}.{fmt}")
+    if not overwrite:
+        for p in paths:
+            for q in (p, sidecar_path(p)):
+                if q.exists():
+                    raise DataError(
+                        f"{q} already exists; pass overwrite=True to replace it, or write "
+                        "to an empty folder"
+                    )
+    for e, p in zip(exps, paths, strict=True):
+        write_experiment(e, p, format=fmt, overwrite=overwrite)
+    return paths
+
+
+__all__ = [
+    "REQUIRED_COLUMNS",
+    "expand_paths",
+    "read_experiment",
+    "read_experiments",
+    "read_sidecar",
+    "read_table",
+    "sidecar_path",
+    "write_ensemble",
+    "write_experiment",
+]

@@ -1,0 +1,115 @@
+"""One entry point for shift files of any supported kind (used by the CLI).
+
+:func:`load_shift_files` dispatches on the suffix: ``.csv``/``.parquet`` tables (canonical
+files via :func:`~shiftlab.data.io.read_experiment`; other column names through a
+:class:`~shiftlab.data.channel_map.ChannelMap`, with units from the map, the column
+header such as ``EngSpeed [rad/s]``, or the sidecar) and ``.mf4``/``.mdf`` logs via
+:func:`~shiftlab.data.mdf.read_mdf`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pandas as pd
+
+from shiftlab.data import validate as _validate
+from shiftlab.data.channel_map import ChannelMap
+from shiftlab.data.experiment import CANONICAL_COLUMNS, REQUIRED_COLUMNS, Experiment
+from shiftlab.data.io import expand_paths, read_experiment, read_sidecar, read_table
+from shiftlab.data.mdf import MDF_SUFFIXES, read_mdf
+from shiftlab.data.resample import resample
+from shiftlab.errors import DataError
+
+TABLE_SUFFIXES = (".csv", ".parquet", ".pq")
+SUFFIXES = TABLE_SUFFIXES + MDF_SUFFIXES
+
+
+def _as_map(channel_map) -> ChannelMap | None:
+    if channel_map is None or isinstance(channel_map, ChannelMap):
+        return channel_map
+    return ChannelMap.from_dict(dict(channel_map))
+
+
+def read_mapped_table(path, channel_map: ChannelMap | None = None,
+                      check_plausibility: bool = True) -> Experiment:
+    """Read a CSV/Parquet table with user channel names through a ChannelMap."""
+    path = Path(path)
+    src = str(path)
+    cmap = channel_map or ChannelMap()
+    df, csv = read_table(path)
+    side = read_sidecar(path)
+    df.columns = [str(c).strip() for c in df.columns]
+    _validate.check_rows(len(df), src)
+    df = _validate.numeric_frame(df, src, csv)
+    m = cmap.apply({c: df[c].to_numpy() for c in df.columns}, side.get("units"), src)
+    for c in REQUIRED_COLUMNS:
+        if c not in m.channels:
+            raise DataError(cmap.missing_message(c, df.columns, src))
+    for canon, x in m.channels.items():
+        _validate.check_finite(m.sources[canon][0], x, src, csv)
+    _validate.check_time(m.channels["time_s"], src, csv)
+    meta = dict(side.get("metadata", {}))
+    meta.update({
+        "source": src,
+        "channel_sources": {k: list(v) for k, v in m.sources.items()},
+        "unmapped_channels": m.unmapped,
+    })
+    if m.assumed:
+        meta["assumed_units"] = {c: CANONICAL_COLUMNS[c] for c in m.assumed}
+    chans = {k: v for k, v in m.channels.items() if k != "time_s"}
+    exp = Experiment(m.channels["time_s"], chans, meta, str(side.get("name", path.stem)))
+    if check_plausibility:
+        _validate.check_plausibility(exp, src, csv)
+    return exp
+
+
+def _is_canonical(path: Path) -> bool:
+    """Whether the table's header holds every required canonical column (cheap)."""
+    try:
+        if path.suffix.lower() == ".csv":
+            cols = pd.read_csv(path, nrows=0).columns
+        else:
+            import pyarrow.parquet as pq
+
+            cols = pq.read_schema(path).names
+    except Exception:  # unreadable: the full reader below reports it properly
+        return False
+    cols = {str(c).strip() for c in cols}
+    return all(c in cols for c in REQUIRED_COLUMNS)
+
+
+def load_shift_file(path, channel_map=None, rate: float | None = None,
+                    check_plausibility: bool = True) -> Experiment:
+    """Load one shift file (CSV, Parquet or MDF4); resample to ``rate`` [Hz] if given.
+
+    MDF logs are always resampled (to 100 Hz when ``rate`` is None), because their
+    channels have their own rasters.
+    """
+    path = Path(path)
+    cmap = _as_map(channel_map)
+    sfx = path.suffix.lower()
+    if sfx in MDF_SUFFIXES:
+        return read_mdf(path, cmap, 100.0 if rate is None else rate, check_plausibility)
+    if sfx not in TABLE_SUFFIXES:
+        raise DataError(
+            f"{path}: unsupported file type `{path.suffix}`; supported: "
+            + ", ".join(SUFFIXES)
+        )
+    if cmap is None and _is_canonical(path):
+        exp = read_experiment(path, check_plausibility)
+    else:
+        exp = read_mapped_table(path, cmap, check_plausibility)
+    if rate is not None:
+        exp = resample(exp, rate)
+    return exp
+
+
+def load_shift_files(paths, channel_map=None, rate: float | None = None,
+                     check_plausibility: bool = True) -> list[Experiment]:
+    """Load shift files given as a path, a folder, a glob pattern or a list of them."""
+    return [load_shift_file(p, channel_map, rate, check_plausibility)
+            for p in expand_paths(paths, SUFFIXES)]
+
+
+__all__ = ["load_shift_file", "load_shift_files", "read_mapped_table"]

@@ -1,0 +1,162 @@
+"""ASAM MDF4 logs (``.mf4``/``.mdf``) via ``asammdf``.
+
+Each MDF channel may have its own time raster; :func:`read_mdf` maps the channels to the
+canonical ones with a :class:`~shiftlab.data.channel_map.ChannelMap` (unit from the map,
+else the MDF channel unit), converts units and resamples everything onto one uniform
+grid (:func:`shiftlab.data.resample.resample`, anti-aliased).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from shiftlab.data import validate as _validate
+from shiftlab.data.channel_map import ChannelMap
+from shiftlab.data.experiment import CANONICAL_COLUMNS, REQUIRED_COLUMNS, Experiment
+from shiftlab.data.resample import resample
+from shiftlab.errors import DataError
+
+MDF_SUFFIXES = (".mf4", ".mdf", ".dat")
+
+
+def _open(path: Path):
+    from asammdf import MDF
+
+    if not path.exists():
+        raise DataError(f"{path}: no such file")
+    if path.stat().st_size == 0:
+        raise DataError(f"{path}: the file is empty; expected an ASAM MDF4 log")
+    logging.getLogger("asammdf").setLevel(logging.ERROR)
+    try:
+        return MDF(str(path))
+    except Exception as e:  # asammdf raises many types on corrupt input
+        raise DataError(
+            f"{path}: not a readable MDF file ({type(e).__name__}: {e}); it may be "
+            "truncated or corrupt: export it again"
+        ) from None
+
+
+def read_mdf_channels(path) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], dict[str, str]]:
+    """All numeric 1-D channels of an MDF file: ({name: (time [s], values)}, {name: unit}).
+
+    Master (time) channels are skipped; a name repeated in several groups keeps the first.
+    """
+    path = Path(path)
+    mdf = _open(path)
+    chans: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    units: dict[str, str] = {}
+    try:
+        for g, grp in enumerate(mdf.groups):
+            master = mdf.masters_db.get(g)
+            for i, ch in enumerate(grp.channels):
+                if i == master or ch.name in chans:
+                    continue
+                sig = mdf.get(group=g, index=i)
+                x = np.asarray(sig.samples)
+                if x.ndim != 1 or x.dtype.kind not in "biuf" or x.size < 2:
+                    continue
+                chans[ch.name] = (np.asarray(sig.timestamps, dtype=float), x.astype(float))
+                units[ch.name] = str(sig.unit or "")
+    except DataError:
+        raise
+    except Exception as e:
+        raise DataError(
+            f"{path}: could not read the MDF channels ({type(e).__name__}: {e}); the file "
+            "may be truncated or corrupt: export it again"
+        ) from None
+    finally:
+        mdf.close()
+    if not chans:
+        raise DataError(f"{path}: the MDF file has no numeric channels")
+    return chans, units
+
+
+def read_mdf(path, channel_map: ChannelMap | dict | None = None, rate: float = 100.0,
+             check_plausibility: bool = True) -> Experiment:
+    """Read a whole MDF4 log as one Experiment on a uniform ``rate`` [Hz] grid.
+
+    Channels not in the map (nor a built-in alias) are ignored and listed in
+    ``metadata["unmapped_channels"]``; ``metadata["channel_sources"]`` records which file
+    channel and unit each canonical channel came from.
+    """
+    path = Path(path)
+    src = str(path)
+    cmap = channel_map if isinstance(channel_map, ChannelMap) else ChannelMap(
+        dict(channel_map or {}))
+    raw, units = read_mdf_channels(path)
+    values = {k: x for k, (_, x) in raw.items()}
+    m = cmap.apply(values, units, source=src)
+    for c in REQUIRED_COLUMNS:
+        if c != "time_s" and c not in m.channels:
+            raise DataError(cmap.missing_message(c, list(raw), src))
+    timed = {}
+    for canon, x in m.channels.items():
+        if canon == "time_s":
+            continue
+        sname = m.sources[canon][0]
+        t = raw[sname][0]
+        _validate.check_finite(sname, x, src)
+        _validate.check_finite(f"{sname}` time `t", t, src)
+        _validate.check_time(t, f"{src}: channel `{sname}`")
+        timed[canon] = (t, x)
+    meta = {
+        "source": src,
+        "channel_sources": {k: list(v) for k, v in m.sources.items()},
+        "unmapped_channels": m.unmapped,
+    }
+    if m.assumed:
+        meta["assumed_units"] = {c: CANONICAL_COLUMNS[c] for c in m.assumed}
+    exp = resample(timed, rate, name=path.stem, metadata=meta)
+    if check_plausibility:
+        _validate.check_plausibility(exp, src)
+    return exp
+
+
+def write_mdf(exp_or_signals, path, overwrite: bool = False) -> Path:
+    """Write an MDF4 file with asammdf (mainly for tests and export).
+
+    ``exp_or_signals`` is an Experiment (one group, canonical names and units) or a dict
+    ``{name: (time [s], values, unit)}``; channels sharing a time array share a group.
+    Atomic, and refuses to overwrite unless ``overwrite=True``.
+    """
+    from asammdf import MDF, Signal
+
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise DataError(f"{path} already exists; pass overwrite=True to replace it")
+    if isinstance(exp_or_signals, Experiment):
+        e = exp_or_signals
+        sigs = {k: (e.time, v, CANONICAL_COLUMNS.get(k, "")) for k, v in e.channels.items()}
+    else:
+        sigs = dict(exp_or_signals)
+    groups: list[tuple[np.ndarray, list]] = []
+    for name, (t, x, unit) in sigs.items():
+        t = np.asarray(t, dtype=float)
+        s = Signal(np.asarray(x, dtype=float), t, unit=str(unit), name=str(name))
+        for gt, members in groups:
+            if gt.shape == t.shape and np.array_equal(gt, t):
+                members.append(s)
+                break
+        else:
+            groups.append((t, [s]))
+    mdf = MDF(version="4.10")
+    for _, members in groups:
+        mdf.append(members)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".mf4", dir=path.parent)
+    os.close(fd)
+    try:
+        out = mdf.save(tmp, overwrite=True)
+        mdf.close()
+        os.replace(out, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+__all__ = ["MDF_SUFFIXES", "read_mdf", "read_mdf_channels", "write_mdf"]

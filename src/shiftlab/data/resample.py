@@ -1,0 +1,135 @@
+"""Resample channels onto one uniform time grid.
+
+The grid is ``k / rate`` for every integer k inside the time span common to all channels
+(no extrapolation).  A channel sampled faster than ``rate`` is first low-pass filtered
+with a zero-phase Butterworth filter (order 4, ``scipy.signal.sosfiltfilt``) at
+0.8 x the target Nyquist frequency (40 Hz for 100 Hz) to prevent aliasing, then linearly
+interpolated; an unevenly sampled fast channel is first put on a uniform grid at its
+median rate.  Step channels (``gear`` by default) take the previous value (zero-order
+hold), never an interpolated one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+from scipy import signal as _signal
+
+from shiftlab.data.experiment import Experiment
+from shiftlab.errors import DataError
+
+#: channels resampled by previous value
+STEP_CHANNELS = frozenset({"gear"})
+#: anti-alias cut-off as a fraction of the target Nyquist frequency
+ANTIALIAS_FRACTION = 0.8
+ANTIALIAS_ORDER = 4
+
+
+def uniform_grid(t_start: float, t_end: float, rate: float) -> np.ndarray:
+    """Times ``k / rate`` [s] with ``t_start <= k / rate <= t_end``."""
+    k0 = int(np.ceil(t_start * rate - 1e-9))
+    k1 = int(np.floor(t_end * rate + 1e-9))
+    if k1 - k0 + 1 < 2:
+        raise DataError(
+            f"the common time span {t_start:.6g}-{t_end:.6g} s holds fewer than 2 samples "
+            f"at {rate:g} Hz; use a higher rate or longer channels"
+        )
+    return np.arange(k0, k1 + 1) / rate
+
+
+def lowpass(values: np.ndarray, fs: float, cutoff_hz: float, order: int = ANTIALIAS_ORDER):
+    """Zero-phase Butterworth low-pass of a uniformly sampled signal (fs, cutoff in Hz)."""
+    x = np.asarray(values, dtype=float)
+    if cutoff_hz >= 0.5 * fs:
+        return x.copy()
+    sos = _signal.butter(order, cutoff_hz, btype="low", fs=fs, output="sos")
+    padlen = min(3 * (2 * len(sos) + 1), x.size - 1)
+    if padlen < 1:
+        return x.copy()
+    return _signal.sosfiltfilt(sos, x, padlen=padlen)
+
+
+def resample_channel(t: np.ndarray, x: np.ndarray, grid: np.ndarray, rate: float,
+                     step: bool = False, antialias: bool = True) -> np.ndarray:
+    """One channel (t [s], x) onto ``grid`` (uniform at ``rate`` Hz)."""
+    t = np.asarray(t, dtype=float)
+    x = np.asarray(x, dtype=float)
+    if step:
+        i = np.searchsorted(t, grid, side="right") - 1
+        return x[np.clip(i, 0, x.size - 1)]
+    dt = float(np.median(np.diff(t)))
+    fs = 1.0 / dt
+    if antialias and fs > 1.01 * rate:
+        d = np.diff(t)
+        if not np.allclose(d, dt, rtol=1e-3, atol=0.0):
+            tu = np.arange(t[0], t[-1] + 0.5 * dt, dt)
+            x = np.interp(tu, t, x)
+            t = tu
+        x = lowpass(x, fs, ANTIALIAS_FRACTION * 0.5 * rate)
+    return np.interp(grid, t, x)
+
+
+def _check(name: str, t, x) -> tuple[np.ndarray, np.ndarray]:
+    t = np.asarray(t, dtype=float)
+    x = np.asarray(x, dtype=float)
+    if t.ndim != 1 or t.shape != x.shape or t.size < 2:
+        raise DataError(
+            f"channel `{name}`: time and values must be 1-D of equal length >= 2 "
+            f"(got {t.shape} and {x.shape})"
+        )
+    d = np.diff(t)
+    if np.any(d <= 0) or not np.all(np.isfinite(t)):
+        r = int(np.argmax(~(d > 0))) + 1
+        raise DataError(f"channel `{name}`: time must be finite and increasing; row {r}")
+    return t, x
+
+
+def resample(exp_or_channels, rate: float = 100.0, *, t_start: float | None = None,
+             t_end: float | None = None, step_channels=STEP_CHANNELS,
+             antialias: bool = True, name: str | None = None,
+             metadata: dict | None = None) -> Experiment:
+    """Resample an Experiment, or ``{channel: (time [s], values)}``, onto ``rate`` [Hz].
+
+    The grid covers the span common to all channels (narrowed by ``t_start``/``t_end``).
+    Returns a new Experiment; ``metadata["resample_rate_Hz"]`` records the rate.
+    """
+    rate = float(rate)
+    if not np.isfinite(rate) or rate <= 0:
+        raise DataError(f"`rate` must be a positive frequency in Hz, got {rate!r}")
+    if isinstance(exp_or_channels, Experiment):
+        e = exp_or_channels
+        chans = {k: (e.time, v) for k, v in e.channels.items()}
+        meta = dict(e.metadata)
+        nm = e.name if name is None else name
+        if not chans:
+            chans = {"_": (e.time, e.time)}
+    elif isinstance(exp_or_channels, Mapping):
+        chans = dict(exp_or_channels)
+        meta = {}
+        nm = "shift" if name is None else name
+        if not chans:
+            raise DataError("resample: no channels given")
+    else:
+        raise DataError(
+            "resample: expected an Experiment or a dict {channel: (time_s, values)}, got "
+            f"{type(exp_or_channels).__name__}"
+        )
+    chans = {k: _check(k, *tv) for k, tv in chans.items()}
+    lo = max(float(t[0]) for t, _ in chans.values())
+    hi = min(float(t[-1]) for t, _ in chans.values())
+    if t_start is not None:
+        lo = max(lo, float(t_start))
+    if t_end is not None:
+        hi = min(hi, float(t_end))
+    grid = uniform_grid(lo, hi, rate)
+    out = {
+        k: resample_channel(t, x, grid, rate, step=k in step_channels, antialias=antialias)
+        for k, (t, x) in chans.items() if k != "_"
+    }
+    meta.update(metadata or {})
+    meta["resample_rate_Hz"] = rate
+    return Experiment(grid, out, meta, nm)
+
+
+__all__ = ["lowpass", "resample", "resample_channel", "uniform_grid"]

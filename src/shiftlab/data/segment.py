@@ -1,0 +1,128 @@
+"""Cut single upshifts out of a long drive log.
+
+Detection, in order of preference:
+
+* ``gear`` channel present: the shift command is the first sample at which the (rounded)
+  gear changes from ``from_gear`` to ``to_gear``.
+* otherwise the speed ratio r = turbine / propshaft speed (samples with propshaft speed
+  below ``min_propshaft_rpm`` are ignored).  Each sample is labelled "in from-gear" when
+  |r / R_from - 1| < ``ratio_tol`` and "in to-gear" likewise; an upshift is a stay of at
+  least ``min_dwell_s`` in the from-gear band followed (with nothing else labelled in
+  between) by a stay of at least ``min_dwell_s`` in the to-gear band.  The two bands and
+  the dwell give the hysteresis.  The start of the ratio change is the straight line
+  through the last from-gear-band sample and the first to-gear-band sample, extrapolated
+  back to R_from; the command time is that minus ``ratio_delay_s`` (default 0.27 s =
+  typical fill time 0.15 s + torque phase 0.12 s of a clutch-to-clutch 1-2 upshift,
+  during which the ratio does not move yet).
+
+Each segment is ``log.slice(t_cmd - before, t_cmd + after)`` with the absolute time axis
+kept; its metadata records ``event_index``, ``command_time_s``, ``detection`` and
+``source_log``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shiftlab.data.experiment import Experiment
+from shiftlab.errors import DataError
+
+#: gear ratios 1..4 of the reference transmission
+GEAR_RATIOS = (2.393, 1.450, 1.000, 0.677)
+#: typical time from the shift command to the start of the ratio change [s]
+RATIO_DELAY_S = 0.27
+
+
+def _runs(labels: np.ndarray) -> list[tuple[int, int, int]]:
+    """Runs of equal non-zero labels: (label, first index, last index)."""
+    idx = np.flatnonzero(labels)
+    runs: list[tuple[int, int, int]] = []
+    for i in idx:
+        lab = int(labels[i])
+        if runs and runs[-1][0] == lab:
+            # also merges a band re-entered after unlabelled samples (noise, flare)
+            runs[-1] = (lab, runs[-1][1], int(i))
+        else:
+            runs.append((lab, int(i), int(i)))
+    return runs
+
+
+def detect_upshifts(log: Experiment, from_gear: int = 1, to_gear: int = 2, *,
+                    gear_ratios=GEAR_RATIOS, ratio_tol: float = 0.03,
+                    min_dwell_s: float = 0.1, min_propshaft_rpm: float = 100.0,
+                    ratio_delay_s: float = RATIO_DELAY_S,
+                    use_gear: bool | None = None) -> tuple[np.ndarray, str]:
+    """Command times [s] of the ``from_gear`` -> ``to_gear`` shifts and the method used."""
+    t = log.time
+    if use_gear is None:
+        use_gear = "gear" in log
+    if use_gear:
+        g = np.rint(log["gear"])
+        hit = np.flatnonzero((g[:-1] == from_gear) & (g[1:] == to_gear)) + 1
+        return t[hit], "gear"
+    log.require(("turbine_speed_rpm", "propshaft_speed_rpm"))
+    for gear in (from_gear, to_gear):
+        if not 1 <= gear <= len(gear_ratios):
+            raise DataError(
+                f"gear {gear} has no ratio; `gear_ratios` lists gears 1-{len(gear_ratios)}"
+            )
+    r1, r2 = gear_ratios[from_gear - 1], gear_ratios[to_gear - 1]
+    nt, npr = log["turbine_speed_rpm"], log["propshaft_speed_rpm"]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.where(npr > min_propshaft_rpm, nt / npr, np.nan)
+    labels = np.zeros(t.size, dtype=int)
+    labels[np.abs(r / r1 - 1.0) < ratio_tol] = 1
+    labels[np.abs(r / r2 - 1.0) < ratio_tol] = 2
+    # other gears break a from->to sequence
+    for k, rk in enumerate(gear_ratios, start=1):
+        if k not in (from_gear, to_gear):
+            labels[np.abs(r / rk - 1.0) < ratio_tol] = 3
+    labels[np.isnan(r)] = 3
+    runs = [
+        (lab, a, b) for lab, a, b in _runs(labels)
+        if lab == 3 or t[b] - t[a] >= min_dwell_s
+    ]
+    times = []
+    for (l1, _, b1), (l2, a2, _) in zip(runs[:-1], runs[1:], strict=True):
+        if l1 == 1 and l2 == 2:
+            # straight line through the last from-gear and first to-gear samples,
+            # extrapolated back to R1: where the ratio change started
+            slope = (r[a2] - r[b1]) / (t[a2] - t[b1])
+            start = t[b1] + (r1 - r[b1]) / slope if slope < 0 else t[b1]
+            times.append(min(start, t[b1]) - ratio_delay_s)
+    return np.asarray(times, dtype=float), "ratio"
+
+
+def segment_upshifts(log: Experiment, before: float = 0.5, after: float = 1.5,
+                     from_gear: int = 1, to_gear: int = 2, **detect_kw) -> list[Experiment]:
+    """Segments [t_cmd - before, t_cmd + after] [s] around each detected upshift.
+
+    ``detect_kw`` go to :func:`detect_upshifts` (``ratio_tol``, ``ratio_delay_s``,
+    ``use_gear``, ...).  A window cut by the log's ends is kept (metadata
+    ``window_truncated``) if it still holds the command.
+    """
+    if before < 0 or after <= 0:
+        raise DataError(f"`before` must be >= 0 and `after` > 0 seconds (got {before}, {after})")
+    times, how = detect_upshifts(log, from_gear, to_gear, **detect_kw)
+    segs = []
+    for k, tc in enumerate(times):
+        t0, t1 = tc - before, tc + after
+        m = (log.time >= t0) & (log.time <= t1)
+        if m.sum() < 2 or not (log.time[0] <= tc <= log.time[-1]):
+            continue
+        seg = log.slice(t0, t1)
+        seg.name = f"{log.name}_{from_gear}{to_gear}_{k:03d}"
+        seg.metadata.update({
+            "event_index": k,
+            "command_time_s": float(tc),
+            "detection": how,
+            "source_log": log.name,
+            "window_s": [float(t0), float(t1)],
+            "window_truncated": bool(t0 < log.time[0] or t1 > log.time[-1]),
+            "shift": f"{from_gear}-{to_gear}",
+        })
+        segs.append(seg)
+    return segs
+
+
+__all__ = ["GEAR_RATIOS", "RATIO_DELAY_S", "detect_upshifts", "segment_upshifts"]

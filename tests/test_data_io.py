@@ -1,0 +1,440 @@
+"""Canonical file format, validation errors, units, channel maps and resampling."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from shiftlab.data import (
+    ChannelMap,
+    Experiment,
+    convert,
+    plausibility,
+    read_experiment,
+    read_experiments,
+    resample,
+    sidecar_path,
+    write_ensemble,
+    write_experiment,
+)
+from shiftlab.data.experiment import REQUIRED_COLUMNS
+from shiftlab.data.units import canonical_unit
+from shiftlab.errors import DataError
+from synthetic import synthetic_shift
+
+
+@pytest.fixture
+def shift():
+    e = synthetic_shift(noise=1.0, gear=True, seed=3)
+    e.metadata.update({"true_params": {"k_s": 2000.0, "c_s": 18.5}, "seed": 3})
+    return e
+
+
+def _assert_same(a: Experiment, b: Experiment):
+    assert np.array_equal(a.time, b.time)
+    assert set(a.channels) == set(b.channels)
+    for k in a.channels:
+        assert np.array_equal(a[k], b[k]), k
+
+
+# --- round trips ------------------------------------------------------------------
+@pytest.mark.parametrize("suffix", [".csv", ".parquet"])
+def test_round_trip_exact(tmp_path, shift, suffix):
+    p = write_experiment(shift, tmp_path / f"s{suffix}")
+    back = read_experiment(p)
+    _assert_same(shift, back)
+    assert back.name == shift.name
+    assert back.metadata["true_params"] == {"k_s": 2000.0, "c_s": 18.5}
+    assert back.metadata["command_time_s"] == 0.0
+    assert back.metadata["source"] == str(p)
+
+
+def test_sidecar_contents(tmp_path, shift):
+    p = write_experiment(shift, tmp_path / "s.csv")
+    side = json.loads(sidecar_path(p).read_text())
+    assert side["name"] == shift.name
+    assert side["units"]["engine_speed_rpm"] == "rpm"
+    assert side["units"]["oncoming_pressure_bar"] == "bar"
+    assert side["units"]["time_s"] == "s"
+    assert side["metadata"]["seed"] == 3
+    assert sidecar_path(p).name == "s.csv.json"
+
+
+def test_sidecar_units_are_applied(tmp_path, shift):
+    p = write_experiment(shift, tmp_path / "s.csv")
+    side = json.loads(sidecar_path(p).read_text())
+    side["units"]["oncoming_pressure_bar"] = "kPa"
+    df = pd.read_csv(p)
+    df["oncoming_pressure_bar"] *= 100.0
+    df.to_csv(p, index=False, float_format="%.17g")
+    sidecar_path(p).write_text(json.dumps(side))
+    back = read_experiment(p)
+    np.testing.assert_allclose(back["oncoming_pressure_bar"], shift["oncoming_pressure_bar"],
+                               rtol=1e-12, atol=1e-12)
+
+
+def test_overwrite_refused_then_allowed(tmp_path, shift):
+    p = write_experiment(shift, tmp_path / "s.parquet")
+    with pytest.raises(DataError, match="already exists.*overwrite=True"):
+        write_experiment(shift, p)
+    e2 = Experiment(shift.time, {k: v + 1 for k, v in shift.channels.items()},
+                    shift.metadata, "other")
+    write_experiment(e2, p, overwrite=True)
+    assert read_experiment(p).name == "other"
+    # no temporary files are left behind
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["s.parquet", "s.parquet.json"]
+
+
+def test_write_ensemble_and_read_folder_and_glob(tmp_path):
+    exps = [synthetic_shift(noise=1.0, seed=i, name=f"shift {i}") for i in range(3)]
+    exps.append(synthetic_shift(noise=1.0, seed=9, name="shift 0"))  # duplicate name
+    paths = write_ensemble(exps, tmp_path / "ens", format="parquet")
+    assert len({p.name for p in paths}) == 4
+    back = read_experiments(tmp_path / "ens")
+    assert len(back) == 4
+    assert len(read_experiments(str(tmp_path / "ens" / "*.parquet"))) == 4
+    with pytest.raises(DataError, match="already exists"):
+        write_ensemble(exps, tmp_path / "ens", format="parquet")
+    by_name = {e.name: e for e in back}
+    _assert_same(exps[1], by_name["shift 1"])
+
+
+def test_format_from_suffix_required(tmp_path, shift):
+    with pytest.raises(DataError, match="suffix"):
+        write_experiment(shift, tmp_path / "s.txt")
+    write_experiment(shift, tmp_path / "s.txt", format="csv")
+
+
+def test_reading_does_not_modify_input(tmp_path, shift):
+    p = write_experiment(shift, tmp_path / "s.csv")
+    before = hashlib.sha256(p.read_bytes()).hexdigest(), p.stat().st_mtime_ns
+    read_experiment(p)
+    assert (hashlib.sha256(p.read_bytes()).hexdigest(), p.stat().st_mtime_ns) == before
+
+
+# --- bad inputs -------------------------------------------------------------------
+def _csv(tmp_path, df: pd.DataFrame, name="bad.csv"):
+    p = tmp_path / name
+    df.to_csv(p, index=False, float_format="%.17g")
+    return p
+
+
+def _frame(n=50):
+    e = synthetic_shift(noise=0.0)
+    return e.to_frame()[list(REQUIRED_COLUMNS)].iloc[:n].copy()
+
+
+def test_empty_file(tmp_path):
+    p = tmp_path / "empty.csv"
+    p.write_text("")
+    with pytest.raises(DataError, match=r"empty\.csv.*empty"):
+        read_experiment(p)
+
+
+def test_header_only(tmp_path):
+    p = tmp_path / "hdr.csv"
+    p.write_text(",".join(REQUIRED_COLUMNS) + "\n")
+    with pytest.raises(DataError, match=r"hdr\.csv.*no data rows"):
+        read_experiment(p)
+
+
+def test_one_sample(tmp_path):
+    p = _csv(tmp_path, _frame(1), "one.csv")
+    with pytest.raises(DataError, match=r"one\.csv.*only 1 sample"):
+        read_experiment(p)
+
+
+def test_missing_channel_suggests_closest(tmp_path):
+    df = _frame().rename(columns={"turbine_speed_rpm": "turbine_sped_rpm"})
+    p = _csv(tmp_path, df)
+    with pytest.raises(DataError) as ei:
+        read_experiment(p)
+    msg = str(ei.value)
+    assert "bad.csv" in msg and "`turbine_speed_rpm`" in msg
+    assert "did you mean `turbine_sped_rpm`" in msg
+
+
+def test_text_in_numeric_column(tmp_path):
+    df = _frame().astype(object)
+    df.loc[7, "propshaft_torque_Nm"] = "12,5"
+    p = _csv(tmp_path, df)
+    with pytest.raises(DataError) as ei:
+        read_experiment(p)
+    msg = str(ei.value)
+    assert "bad.csv" in msg and "`propshaft_torque_Nm`" in msg
+    assert "row 7 (line 9)" in msg and "'12,5'" in msg
+
+
+@pytest.mark.parametrize("bad, word", [(np.nan, "NaN"), (np.inf, "infinite")])
+def test_nan_inf_names_channel_and_rows(tmp_path, bad, word):
+    df = _frame()
+    df.loc[10:13, "engine_torque_Nm"] = bad
+    p = _csv(tmp_path, df)
+    with pytest.raises(DataError) as ei:
+        read_experiment(p)
+    msg = str(ei.value)
+    assert "bad.csv" in msg and "`engine_torque_Nm`" in msg and word in msg
+    assert "rows 10-13" in msg
+
+
+@pytest.mark.parametrize("kind", ["duplicate", "backwards"])
+def test_bad_timestamps(tmp_path, kind):
+    df = _frame()
+    df.loc[20, "time_s"] = df.loc[19, "time_s"] if kind == "duplicate" else 0.0 - 5.0
+    p = _csv(tmp_path, df)
+    with pytest.raises(DataError) as ei:
+        read_experiment(p)
+    msg = str(ei.value)
+    assert "bad.csv" in msg and "`time_s`" in msg and "row 20" in msg
+    assert ("repeats" if kind == "duplicate" else "goes back") in msg
+
+
+def test_negative_pressure(tmp_path):
+    df = _frame()
+    df.loc[30, "offgoing_pressure_bar"] = -2.5
+    p = _csv(tmp_path, df)
+    with pytest.raises(DataError) as ei:
+        read_experiment(p)
+    msg = str(ei.value)
+    assert "bad.csv" in msg and "`offgoing_pressure_bar`" in msg and "row 30" in msg
+    read_experiment(p, check_plausibility=False)  # the escape hatch works
+
+
+def test_speed_in_rad_s_declared_rpm(tmp_path):
+    df = _frame()
+    df["turbine_speed_rpm"] *= 2 * math.pi / 60
+    p = _csv(tmp_path, df)
+    with pytest.raises(DataError) as ei:
+        read_experiment(p)
+    msg = str(ei.value)
+    assert "bad.csv" in msg and "`turbine_speed_rpm`" in msg and "rad/s" in msg
+
+
+def test_all_speeds_in_rad_s(tmp_path):
+    df = _frame()
+    for c in ("engine_speed_rpm", "turbine_speed_rpm", "propshaft_speed_rpm"):
+        df[c] *= 2 * math.pi / 60
+    probs = plausibility(Experiment.from_frame(df))
+    assert any("`engine_speed_rpm`" in p and "rad/s" in p for p in probs)
+
+
+def test_pressure_in_kpa_declared_bar(tmp_path):
+    df = _frame(None)
+    df["oncoming_pressure_bar"] *= 100.0
+    p = _csv(tmp_path, df)
+    with pytest.raises(DataError, match=r"bad\.csv.*`oncoming_pressure_bar`.*kPa"):
+        read_experiment(p)
+
+
+def test_plausible_data_has_no_problems(shift):
+    assert plausibility(shift) == []
+
+
+def test_truncated_parquet(tmp_path, shift):
+    p = write_experiment(shift, tmp_path / "t.parquet")
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DataError, match=r"t\.parquet.*truncated or corrupt"):
+        read_experiment(p)
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(DataError, match=r"nope\.csv: no such file"):
+        read_experiment(tmp_path / "nope.csv")
+
+
+def test_bad_sidecar(tmp_path, shift):
+    p = write_experiment(shift, tmp_path / "s.csv")
+    sidecar_path(p).write_text("{not json")
+    with pytest.raises(DataError, match=r"s\.csv\.json.*not valid JSON"):
+        read_experiment(p)
+
+
+def test_write_refuses_non_finite(tmp_path, shift):
+    shift.channels["engine_torque_Nm"][5] = np.nan
+    with pytest.raises(DataError, match="`engine_torque_Nm`.*row 5"):
+        write_experiment(shift, tmp_path / "s.csv")
+    assert not (tmp_path / "s.csv").exists()
+
+
+# --- units ------------------------------------------------------------------------
+@pytest.mark.parametrize("value, unit, canon, expected", [
+    (1.0, "rpm", "rpm", 1.0),
+    (1.0, "1/min", "rpm", 1.0),
+    (2 * math.pi, "rad/s", "rpm", 60.0),
+    (1.0, "rev/s", "rpm", 60.0),
+    (1.0, "Nm", "N*m", 1.0),
+    (1.0, "N.m", "N*m", 1.0),
+    (1.0, "N·m", "N*m", 1.0),
+    (1.0, "lbf*ft", "N*m", 1.3558179483314004),
+    (100.0, "kPa", "bar", 1.0),
+    (1e5, "Pa", "bar", 1.0),
+    (1.0, "MPa", "bar", 10.0),
+    (14.503773773020923, "psi", "bar", 1.0),
+    (1500.0, "ms", "s", 1.5),
+    (1.0, "m/s", "km/h", 3.6),
+    (1.0, "mph", "km/h", 1.609344),
+])
+def test_unit_table(value, unit, canon, expected):
+    assert canonical_unit(unit) == canon
+    assert convert(value, unit, canon) == pytest.approx(expected, rel=1e-12)
+    assert convert(convert(value, unit, canon), canon, unit) == pytest.approx(value, rel=1e-12)
+
+
+def test_percent_torque_needs_reference():
+    assert convert(50.0, "%", "N*m", reference=400.0) == pytest.approx(200.0)
+    assert convert(200.0, "N*m", "%", reference=400.0) == pytest.approx(50.0)
+    with pytest.raises(DataError, match="reference"):
+        convert(50.0, "%", "N*m")
+
+
+def test_unknown_and_incompatible_units():
+    with pytest.raises(DataError, match=r"unknown unit `kpaa`.*did you mean `kpa`"):
+        convert(1.0, "kpaa", "bar")
+    with pytest.raises(DataError, match="cannot convert `rpm`"):
+        convert(1.0, "rpm", "bar")
+
+
+# --- channel map ------------------------------------------------------------------
+def test_channel_map_aliases_and_units():
+    n = 5
+    chans = {
+        "EngSpeed": np.full(n, 2000.0),
+        "TransInputShaftSpeed": np.full(n, 200.0),  # rad/s (given in the map)
+        "n_out": np.full(n, 15.0),  # rev/s (from the file unit)
+        "PropShaftTorque [lbf*ft]": np.full(n, 100.0),  # unit in the header
+        "ClutchPressure_Oncoming": np.full(n, 300.0),  # kPa from the file
+        "Whatever": np.zeros(n),
+    }
+    cmap = ChannelMap({"TransInputShaftSpeed": ("turbine_speed_rpm", "rad/s")})
+    m = cmap.apply(chans, {"n_out": "rev/s", "ClutchPressure_Oncoming": "kPa"})
+    np.testing.assert_allclose(m.channels["engine_speed_rpm"], 2000.0)
+    np.testing.assert_allclose(m.channels["turbine_speed_rpm"], 200.0 * 60 / (2 * math.pi))
+    np.testing.assert_allclose(m.channels["propshaft_speed_rpm"], 900.0)
+    np.testing.assert_allclose(m.channels["propshaft_torque_Nm"], 135.58179483314004)
+    np.testing.assert_allclose(m.channels["oncoming_pressure_bar"], 3.0)
+    assert m.unmapped == ["Whatever"]
+    assert m.sources["turbine_speed_rpm"] == ("TransInputShaftSpeed", "rad/s")
+    assert "engine_speed_rpm" in m.assumed  # no unit anywhere: rpm assumed
+
+
+@pytest.mark.parametrize("name, canon", [
+    ("EngSpeed", "engine_speed_rpm"), ("n_eng", "engine_speed_rpm"),
+    ("TurbineSpeed", "turbine_speed_rpm"), ("OutputShaftSpeed", "propshaft_speed_rpm"),
+    ("PropShaftTorque", "propshaft_torque_Nm"), ("EngTorque", "engine_torque_Nm"),
+    ("ClutchPressure_Offgoing", "offgoing_pressure_bar"), ("engine speed", "engine_speed_rpm"),
+    ("WheelSpeedFL", None),
+    ("eng_speed", "engine_speed_rpm"), ("GEAR", "gear"), ("time", "time_s"),
+])
+def test_alias_resolution(name, canon):
+    hit = ChannelMap().resolve(name)
+    if canon is None:
+        assert hit is None
+    else:
+        assert hit[0] == canon
+
+
+def test_channel_map_errors():
+    with pytest.raises(DataError, match=r"unknown channel `turbine_speed`.*did you mean"):
+        ChannelMap({"X": ("turbine_speed", "rpm")})
+    with pytest.raises(DataError, match="cannot convert"):
+        ChannelMap({"X": ("turbine_speed_rpm", "bar")})
+    with pytest.raises(DataError, match="both map to `engine_speed_rpm`"):
+        ChannelMap().apply({"EngSpeed": np.ones(2), "n_eng": np.ones(2)})
+    # an explicit entry wins over an alias
+    m = ChannelMap({"n_eng": "engine_speed_rpm"}).apply(
+        {"EngSpeed": np.ones(2), "n_eng": 2 * np.ones(2)})
+    assert m.channels["engine_speed_rpm"][0] == 2.0 and "EngSpeed" in m.unmapped
+
+
+def test_channel_map_dict_round_trip():
+    cmap = ChannelMap({"A": ("engine_speed_rpm", "rad/s"), "B": "gear"},
+                      reference_torque_Nm=450.0)
+    assert ChannelMap.from_dict(cmap.to_dict()) == cmap
+
+
+# --- resampling -------------------------------------------------------------------
+def test_mixed_rate_resampling_antialias():
+    t_fast = np.arange(0, 2001) / 1000.0
+    t_slow = np.arange(0, 101) / 50.0
+    low = np.sin(2 * np.pi * 2.0 * t_fast)
+    tone = np.sin(2 * np.pi * 2.0 * t_fast) + np.cos(2 * np.pi * 200.0 * t_fast)
+    slow = np.cos(2 * np.pi * 1.0 * t_slow)
+    gear_t = np.array([0.0, 0.7, 1.3, 2.0])
+    out = resample({
+        "low": (t_fast, low), "tone": (t_fast, tone), "slow": (t_slow, slow),
+        "gear": (gear_t, np.array([1.0, 2.0, 3.0, 3.0])),
+    }, rate=100.0)
+    g = out.time
+    assert g[0] == 0.0 and g[-1] == 2.0 and g.size == 201
+    inner = (g > 0.1) & (g < 1.9)
+    np.testing.assert_allclose(out["low"][inner], np.sin(2 * np.pi * 2 * g[inner]), atol=1e-3)
+    # the 200 Hz tone would alias onto 0 Hz at 100 Hz; after filtering it is gone
+    np.testing.assert_allclose(out["tone"][inner], np.sin(2 * np.pi * 2 * g[inner]),
+                               atol=1e-3)
+    naive = np.interp(g, t_fast, tone)
+    assert np.max(np.abs(naive - np.sin(2 * np.pi * 2 * g))) > 0.5  # why filtering matters
+    np.testing.assert_allclose(out["slow"], np.cos(2 * np.pi * g), atol=3e-3)
+    # gear: previous value, never interpolated
+    assert set(np.unique(out["gear"])) == {1.0, 2.0, 3.0}
+    assert out["gear"][np.searchsorted(g, 0.69)] == 1.0
+    assert out["gear"][np.searchsorted(g, 0.7)] == 2.0
+
+
+def test_resample_experiment_keeps_metadata(shift):
+    out = resample(shift, rate=50.0)
+    assert out.is_uniform() and out.dt == pytest.approx(0.02)
+    assert out.metadata["command_time_s"] == 0.0 and out.metadata["resample_rate_Hz"] == 50.0
+    assert set(out["gear"]) <= {1.0, 2.0}
+
+
+def test_resample_bad_rate(shift):
+    with pytest.raises(DataError, match="`rate`"):
+        resample(shift, rate=0.0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    value=st.floats(-1e6, 1e6, allow_nan=False),
+    n=st.integers(3, 400),
+    fs=st.floats(5.0, 2000.0),
+    rate=st.floats(5.0, 500.0),
+    t0=st.floats(-10.0, 10.0),
+)
+def test_resample_properties(value, n, fs, rate, t0):
+    t = t0 + np.arange(n) / fs
+    if (t[-1] - t[0]) * rate < 2:
+        return
+    out = resample({"x": (t, np.full(n, value)), "gear": (t, np.full(n, 2.0))}, rate=rate)
+    np.testing.assert_allclose(out["x"], value, rtol=1e-9, atol=1e-9)
+    assert np.all(out["gear"] == 2.0)
+    d = np.diff(out.time)
+    np.testing.assert_allclose(d, 1.0 / rate, rtol=1e-9)
+    assert out.time[0] >= t[0] - 1e-9 and out.time[-1] <= t[-1] + 1e-9
+
+
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+
+
+@settings(max_examples=25, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data(), n=st.integers(2, 30), suffix=st.sampled_from([".csv", ".parquet"]))
+def test_loader_round_trip_random(tmp_path, data, n, suffix):
+    steps = data.draw(st.lists(st.floats(1e-6, 1e3), min_size=n - 1, max_size=n - 1))
+    t = np.concatenate([[data.draw(st.floats(-1e6, 1e6))], steps]).cumsum()
+    if not np.all(np.diff(t) > 0):
+        return
+    chans = {c: np.array(data.draw(st.lists(finite, min_size=n, max_size=n)))
+             for c in REQUIRED_COLUMNS if c != "time_s"}
+    e = Experiment(t, chans, {"x": data.draw(finite)}, "rnd")
+    p = write_experiment(e, tmp_path / f"r{suffix}", overwrite=True)
+    back = read_experiment(p, check_plausibility=False)
+    _assert_same(e, back)
+    assert back.metadata["x"] == e.metadata["x"]
