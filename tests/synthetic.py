@@ -89,8 +89,7 @@ def expected_times(fill=0.15, torque_phase=0.12, inertia=0.35, tol=0.02):
     """Detection-rule answers for the linear-ratio profile: (sync, torque-phase end) [s]."""
     te = fill + torque_phase
     sync = te + inertia * (R1 - (1 + tol) * R2) / (R1 - R2)
-    leave = te + inertia * (tol * R1) / (R1 - R2)
-    return sync, leave
+    return sync, te
 
 
 def drive_log(shift_times=(5.0, 15.0, 25.0), fs=100.0, duration=32.0, noise=1.0, seed=1,

@@ -1,0 +1,24 @@
+"""Shift-quality metrics: shift time and phases, torque dip, overshoot, jerk, VDV,
+clutch energy, flare and tie-up."""
+
+from shiftlab.metrics.shift_quality import (
+    METRIC_NAMES,
+    ShiftQuality,
+    detect_command_time,
+    resolve_command_time,
+    shift_quality,
+    summarize,
+    vehicle_motion,
+    wd_sos,
+)
+
+__all__ = [
+    "METRIC_NAMES",
+    "ShiftQuality",
+    "detect_command_time",
+    "resolve_command_time",
+    "shift_quality",
+    "summarize",
+    "vehicle_motion",
+    "wd_sos",
+]
