@@ -88,7 +88,7 @@ def detect_upshifts(log: Experiment, from_gear: int = 1, to_gear: int = 2, *,
             # straight line through the last from-gear and first to-gear samples,
             # extrapolated back to R1: where the ratio change started
             slope = (r[a2] - r[b1]) / (t[a2] - t[b1])
-            start = t[b1] + (r1 - r[b1]) / slope if slope < 0 else t[b1]
+            start = t[b1] + (r1 - r[b1]) / slope if slope * (r2 - r1) > 0 else t[b1]
             times.append(min(start, t[b1]) - ratio_delay_s)
     return np.asarray(times, dtype=float), "ratio"
 

@@ -1,0 +1,208 @@
+"""Measured-log paths: MDF4 with mixed rasters and units, user-named tables, drive-log
+segmentation, and the whole chain log -> segments -> metrics."""
+
+from __future__ import annotations
+
+import gc
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from shiftlab.data import (
+    ChannelMap,
+    load_shift_files,
+    read_mdf,
+    segment_upshifts,
+    write_experiment,
+    write_mdf,
+)
+from shiftlab.data.segment import detect_upshifts
+from shiftlab.errors import DataError
+from shiftlab.metrics import shift_quality
+from synthetic import drive_log, synthetic_shift
+
+RPM_PER_RAD_S = 60 / (2 * math.pi)
+
+
+def _vendor_signals(exp, fast=1000.0, slow=50.0):
+    """The shift as a vendor logger would store it: own names, rasters and units."""
+    tf = np.arange(round(exp.time[0] * fast), round(exp.time[-1] * fast) + 1) / fast
+    ts = np.arange(round(exp.time[0] * slow), round(exp.time[-1] * slow) + 1) / slow
+
+    def at(t, c):
+        return np.interp(t, exp.time, exp[c])
+
+    return {
+        "EngSpeed": (tf, at(tf, "engine_speed_rpm"), "1/min"),
+        "TransInputShaftSpeed": (tf, at(tf, "turbine_speed_rpm") / RPM_PER_RAD_S, "rad/s"),
+        "OutputShaftSpeed": (tf, at(tf, "propshaft_speed_rpm") / RPM_PER_RAD_S, "rad/s"),
+        "PropShaftTorque": (tf, at(tf, "propshaft_torque_Nm"), "Nm"),
+        "EngTorque": (ts, at(ts, "engine_torque_Nm"), "N.m"),
+        "ClutchPressure_Offgoing": (ts, at(ts, "offgoing_pressure_bar") * 100.0, "kPa"),
+        "ClutchPressure_Oncoming": (ts, at(ts, "oncoming_pressure_bar") * 100.0, "kPa"),
+        "CoolantTemp": (ts, np.full(ts.size, 90.0), "degC"),
+    }
+
+
+def test_mdf4_round_trip_mixed_rasters_and_units(tmp_path):
+    exp = synthetic_shift(fs=1000.0, t0=-0.5, t1=1.5)
+    p = write_mdf(_vendor_signals(exp), tmp_path / "log.mf4")
+    back = read_mdf(p, rate=100.0)
+    assert back.is_uniform() and back.dt == pytest.approx(0.01)
+    assert back.time[0] == pytest.approx(-0.5) and back.time[-1] == pytest.approx(1.5)
+    assert back.metadata["unmapped_channels"] == ["CoolantTemp"]
+    assert back.metadata["channel_sources"]["turbine_speed_rpm"] == [
+        "TransInputShaftSpeed", "rad/s"]
+    ref = synthetic_shift(fs=100.0)
+    inner = (back.time > -0.4) & (back.time < 1.4)
+    # smooth channels come back on the 100 Hz grid in canonical units
+    # (the ratio's kinks are rounded by the 40 Hz anti-alias filter: a few rpm)
+    for c, tol in [("turbine_speed_rpm", 5.0), ("propshaft_speed_rpm", 0.5),
+                   ("engine_speed_rpm", 5.0)]:
+        np.testing.assert_allclose(back[c][inner], ref[c][inner], atol=tol, err_msg=c)
+    # kPa -> bar; pressure steps are smoothed by the anti-alias filter but levels hold
+    p_on = back["oncoming_pressure_bar"]
+    assert p_on[back.time < -0.1].max() < 0.05
+    assert p_on[back.time > 1.0].min() == pytest.approx(14.0, abs=0.05)
+    # the metrics survive the trip through the logger format
+    q, q_ref = shift_quality(back), shift_quality(ref)
+    assert q.shift_time_s == pytest.approx(q_ref.shift_time_s, abs=0.02)
+    assert q.torque_dip_Nm == pytest.approx(q_ref.torque_dip_Nm, abs=15.0)
+
+
+def test_mdf4_exact_for_canonical_experiment(tmp_path):
+    exp = synthetic_shift(noise=1.0, gear=True)
+    p = write_mdf(exp, tmp_path / "c.mf4")
+    back = read_mdf(p, rate=100.0)
+    for c in exp.channels:
+        np.testing.assert_allclose(back[c], exp[c], rtol=0, atol=1e-9, err_msg=c)
+
+
+def test_mdf4_channel_map_and_file_units(tmp_path):
+    exp = synthetic_shift(fs=1000.0)
+    sigs = _vendor_signals(exp)
+    sigs["TurbSpd_raw"] = sigs.pop("TransInputShaftSpeed")
+    p = write_mdf(sigs, tmp_path / "m.mf4")
+    with pytest.raises(DataError) as ei:
+        read_mdf(p)
+    msg = str(ei.value)
+    assert "m.mf4" in msg and "`turbine_speed_rpm`" in msg and "TurbSpd_raw" in msg
+    # unit comes from the MDF channel (rad/s) when the map gives none
+    back = read_mdf(p, ChannelMap({"TurbSpd_raw": ("turbine_speed_rpm", None)}))
+    assert back["turbine_speed_rpm"].max() > 1500.0
+
+
+def test_mdf4_missing_unit_caught_by_plausibility(tmp_path):
+    exp = synthetic_shift(fs=1000.0)
+    sigs = _vendor_signals(exp)
+    t, x, _ = sigs["TransInputShaftSpeed"]
+    sigs["TransInputShaftSpeed"] = (t, x, "")  # rad/s values, no unit in the file
+    p = write_mdf(sigs, tmp_path / "u.mf4")
+    with pytest.raises(DataError, match=r"u\.mf4.*`turbine_speed_rpm`.*rad/s"):
+        read_mdf(p)
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # asammdf
+@pytest.mark.parametrize("how", ["truncated", "garbage", "empty"])
+def test_corrupt_mdf(tmp_path, how):
+    p = write_mdf(synthetic_shift(), tmp_path / "bad.mf4")
+    data = p.read_bytes()
+    p.write_bytes({"truncated": data[: len(data) // 3], "garbage": b"not an mdf" * 50,
+                   "empty": b""}[how])
+    with pytest.raises(DataError, match=r"bad\.mf4"):
+        read_mdf(p)
+    gc.collect()  # asammdf's half-built reader complains in __del__; let it happen here
+
+
+def test_write_mdf_refuses_overwrite(tmp_path):
+    p = write_mdf(synthetic_shift(), tmp_path / "a.mf4")
+    with pytest.raises(DataError, match="already exists"):
+        write_mdf(synthetic_shift(), p)
+
+
+def test_user_csv_with_vendor_names_and_header_units(tmp_path):
+    exp = synthetic_shift(noise=1.0)
+    df = pd.DataFrame({
+        "Time [ms]": exp.time * 1000.0,
+        "EngSpeed [rpm]": exp["engine_speed_rpm"],
+        "TurbineSpeed [rad/s]": exp["turbine_speed_rpm"] / RPM_PER_RAD_S,
+        "n_out": exp["propshaft_speed_rpm"],
+        "T_prop [Nm]": exp["propshaft_torque_Nm"],
+        "EngTorque [%]": exp["engine_torque_Nm"] / 450.0 * 100.0,
+        "p_off [kPa]": exp["offgoing_pressure_bar"] * 100.0,
+        "p_on [psi]": exp["oncoming_pressure_bar"] * 14.503773773020923,
+        "Comment": np.zeros(exp.time.size),
+    })
+    p = tmp_path / "vendor.csv"
+    df.to_csv(p, index=False, float_format="%.17g")
+    with pytest.raises(DataError, match="reference"):
+        load_shift_files(p)
+    cmap = ChannelMap(reference_torque_Nm=450.0)
+    [back] = load_shift_files(p, cmap)
+    np.testing.assert_allclose(back.time, exp.time, rtol=1e-12, atol=1e-12)
+    for c in exp.channels:
+        if c in back:
+            np.testing.assert_allclose(back[c], exp[c], rtol=1e-12, atol=1e-9, err_msg=c)
+    assert "Comment" in back.metadata["unmapped_channels"]
+    [r50] = load_shift_files(p, cmap, rate=50.0)
+    assert r50.dt == pytest.approx(0.02)
+
+
+def test_load_dispatch_over_a_folder(tmp_path):
+    exp = synthetic_shift(noise=1.0)
+    write_experiment(exp, tmp_path / "a.csv")
+    write_experiment(exp, tmp_path / "b.parquet")
+    write_mdf(exp, tmp_path / "c.mf4")
+    out = load_shift_files(tmp_path)
+    assert [e.name for e in out] == ["synthetic", "synthetic", "c"]
+    assert np.array_equal(out[0]["turbine_speed_rpm"], exp["turbine_speed_rpm"])
+    assert np.array_equal(out[1]["turbine_speed_rpm"], exp["turbine_speed_rpm"])
+    (tmp_path / "d.txt").write_text("x")
+    with pytest.raises(DataError, match=r"d\.txt.*unsupported"):
+        load_shift_files(tmp_path / "d.txt")
+
+
+@pytest.mark.parametrize("gear", [True, False])
+def test_segmentation_finds_three_upshifts(gear):
+    log = drive_log(shift_times=(5.0, 15.0, 25.0), gear=gear, noise=1.0)
+    segs = segment_upshifts(log, before=0.5, after=1.5)
+    assert len(segs) == 3
+    tol = 1e-9 if gear else 0.02
+    for k, (s, tc) in enumerate(zip(segs, (5.0, 15.0, 25.0), strict=True)):
+        assert s.metadata["event_index"] == k
+        assert s.metadata["command_time_s"] == pytest.approx(tc, abs=tol)
+        assert s.metadata["detection"] == ("gear" if gear else "ratio")
+        # absolute time kept, window around the command
+        assert s.time[0] == pytest.approx(s.metadata["command_time_s"] - 0.5, abs=0.011)
+        assert s.time[-1] == pytest.approx(s.metadata["command_time_s"] + 1.5, abs=0.011)
+
+
+def test_segmentation_ignores_downshifts_and_other_gears():
+    log = drive_log(shift_times=(5.0, 15.0), gear=False, noise=1.0)
+    up, how = detect_upshifts(log, 1, 2)
+    assert how == "ratio" and up.size == 2  # the 2-1 downshifts are not counted
+    down, _ = detect_upshifts(log, 2, 1)  # the same rule finds them when asked
+    assert down.size == 2 and np.all(down > up)
+    assert detect_upshifts(log, 2, 3)[0].size == 0
+
+
+def test_segments_feed_the_metrics(tmp_path):
+    # one long MDF log with three shifts built from the synthetic shift shape
+    pieces, t_all = [], []
+    for k, tc in enumerate((3.0, 8.0, 13.0)):
+        s = synthetic_shift(fs=100.0, t0=-2.0, t1=2.99, noise=1.0, seed=k, gear=True)
+        pieces.append(s)
+        t_all.append(s.time + tc)
+    chans = {c: np.concatenate([p[c] for p in pieces]) for c in pieces[0].channels}
+    t = np.concatenate(t_all)
+    sigs = {c: (t, v, "") for c, v in chans.items()}
+    p = write_mdf(sigs, tmp_path / "drive.mf4")
+    log = read_mdf(p, rate=100.0)
+    segs = segment_upshifts(log, before=0.5, after=1.5)
+    assert [round(s.metadata["command_time_s"], 6) for s in segs] == [3.0, 8.0, 13.0]
+    qs = [shift_quality(s) for s in segs]
+    for q, tc in zip(qs, (3.0, 8.0, 13.0), strict=True):
+        assert q.command_time_s == pytest.approx(tc)
+        assert q.shift_time_s == pytest.approx(0.61, abs=0.03)
