@@ -7,7 +7,15 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+from shiftlab.adjoint import (  # noqa: E402
+    AutoDiff,
+    ContinuousAdjoint,
+    DiscreteAdjoint,
+    OutputErrorCost,
+    check_gradient,
+)
 from shiftlab.data import Experiment, Scales  # noqa: E402
+from shiftlab.integrate import SimulationResult, simulate  # noqa: E402
 from shiftlab.errors import (  # noqa: E402
     ConfigError,
     DataError,
@@ -19,6 +27,13 @@ from shiftlab.errors import (  # noqa: E402
 __version__ = "0.1.0"
 
 __all__ = [
+    "AutoDiff",
+    "ContinuousAdjoint",
+    "DiscreteAdjoint",
+    "OutputErrorCost",
+    "SimulationResult",
+    "check_gradient",
+    "simulate",
     "ConfigError",
     "DataError",
     "Experiment",

@@ -1,0 +1,175 @@
+"""The paper's identification cost J and its gradient, with a choice of adjoint.
+
+>>> cost = OutputErrorCost(Combined(), t, u, y, measured=["engine_speed", ...])
+>>> J, dJ_dtheta, dJ_dq0 = cost.value_and_grad(theta, q0)
+
+Adjoint strategies are objects: :class:`DiscreteAdjoint` (default; exact gradient of
+the computed J), :class:`ContinuousAdjoint` (the paper's eq. 9), :class:`AutoDiff`
+(``jax.grad`` through the scan; a reference).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from shiftlab.adjoint import autodiff, continuous, discrete
+from shiftlab.adjoint.terms import CostData, CostSpec, Select, as_weight, trapezoid_weights
+from shiftlab.errors import DataError
+from shiftlab.integrate import check_grid
+
+# --- strategies -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DiscreteAdjoint:
+    """Discrete adjoint of the RK4 scheme (discretize-then-optimize): exact to round-off."""
+
+    name = "discrete"
+    kernel = staticmethod(discrete.value_and_grad)
+
+
+@dataclass(frozen=True)
+class ContinuousAdjoint:
+    """The paper's continuous adjoint (eq. 9), integrated backwards along the trajectory."""
+
+    name = "continuous"
+    kernel = staticmethod(continuous.value_and_grad)
+
+
+@dataclass(frozen=True)
+class AutoDiff:
+    """``jax.grad`` through the ``lax.scan`` RK4 (reference; slower)."""
+
+    name = "autodiff"
+    kernel = staticmethod(autodiff.value_and_grad)
+
+
+@partial(jax.jit, static_argnums=(0, 1))
+def _value_and_grad(adjoint, spec, theta, q0, d):
+    return adjoint.kernel(spec, theta, q0, d)
+
+
+@partial(jax.jit, static_argnums=(0,))
+def _value(spec, theta, q0, d):
+    return discrete.value(spec, theta, q0, d)
+
+
+# --- the cost ---------------------------------------------------------------------------
+
+
+class TrajectoryCost:
+    """A cost ½Σ w (h(q)−y)ᵀQ(h(q)−y) + IC + prior on a batched RK4 simulation.
+
+    The common machinery of identification (h = C q) and control (h = eq. 11 outputs).
+    ``u`` may be replaced per call (control optimization) without recompiling.
+    """
+
+    def __init__(self, model, t, u, y, output, ic_idx=(), *, Q=1.0, R0=0.0, Rbar=0.0,
+                 theta_ref=None, y0=None, adjoint=None, substeps: int = 1):
+        self.model = model
+        self.t = check_grid(t)
+        K = self.t.size
+        u = np.asarray(u, dtype=float)
+        y = np.asarray(y, dtype=float)
+        if u.ndim == 2:
+            u = u[None]
+        if y.ndim == 2:
+            y = y[None]
+        E = u.shape[0]
+        if u.shape != (E, K, model.n_inputs):
+            raise DataError(
+                f"`u` must have shape (E, K={K}, {model.n_inputs}) for inputs "
+                f"{list(model.input_names)}, got {u.shape}")
+        m = y.shape[-1]
+        if y.shape != (E, K, m):
+            raise DataError(f"`y` must have shape (E={E}, K={K}, m), got {y.shape}")
+        for name, a in (("u", u), ("y", y)):
+            if not np.all(np.isfinite(a)):
+                e, k, c = np.argwhere(~np.isfinite(a))[0]
+                raise DataError(f"`{name}` is not finite at experiment {e}, sample {k}, "
+                                f"column {c}; clean or drop those samples")
+        ic_idx = tuple(int(i) for i in ic_idx)
+        p = model.n_params
+        if y0 is None:
+            y0 = np.zeros((E, len(ic_idx)))
+        y0 = np.broadcast_to(np.asarray(y0, dtype=float), (E, len(ic_idx)))
+        theta_ref = np.zeros(p) if theta_ref is None else np.asarray(theta_ref, dtype=float)
+        if theta_ref.shape != (p,):
+            raise DataError(f"`theta_ref` must have {p} values, got {theta_ref.shape}")
+        self.adjoint = adjoint or DiscreteAdjoint()
+        self.spec = CostSpec(model, output, ic_idx, int(substeps))
+        self.data = CostData(
+            u=jnp.asarray(u), y=jnp.asarray(y), y0=jnp.asarray(y0),
+            h=jnp.asarray(np.diff(self.t)), w=jnp.asarray(trapezoid_weights(self.t)),
+            Q=jnp.asarray(as_weight(Q, m, "Q")),
+            R0=jnp.asarray(as_weight(R0, len(ic_idx), "R0")),
+            Rbar=jnp.asarray(as_weight(Rbar, p, "Rbar")), theta_ref=jnp.asarray(theta_ref),
+        )
+
+    @property
+    def n_experiments(self) -> int:
+        return int(self.data.u.shape[0])
+
+    def _args(self, theta, q0, u):
+        theta = jnp.asarray(theta, dtype=jnp.float64)
+        q0 = jnp.asarray(q0, dtype=jnp.float64)
+        if q0.ndim == 1:
+            q0 = jnp.broadcast_to(q0, (self.n_experiments, q0.size))
+        d = self.data if u is None else self.data._replace(
+            u=jnp.broadcast_to(jnp.asarray(u, dtype=jnp.float64), self.data.u.shape))
+        return theta, q0, d
+
+    def value(self, theta, q0, u=None) -> float:
+        """J (``inf`` when any simulation leaves the valid region)."""
+        return float(_value(self.spec, *self._args(theta, q0, u)))
+
+    def value_and_grad(self, theta, q0, u=None):
+        """(J, DJ/Dθ (p,), DJ/Dq0 (E, n)) from one forward and one adjoint solve."""
+        J, g_th, g_q0, _ = self.value_and_grad_all(theta, q0, u)
+        return J, g_th, g_q0
+
+    def value_and_grad_all(self, theta, q0, u=None):
+        """(J, DJ/Dθ, DJ/Dq0, DJ/Du (E, K, n_inputs)) — every input sample's gradient too."""
+        J, g_th, g_q0, g_u = _value_and_grad(self.adjoint, self.spec,
+                                             *self._args(theta, q0, u))
+        return float(J), np.asarray(g_th), np.asarray(g_q0), np.asarray(g_u)
+
+    def grad_inputs(self, theta, q0, u=None) -> np.ndarray:
+        """DJ/Du for every sample of every input, shape (E, K, n_inputs)."""
+        return self.value_and_grad_all(theta, q0, u)[3]
+
+    def with_adjoint(self, adjoint) -> TrajectoryCost:
+        """The same cost with another adjoint strategy."""
+        import copy
+
+        c = copy.copy(self)
+        c.adjoint = adjoint
+        return c
+
+
+class OutputErrorCost(TrajectoryCost):
+    """The paper's identification cost J summed over an ensemble of experiments.
+
+    t (K,) [s]; u (E, K, n_inputs) in ``model.input_names`` order; y (E, K, n_measured)
+    in ``measured`` order; Q, R0 (n_measured × n_measured) and R̄ (p × p), 1-D diagonals
+    accepted; ``theta_ref`` θ̄ (p,); ``y0`` (E, n_measured) defaults to y[:, 0].
+    """
+
+    def __init__(self, model, t, u, y, measured, *, Q=1.0, R0=0.0, Rbar=0.0,
+                 theta_ref=None, y0=None, adjoint=None, substeps: int = 1):
+        measured = list(measured)
+        idx = tuple(model.state_index(measured))
+        y_arr = np.asarray(y, dtype=float)
+        if y_arr.shape[-1] != len(idx):
+            raise DataError(f"`y` has {y_arr.shape[-1]} columns but `measured` names "
+                            f"{len(idx)} states: {measured}")
+        if y0 is None:
+            y0 = y_arr[..., 0, :] if y_arr.ndim == 3 else y_arr[None, 0, :]
+        self.measured = measured
+        super().__init__(model, t, u, y_arr, Select(idx), idx, Q=Q, R0=R0, Rbar=Rbar,
+                         theta_ref=theta_ref, y0=y0, adjoint=adjoint, substeps=substeps)

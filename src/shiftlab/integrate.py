@@ -1,0 +1,165 @@
+"""Fixed-step RK4 on the data grid, batched over an ensemble of experiments.
+
+One RK4 step per sample interval (``substeps=m`` splits it in m), inputs interpolated
+linearly between samples: the midpoint stages use the average of the two samples.
+The time grid may be non-uniform; each interval is one step of its own length.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from shiftlab.errors import DataError, SimulationError
+
+
+def make_step(rhs, substeps: int = 1):
+    """One data-grid step q_k -> q_{k+1} of ``m`` RK4 substeps for a single experiment.
+
+    ``step(q, theta, u0, u1, h)``: u0, u1 are the input samples at both ends of the
+    interval of length h [s]; the input is linear in between.
+    """
+    m = int(substeps)
+    if m < 1:
+        raise SimulationError(f"`substeps` must be a positive integer, got {substeps!r}")
+
+    def step(q, theta, u0, u1, h):
+        hs = h / m
+        du = u1 - u0
+        for j in range(m):
+            ua = u0 + (j / m) * du
+            ub = u0 + ((j + 0.5) / m) * du
+            uc = u0 + ((j + 1) / m) * du
+            k1 = rhs(q, theta, ua)
+            k2 = rhs(q + 0.5 * hs * k1, theta, ub)
+            k3 = rhs(q + 0.5 * hs * k2, theta, ub)
+            k4 = rhs(q + hs * k3, theta, uc)
+            q = q + (hs / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return q
+
+    return step
+
+
+def batched_step(step):
+    """``step`` vectorized over experiments: q (E,n), u0/u1 (E,n_in), shared theta and h."""
+    return jax.vmap(step, in_axes=(0, None, 0, 0, None))
+
+
+def forward_states(step, theta, q0, u, h, unroll: int = 1):
+    """Scan the batched step over the grid. q0 (E,n), u (E,K,n_in), h (K-1,) -> (E,K,n)."""
+    bstep = batched_step(step)
+    ut = jnp.swapaxes(u, 0, 1)  # (K, E, n_in)
+
+    def body(q, xs):
+        u0, u1, hk = xs
+        qn = bstep(q, theta, u0, u1, hk)
+        return qn, qn
+
+    _, qs = jax.lax.scan(body, q0, (ut[:-1], ut[1:], h), unroll=unroll)
+    return jnp.concatenate([q0[:, None, :], jnp.swapaxes(qs, 0, 1)], axis=1)
+
+
+@partial(jax.jit, static_argnums=(0, 1))
+def _simulate_jit(model, substeps, theta, q0, u, h):
+    q = forward_states(make_step(model.rhs, substeps), theta, q0, u, h)
+    ok = model.valid(q)  # (E, K)
+    # once invalid, stay invalid: everything after the first bad sample is NaN
+    ok = jnp.cumprod(ok.astype(jnp.int32), axis=1).astype(bool)
+    return jnp.where(ok[..., None], q, jnp.nan), ok
+
+
+@dataclass
+class SimulationResult:
+    """States on the sample grid and a validity status per experiment.
+
+    ``states``: (E, K, n) (or (K, n) for a single experiment); samples from the first
+    invalid one on are NaN.  ``valid``: (E,) bool.  ``first_invalid``: (E,) sample index
+    of the first invalid state (-1 when valid).  ``message``: one line for humans.
+    """
+
+    t: np.ndarray
+    states: np.ndarray
+    valid: np.ndarray
+    first_invalid: np.ndarray
+    state_names: tuple[str, ...]
+
+    @property
+    def all_valid(self) -> bool:
+        return bool(np.all(self.valid))
+
+    @property
+    def message(self) -> str:
+        if self.all_valid:
+            return "ok"
+        bad = np.flatnonzero(~np.atleast_1d(self.valid))
+        k = int(np.atleast_1d(self.first_invalid)[bad[0]])
+        return (
+            f"{bad.size} of {np.atleast_1d(self.valid).size} simulations left the valid "
+            f"region (non-finite state or turbine speed <= eps); first: experiment "
+            f"{int(bad[0])} at t = {self.t[k]:.4g} s"
+        )
+
+    def raise_if_invalid(self):
+        if not self.all_valid:
+            raise SimulationError(self.message)
+        return self
+
+    def state(self, name: str) -> np.ndarray:
+        return self.states[..., self.state_names.index(name)]
+
+
+def check_grid(t) -> np.ndarray:
+    t = np.asarray(t, dtype=float)
+    if t.ndim != 1 or t.size < 2:
+        raise DataError(f"`t` must be a 1-D array of at least 2 samples, got shape {t.shape}")
+    d = np.diff(t)
+    if not np.all(np.isfinite(t)) or np.any(d <= 0):
+        row = int(np.argmax(~(np.isfinite(d) & (d > 0)))) + 1
+        raise DataError(f"`t` must be finite and strictly increasing; sample {row} is not")
+    return t
+
+
+def as_batch(model, q0, u, K: int):
+    """Validate shapes; return (q0 (E,n), u (E,K,n_in), batched?)."""
+    q0 = jnp.asarray(q0, dtype=jnp.float64)
+    u = jnp.asarray(u, dtype=jnp.float64)
+    batched = q0.ndim == 2
+    if not batched:
+        q0, u = q0[None], u[None]
+    n, ni = model.n_states, model.n_inputs
+    if q0.ndim != 2 or q0.shape[1] != n:
+        raise DataError(f"`q0` must have shape (E, {n}) or ({n},) for {model.name}, "
+                        f"got {tuple(q0.shape)}")
+    if u.ndim == 2 and ni == u.shape[-1] and q0.shape[0] == 1:
+        u = u[None]
+    if u.shape != (q0.shape[0], K, ni):
+        raise DataError(
+            f"`u` must have shape (E={q0.shape[0]}, K={K}, n_inputs={ni}) with inputs "
+            f"{list(model.input_names)}, got {tuple(u.shape)}"
+        )
+    return q0, u, batched
+
+
+def simulate(model, theta, q0, t, u, substeps: int = 1) -> SimulationResult:
+    """Simulate ``model`` with RK4 on the sample grid ``t`` [s].
+
+    q0: (n,) or (E, n); u: (K, n_inputs) or (E, K, n_inputs) in ``model.input_names``
+    order.  Returns a :class:`SimulationResult` whose ``states`` are (K, n) or (E, K, n).
+    """
+    t = check_grid(t)
+    theta = jnp.asarray(theta, dtype=jnp.float64)
+    if theta.shape != (model.n_params,):
+        raise DataError(f"`theta` must have {model.n_params} values for {model.name}, "
+                        f"got shape {tuple(theta.shape)}")
+    q0, u, batched = as_batch(model, q0, u, t.size)
+    q, ok = _simulate_jit(model, int(substeps), theta, q0, u, jnp.asarray(np.diff(t)))
+    q, ok = np.asarray(q), np.asarray(ok)
+    valid = ok.all(axis=1)
+    first = np.where(valid, -1, np.argmin(ok, axis=1))
+    if not batched:
+        q, valid, first = q[0], valid[0], first[0]
+    return SimulationResult(t, q, np.asarray(valid), np.asarray(first), model.state_names)

@@ -1,0 +1,61 @@
+"""Eq. (11): the augmented model for feedforward control optimization.
+
+Engine torque becomes a state (q7 = Ῡf) driven by its rate (a control), the on-coming
+clutch torque Ῡc1 is the other control, and the off-going clutch torque Ῡc0 is
+exogenous.  The paper also lists N̄p/N̄f, Ῡf/Ῡp and η as "states"; they are algebraic
+functions of the seven dynamic states, so here they are :meth:`ShiftControl.outputs`.
+η = N̄pῩp/(N̄fῩf) (the paper's printed denominator repeats N̄p: a typo).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from shiftlab.errors import ModelError
+from shiftlab.models.base import Model
+from shiftlab.models.combined import Combined
+
+_DEN_EPS = 1e-6
+
+
+def _safe_div(a, b):
+    return a / jnp.where(jnp.abs(b) > _DEN_EPS, b, _DEN_EPS)
+
+
+class ShiftControl(Model):
+    """Augmented model on an identified ``Combined`` θ (38 values)."""
+
+    name = "shift-control"
+    state_names = Combined.state_names + ("engine_torque",)
+    input_names = ("engine_torque_rate", "oncoming_clutch", "offgoing_clutch")
+    control_names = ("engine_torque_rate", "oncoming_clutch")
+    exogenous_names = ("offgoing_clutch",)
+    param_names = Combined.param_names
+    output_names = ("propshaft_torque", "engine_torque", "speed_ratio", "torque_ratio",
+                    "efficiency")
+    state_units = Combined.state_units + ("1 (T/T_scale)",)
+    input_units = ("1/s (T/T_scale)", "1 (T/T_scale)", "1 (T/T_scale)")
+
+    def __init__(self, theta=None):
+        self._combined = Combined()
+        th = self._combined.nominal_theta() if theta is None else np.asarray(theta, float)
+        if th.shape != (38,):
+            raise ModelError(f"ShiftControl needs the 38 Combined parameters, got {th.shape}")
+        self.theta = th
+
+    def nominal_theta(self) -> np.ndarray:
+        return self.theta.copy()
+
+    def rhs(self, q, theta, u):
+        yf_rate, yc1, yc0 = jnp.unstack(u)
+        dq6 = self._combined.rhs(q[:6], theta, jnp.stack([q[6], yc0, yc1]))
+        return jnp.concatenate([dq6, yf_rate[None]])
+
+    def outputs(self, q):
+        """(Ῡp, Ῡf, N̄p/N̄f, Ῡf/Ῡp, η) from states q (..., 7)."""
+        nf, np_, yp, yf = q[..., 0], q[..., 2], q[..., 5], q[..., 6]
+        return jnp.stack(
+            [yp, yf, _safe_div(np_, nf), _safe_div(yf, yp), _safe_div(np_ * yp, nf * yf)],
+            axis=-1,
+        )

@@ -1,0 +1,47 @@
+"""Shift-like test problems for every model (normalized units, time in seconds)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shiftlab.models import Combined, ShiftControl, TorqueConverter, Transmission
+
+Q0 = {
+    "torque-converter": [0.45, 0.40],
+    "transmission": [0.18, 0.50, 0.50, 0.80],
+    "combined": [0.45, 0.40, 0.18, 0.50, 0.50, 0.80],
+    "shift-control": [0.45, 0.40, 0.18, 0.50, 0.50, 0.80, 0.40],
+}
+
+MODELS = [TorqueConverter(), Transmission(), Combined(), ShiftControl()]
+
+
+def ramp(t, t0, t1):
+    return np.clip((t - t0) / (t1 - t0), 0.0, 1.0)
+
+
+def shift_inputs(model, t, E=1, seed=0):
+    """(E, K, n_inputs) inputs of a 1-2 upshift at t = 1 s, with shift-to-shift spread."""
+    rng = np.random.default_rng(seed)
+    K = t.size
+    u = np.zeros((E, K, model.n_inputs))
+    for e in range(E):
+        a = 1 + 0.05 * rng.standard_normal(3)
+        yf = 0.4 * a[0] * (1 - 0.25 * ramp(t, 1.1, 1.2) * (1 - ramp(t, 1.5, 1.6)))
+        c0 = 0.5 * a[1] * (1 - ramp(t, 1.0, 1.15))
+        c1 = 0.6 * a[2] * ramp(t, 1.0, 1.2)
+        if model.name == "torque-converter":
+            yp = 0.8 - 0.3 * ramp(t, 1.0, 1.15) + 0.15 * ramp(t, 1.15, 1.6)
+            npp = 0.18 + 0.01 * t
+            u[e] = np.stack([yf, yp, npp], -1)
+        elif model.name == "shift-control":
+            u[e] = np.stack([np.gradient(yf, t), c1, c0], -1)
+        else:
+            u[e] = np.stack([yf, c0, c1], -1)
+    return u
+
+
+def initial_states(model, E=1, seed=0, spread=0.01):
+    rng = np.random.default_rng(seed + 100)
+    q0 = np.array(Q0[model.name])
+    return q0[None] * (1 + spread * rng.standard_normal((E, q0.size)))

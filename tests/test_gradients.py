@@ -1,0 +1,138 @@
+"""Adjoint gradients against central differences, jax.grad and forward-mode AD (float64)."""
+
+import numpy as np
+import pytest
+from helpers import MODELS, initial_states, shift_inputs
+
+import shiftlab
+from shiftlab.adjoint import (
+    AutoDiff,
+    ContinuousAdjoint,
+    OutputErrorCost,
+    TrajectoryCost,
+    central_difference,
+    check_gradient,
+    rel_error,
+)
+from shiftlab.models import Combined, TorqueConverter
+
+MEASURED = {
+    "torque-converter": ["engine_speed", "turbine_speed"],
+    "transmission": ["propshaft_speed", "propshaft_torque"],
+    "combined": ["engine_speed", "turbine_speed", "propshaft_speed", "propshaft_torque"],
+}
+
+
+def make_cost(model, E=3, K=151, dt=0.01, seed=0, adjoint=None, noise=0.01):
+    """A cost on data from the model at a perturbed θ, evaluated near a stable point."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(K) * dt
+    u = shift_inputs(model, t, E, seed)
+    q0 = initial_states(model, E, seed)
+    th_true = model.nominal_theta()
+    states = shiftlab.simulate(model, th_true, q0, t, u).raise_if_invalid().states
+    if model.name == "shift-control":
+        s = np.asarray(model.outputs(states)) + noise * rng.standard_normal((E, K, 5))
+        cost = TrajectoryCost(model, t, u, s, model.outputs, Q=[1, 1, 0.5, 0.1, 0.5],
+                              adjoint=adjoint)
+    else:
+        meas = MEASURED[model.name]
+        y = states[..., model.state_index(meas)] + noise * rng.standard_normal(
+            (E, K, len(meas)))
+        cost = OutputErrorCost(model, t, u, y, meas, Q=np.linspace(1, 2, len(meas)),
+                               R0=10.0, Rbar=0.01, theta_ref=th_true, adjoint=adjoint)
+    th = th_true * (1 + 0.03 * rng.standard_normal(th_true.size))
+    q0p = q0 * (1 + 0.01 * rng.standard_normal(q0.shape))
+    return cost, th, q0p
+
+
+@pytest.mark.parametrize("model", MODELS, ids=lambda m: m.name)
+def test_discrete_adjoint_matches_fd_grad_and_jvp(model):
+    cost, th, q0 = make_cost(model)
+    chk = check_gradient(cost, th, q0)
+    print(f"\n{model.name}: vs FD {chk.rel_err_fd:.2e}, vs jax.grad {chk.rel_err_grad:.2e}, "
+          f"vs jvp {chk.rel_err_jvp:.2e}")
+    assert chk.rel_err_fd <= 1e-6
+    assert chk.rel_err_grad <= 1e-9
+    assert chk.rel_err_jvp <= 1e-9
+    assert len(chk.table) == model.n_params
+
+
+@pytest.mark.parametrize("model", MODELS, ids=lambda m: m.name)
+def test_q0_and_input_gradients(model):
+    cost, th, q0 = make_cost(model, E=2, K=81)
+    J, g_th, g_q0, g_u = cost.value_and_grad_all(th, q0)
+    _, a_th, a_q0, a_u = cost.with_adjoint(AutoDiff()).value_and_grad_all(th, q0)
+    assert rel_error(g_q0, a_q0) <= 1e-9
+    assert rel_error(g_u, a_u) <= 1e-9
+    fd_q0 = central_difference(lambda x: cost.value(th, x.reshape(q0.shape)), q0.ravel())
+    assert rel_error(g_q0.ravel(), fd_q0) <= 1e-6
+    # a few input samples by central differences
+    u = np.asarray(cost.data.u)
+    for e, k, i in [(0, 0, 0), (1, 40, u.shape[2] - 1), (0, 80, 1)]:
+        def f(v, e=e, k=k, i=i):
+            uu = u.copy()
+            uu[e, k, i] = v[0]
+            return cost.value(th, q0, uu)
+        fd = central_difference(f, np.array([u[e, k, i]]))[0]
+        assert g_u[e, k, i] == pytest.approx(fd, rel=1e-6, abs=1e-9 * np.abs(g_u).max())
+
+
+def test_continuous_adjoint_converges_to_discrete():
+    """Paper's eq. (9) gradient → exact gradient as Δt → 0 (order printed, ≈ 2)."""
+    m = Combined()
+    errs = []
+    dts = [0.02, 0.01, 0.005]
+    for dt in dts:
+        K = int(round(1.5 / dt)) + 1
+        cost, th, q0 = make_cost(m, E=2, K=K, dt=dt, noise=0.0)
+        _, g_d, q_d = cost.value_and_grad(th, q0)
+        _, g_c, q_c = cost.with_adjoint(ContinuousAdjoint()).value_and_grad(th, q0)
+        errs.append(rel_error(g_c, g_d))
+    order = np.polyfit(np.log(dts), np.log(errs), 1)[0]
+    print(f"\ncontinuous vs discrete: errors {errs}, observed order {order:.2f}")
+    assert errs[-1] < errs[0] / 3
+    assert order > 1.5
+
+
+def test_invalid_cost_is_inf():
+    m = TorqueConverter()
+    cost, th, q0 = make_cost(m)
+    th_bad = th.copy()
+    th_bad[10] = 400.0
+    assert cost.value(th_bad, q0) == np.inf
+    assert cost.value_and_grad(th_bad, q0)[0] == np.inf
+
+
+def test_new_values_do_not_recompile():
+    from shiftlab.adjoint import cost as cost_mod
+
+    m = Combined()
+    cost, th, q0 = make_cost(m, E=2, K=61)
+    cost.value_and_grad(th, q0)
+    cost.value(th, q0)
+    n_vg, n_v = cost_mod._value_and_grad._cache_size(), cost_mod._value._cache_size()
+    for s in range(3):
+        rng = np.random.default_rng(s)
+        cost.value_and_grad(th * (1 + 0.01 * rng.standard_normal(38)), q0 + 0.001 * s)
+        cost.value(th * 1.01, q0)
+    # a second cost of the same shape shares the compilation too
+    cost2, th2, q02 = make_cost(m, E=2, K=61, seed=5)
+    cost2.value_and_grad(th2, q02)
+    assert cost_mod._value_and_grad._cache_size() == n_vg
+    assert cost_mod._value._cache_size() == n_v
+
+
+def test_cost_matches_its_definition():
+    m = TorqueConverter()
+    cost, th, q0 = make_cost(m, E=2, K=41)
+    sim = shiftlab.simulate(m, th, q0, cost.t, np.asarray(cost.data.u)).states
+    r = sim - np.asarray(cost.data.y)
+    w = np.full(41, 0.01)
+    w[[0, -1]] = 0.005
+    Q = np.diag(np.linspace(1, 2, 2))
+    J = 0.5 * np.einsum("k,eki,ij,ekj->", w, r, Q, r)
+    r0 = q0 - np.asarray(cost.data.y)[:, 0]
+    J += 0.5 * 10.0 * np.sum(r0**2)
+    J += 0.5 * 0.01 * np.sum((th - m.nominal_theta()) ** 2)
+    assert cost.value(th, q0) == pytest.approx(J, rel=1e-12)
