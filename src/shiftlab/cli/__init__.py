@@ -1,0 +1,64 @@
+"""The ``shiftlab`` command line: a thin layer over the public API.
+
+One module per command; each registers itself on :data:`app` here.
+"""
+
+from __future__ import annotations
+
+import typer
+
+app = typer.Typer(
+    name="shiftlab",
+    help="Adjoint-based identification and feedforward control optimization of gear shifts.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+@app.callback()
+def _root():
+    """Adjoint-based identification and feedforward control optimization of gear shifts."""
+
+
+def _register():
+    from shiftlab.cli import plant_cmd
+
+    app.command("plant")(plant_cmd.plant)
+    for mod in ("identify_cmd", "control_cmd", "product_cmd"):
+        try:
+            m = __import__(f"shiftlab.cli.{mod}", fromlist=["register"])
+        except ModuleNotFoundError as e:
+            if e.name != f"shiftlab.cli.{mod}":
+                raise
+            continue
+        m.register(app)
+
+
+_register()
+
+
+#: options that take several values after one flag (``--train a.csv b.csv``)
+MULTI_VALUE_OPTIONS = ("--train", "--validate")
+
+
+def expand_multi_value(argv: list[str]) -> list[str]:
+    """Rewrite ``--train a b`` as ``--train a --train b`` (click options take one value)."""
+    out, current = [], None
+    for tok in argv:
+        if tok in MULTI_VALUE_OPTIONS:
+            current = tok
+            continue
+        if tok.startswith("-"):
+            current = None
+        elif current is not None:
+            out += [current, tok]
+            continue
+        out.append(tok)
+    return out
+
+
+def main():  # console-script entry point
+    import sys
+
+    app(args=expand_multi_value(sys.argv[1:]), prog_name="shiftlab")

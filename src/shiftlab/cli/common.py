@@ -1,0 +1,96 @@
+"""What every command shares: one-line errors, ``--json`` output, safe output folders."""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+from shiftlab.errors import ShiftlabError
+
+console = Console(stderr=True)
+
+
+def fail(message: str, code: int = 1):
+    """Exit non-zero with one line naming what is wrong and the fix."""
+    console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    raise typer.Exit(code)
+
+
+def handle_errors(fn):
+    """Turn ShiftlabError (and other expected failures) into one line + exit code 1/2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except typer.Exit:
+            raise
+        except ShiftlabError as e:
+            fail(str(e).splitlines()[0] if str(e) else type(e).__name__)
+        except (FileNotFoundError, IsADirectoryError, PermissionError) as e:
+            fail(f"{e.filename or e}: {e.strerror or e}; check the path")
+        except KeyboardInterrupt:
+            fail("interrupted", 130)
+        except Exception as e:  # noqa: BLE001 - last resort: still one line, no traceback
+            if os.environ.get("SHIFTLAB_DEBUG"):
+                raise
+            fail(f"internal error ({type(e).__name__}: {e}); rerun with SHIFTLAB_DEBUG=1 "
+                 "for a traceback and report it", 2)
+
+    return wrapper
+
+
+def emit(payload: dict, as_json: bool, human=None):
+    """Print ``payload`` as JSON on stdout when ``--json``, else call ``human()``."""
+    if as_json:
+        sys.stdout.write(json.dumps(payload, indent=2, default=_jsonable) + "\n")
+    elif human is not None:
+        human()
+
+
+def _jsonable(o):
+    import numpy as np
+
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON-serializable: {type(o).__name__}")
+
+
+def prepare_out(out: Path, force: bool, names=()) -> Path:
+    """Create ``out``; refuse to overwrite existing result files unless ``force``."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ShiftlabError(f"{out}: exists and is not a folder; choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    if not force:
+        for n in names:
+            if (out / n).exists():
+                raise ShiftlabError(f"{out / n} already exists; pass --force to overwrite "
+                                    "or choose another --out")
+    return out
+
+
+def write_json_atomic(path: Path, payload: dict) -> Path:
+    """Write JSON via a temp file in the same folder and rename (never half-written)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(payload, f, indent=2, default=_jsonable)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
