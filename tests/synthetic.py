@@ -59,9 +59,9 @@ def synthetic_shift(fs=100.0, t0=-0.5, t1=1.5, noise=0.0, seed=0, gear=False,
     eng = np.where((t >= te) & (t < te + inertia), 130.0, 185.0)
     p_on = np.zeros(t.size)
     p_on[(t >= 0) & (t < 0.04)] = 4.5
-    p_on[(t >= 0.04) & (t < fill)] = 1.2
+    p_on[(t >= 0.04) & (t < fill)] = 0.9  # fill plateau below the return spring
     m = (t >= fill) & (t < te)
-    p_on[m] = 1.2 + 5.8 * (t[m] - fill) / tp
+    p_on[m] = 0.9 + 6.1 * (t[m] - fill) / tp
     p_on[(t >= te) & (t < te + inertia)] = 6.0
     p_on[t >= te + inertia] = 14.0
     p_off = np.where(t < fill, 4.0, np.clip(4.0 - 4.0 * (t - fill) / tp, 0.0, 4.0))
@@ -89,7 +89,8 @@ def expected_times(fill=0.15, torque_phase=0.12, inertia=0.35, tol=0.02):
     """Detection-rule answers for the linear-ratio profile: (sync, torque-phase end) [s]."""
     te = fill + torque_phase
     sync = te + inertia * (R1 - (1 + tol) * R2) / (R1 - R2)
-    return sync, te
+    leave = te + inertia * (tol * R1) / (R1 - R2)
+    return sync, leave
 
 
 def drive_log(shift_times=(5.0, 15.0, 25.0), fs=100.0, duration=32.0, noise=1.0, seed=1,

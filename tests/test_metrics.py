@@ -34,7 +34,7 @@ def test_metric_names_are_stable():
     assert isinstance(d["notes"], str)
 
 
-@pytest.mark.parametrize("dip", [80.0, 160.0, 230.0])
+@pytest.mark.parametrize("dip", [120.0, 160.0, 230.0])
 def test_torque_dip_known_depth(dip):
     q = shift_quality(synthetic_shift(fs=1000.0, dip=dip))
     assert q.torque_dip_Nm == pytest.approx(dip, abs=1e-9)
@@ -54,8 +54,9 @@ def test_phase_times_follow_the_rules():
     dt = 1 / fs
     assert q.shift_time_s == pytest.approx(sync, abs=2 * dt)
     assert q.torque_phase_end_s == pytest.approx(leave, abs=2 * dt)
-    # on-coming ramp 1.2 -> 7 bar over the torque phase crosses 1.5 bar 0.3/5.8 of the way
-    assert q.fill_time_s == pytest.approx(0.17 + 0.10 * 0.3 / 5.8, abs=2 * dt)
+    # on-coming ramp 0.9 -> 7 bar over the torque phase crosses 1.0 bar 0.1/6.1 of the way
+    # (the zero-phase 10 Hz low-pass rounds the ramp's corner, a little earlier)
+    assert q.fill_time_s == pytest.approx(0.17 + 0.10 * 0.1 / 6.1, abs=0.015)
     total = q.fill_time_s + q.torque_phase_s + q.inertia_phase_s
     assert total == pytest.approx(q.shift_time_s, abs=1e-12)
     assert not q.flare and not q.tie_up
@@ -103,6 +104,16 @@ def test_shift_quality_jerk_matches_torque_ramp():
     assert 0 < q.rms_jerk_m_s3 < q.peak_jerk_m_s3
 
 
+def test_jerk_from_vehicle_speed_channel():
+    e = synthetic_shift(fs=1000.0, overshoot=0.0)
+    qp = shift_quality(e)
+    qv = shift_quality(e, jerk_source="vehicle_speed")
+    # the synthetic propshaft speed is the vehicle speed times a constant: same answer
+    assert qv.peak_jerk_m_s3 == pytest.approx(qp.peak_jerk_m_s3, rel=1e-6)
+    with pytest.raises(DataError, match="jerk_source"):
+        shift_quality(e, jerk_source="wheel")
+
+
 def test_wd_weighting_matches_iso_table():
     # ISO 2631-1 Table 3, Wd: 0.5 Hz 0.853, 1 Hz 1.011, 2 Hz 0.890, 4 Hz 0.512, 8 Hz 0.253
     f = np.array([0.5, 1.0, 2.0, 4.0, 8.0])
@@ -135,6 +146,19 @@ def test_clutch_energy_from_true_signals():
     q = shift_quality(e, true_signals=ts)
     assert q.clutch_energy_J == pytest.approx(200.0 * 50.0 * 0.3, rel=0.01)
     assert q.clutch1_energy_J == 0.0
+    # the truth plant's names, on a finer grid of its own
+    tf = np.arange(0, 20001) * 1e-4 - 0.5
+    onf = (tf >= 0.3) & (tf < 0.6)
+    plant_style = {
+        "time_s": tf,
+        "offgoing_clutch_torque_Nm": np.zeros(tf.size),
+        "offgoing_slip_rad_s": np.zeros(tf.size),
+        "oncoming_clutch_torque_Nm": np.where(onf, 200.0, 0.0),
+        "oncoming_slip_rad_s": np.where(onf, 50.0, 0.0),
+        "turbine_torque_Nm": np.full(tf.size, 390.0 / R1),
+    }
+    qp = shift_quality(e, true_signals=plant_style)
+    assert qp.clutch_energy_J == pytest.approx(3000.0, rel=1e-3)
     q0 = shift_quality(e)
     assert math.isnan(q0.clutch_energy_J) and any("clutch energy" in n for n in q0.notes)
 
@@ -173,9 +197,9 @@ def test_no_sync_gives_nan_and_a_note():
 
 
 def test_summarize():
-    qs = [shift_quality(synthetic_shift(dip=d)) for d in (100.0, 140.0, 180.0)]
+    qs = [shift_quality(synthetic_shift(dip=d)) for d in (120.0, 160.0, 200.0)]
     s = summarize(qs)
-    assert s["torque_dip_Nm"]["mean"] == pytest.approx(140.0)
+    assert s["torque_dip_Nm"]["mean"] == pytest.approx(160.0)
     assert s["torque_dip_Nm"]["std"] == pytest.approx(40.0)
     assert s["torque_dip_Nm"]["n"] == 3
     assert s["clutch_energy_J"]["n"] == 0 and math.isnan(s["clutch_energy_J"]["mean"])

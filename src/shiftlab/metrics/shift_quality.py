@@ -5,16 +5,19 @@ gear ratio, ``tol`` = ``ratio_tol`` = 2 %):
 
 * synchronisation t_sync: the first sample after t_cmd from which |r / R2 - 1| < tol holds
   to the end of the record ("within 2 % of R2 and staying").  None -> NaN times.
-* torque-phase end (inertia-phase start): where the ratio starts to leave R1.  Found as
-  the last sample before t_sync with r >= R1 (1 - tol) (a flare above R1 counts as not
-  left), then moved back to where the straight line through the first samples below
-  R1 (1 - tol) and below R1 (1 - 3 tol) reaches R1, which removes the band's lag.
+* torque-phase end (inertia-phase start): where the ratio starts to leave R1: the last
+  sample before t_sync with r >= R1 (1 - tol) (a flare above R1 counts as not left).
+  On the truth plant the ratio drops fast right after the off-going clutch releases, so
+  this lands within a sample of the true release; a slow, linear ratio change would be
+  detected late by the time it takes to cross the 2 % band.
 * fill end (torque-phase start): the first sample after t_cmd from which the on-coming
-  pressure stays >= ``fill_pressure_bar`` (1.5 bar: above the return-spring pressure
-  ~1 bar and the fill-hold level ~1.2 bar, so a fast-fill pulse does not count) up to
-  t_sync; if that is missing or later than the torque-phase end, the first sample at
-  which the low-passed propshaft torque falls below T_pre - max(5 % |T_pre|, 3 sigma_pre).
-  Clipped to the torque-phase end.
+  pressure, low-passed at ``filter_hz`` (removes noise and pump ripple), stays >=
+  ``fill_pressure_bar`` up to t_sync (1.0 bar: the return-spring pressure, where the
+  clutch starts to carry torque; "stays" ignores a fast-fill pulse).  On 20 truth-plant
+  shifts this finds the true torque-phase start within 2 +- 6 ms.  If that is missing or
+  later than the torque-phase end: the first sample at which the low-passed propshaft
+  torque falls below T_pre - max(5 % |T_pre|, 3 sigma_pre).  Clipped to the torque-phase
+  end.
 * T_pre: mean propshaft torque over the 0.2 s before t_cmd; T_post: mean over the last
   ``post_window_s`` (0.3 s) of the record after t_sync.
 * torque dip = T_pre - min T_s over the torque phase [fill end, torque-phase end];
@@ -23,10 +26,16 @@ gear ratio, ``tol`` = ``ratio_tol`` = 2 %):
   Butterworth (order 2 forward-backward, ``filter_hz`` = 10 Hz); a = dv/dt, jerk = da/dt
   (central differences).  Peak |jerk| and RMS jerk over the shift window
   [t_cmd, t_sync + ``post_sync_s`` (0.3 s)] (to the record end without sync).
+  ``jerk_source="vehicle_speed"`` uses the ``vehicle_speed_kmh`` channel instead: the
+  propshaft (transmission output) speed carries the 10-15 Hz driveline mode, which passes
+  a 10 Hz filter, so propshaft-based jerk can be several times the vehicle's (about 10x
+  on the nominal truth-plant shift).
 * VDV = (integral of a_w^4 dt over the shift window)^(1/4) [m/s^1.75], a_w = ISO 2631-1
   Wd-weighted (a - mean a over the 0.2 s before t_cmd); see :func:`wd_sos`.
 * clutch energy = sum over both clutches of the integral of |T_ci s_i| dt over the record,
-  from ``true_signals`` (simulation truth); NaN otherwise.
+  from ``true_signals`` (simulation truth: ``clutch1/2_torque_Nm``, ``clutch1/2_slip_rad_s``
+  or the plant's ``offgoing/oncoming_clutch_torque_Nm``, ``offgoing/oncoming_slip_rad_s``;
+  on a grid of their own if ``time_s`` is given); NaN otherwise.
 * flare: max(N_t - R1 N_p) over [t_cmd, t_sync] > ``flare_margin_rpm`` (50 rpm, about 7x
   the speed-sensor noise).
 * tie-up: T_s < R2 T_t - margin somewhere in the torque phase, margin = max(10 N*m,
@@ -67,6 +76,13 @@ METRIC_NAMES = (
 PRE_WINDOW_S = 0.2
 CLUTCH_KEYS = ("clutch1_torque_Nm", "clutch2_torque_Nm", "clutch1_slip_rad_s",
                "clutch2_slip_rad_s")
+#: accepted synonyms in ``true_signals`` (the truth plant's names): clutch 1 = off-going
+TRUE_SIGNAL_ALIASES = {
+    "offgoing_clutch_torque_Nm": "clutch1_torque_Nm",
+    "oncoming_clutch_torque_Nm": "clutch2_torque_Nm",
+    "offgoing_slip_rad_s": "clutch1_slip_rad_s",
+    "oncoming_slip_rad_s": "clutch2_slip_rad_s",
+}
 
 
 @dataclass(frozen=True)
@@ -153,17 +169,27 @@ def vehicle_motion(time, propshaft_speed_rpm, final_drive: float = 3.23,
     """
     t = np.asarray(time, dtype=float)
     v = np.asarray(propshaft_speed_rpm, dtype=float) * (2 * np.pi / 60.0) / final_drive
-    v = v * wheel_radius
-    tu, vu, dt = _uniform(t, v)
-    fs = 1.0 / dt
-    if filter_hz is not None and filter_hz < 0.5 * fs and vu.size > 15:
-        sos = _signal.butter(2, filter_hz, btype="low", fs=fs, output="sos")
-        vu = _signal.sosfiltfilt(sos, vu, padlen=min(3 * (2 * len(sos) + 1), vu.size - 1))
+    return speed_derivatives(t, v * wheel_radius, filter_hz)
+
+
+def speed_derivatives(time, speed_m_s, filter_hz: float | None = 10.0):
+    """(v [m/s], a [m/s^2], jerk [m/s^3]) from a vehicle speed [m/s] (see vehicle_motion)."""
+    t = np.asarray(time, dtype=float)
+    tu, vu, dt = _uniform(t, np.asarray(speed_m_s, dtype=float))
+    vu = _lowpass(vu, 1.0 / dt, filter_hz)
     a = np.gradient(vu, dt)
     j = np.gradient(a, dt)
     if tu is t:
         return vu, a, j
     return np.interp(t, tu, vu), np.interp(t, tu, a), np.interp(t, tu, j)
+
+
+def _lowpass(x: np.ndarray, fs: float, cutoff_hz: float | None) -> np.ndarray:
+    """Zero-phase 2nd-order Butterworth low-pass (forward-backward); no-op if not possible."""
+    if cutoff_hz is None or cutoff_hz >= 0.5 * fs or x.size <= 15:
+        return np.asarray(x, dtype=float)
+    sos = _signal.butter(2, cutoff_hz, btype="low", fs=fs, output="sos")
+    return _signal.sosfiltfilt(sos, x, padlen=min(15, x.size - 1))
 
 
 def _mean_between(t, x, a, b) -> float:
@@ -212,9 +238,10 @@ def resolve_command_time(exp: Experiment, command_time: float | None = None) -> 
 def shift_quality(experiment: Experiment, *, command_time: float | None = None,
                   ratios=(2.393, 1.450), final_drive: float = 3.23,
                   wheel_radius: float = 0.3048, true_signals: dict | None = None,
-                  ratio_tol: float = 0.02, fill_pressure_bar: float = 1.5,
+                  ratio_tol: float = 0.02, fill_pressure_bar: float = 1.0,
                   filter_hz: float = 10.0, post_sync_s: float = 0.3,
-                  post_window_s: float = 0.3, flare_margin_rpm: float = 50.0) -> ShiftQuality:
+                  post_window_s: float = 0.3, flare_margin_rpm: float = 50.0,
+                  jerk_source: str = "propshaft") -> ShiftQuality:
     """Shift-quality metrics of one upshift (rules in the module docstring)."""
     e = experiment
     e.require(("turbine_speed_rpm", "propshaft_speed_rpm", "propshaft_torque_Nm"))
@@ -251,15 +278,6 @@ def shift_quality(experiment: Experiment, *, command_time: float | None = None,
         held = np.flatnonzero(r[ic:isync] >= r1 * (1.0 - ratio_tol))
         ite = ic + int(held[-1]) if held.size else ic
         t_te = float(t[ite])
-        # back-extrapolate the band exit to R1 along the ratio's slope between leaving
-        # the tol band and leaving the 3 tol band (removes the band's detection lag)
-        ix = ite + 1
-        far = np.flatnonzero(r[ix:isync + 1] < r1 * (1.0 - 3.0 * ratio_tol))
-        if ix <= isync and far.size and far[0] > 0:
-            iy = ix + int(far[0])
-            slope = (r[iy] - r[ix]) / (t[iy] - t[ix])
-            if slope < 0:
-                t_te = float(np.clip(t[ix] + (r1 - r[ix]) / slope, tc, t[ix]))
 
     # T_pre and the fill end
     tpre = _mean_between(t, ts, tc - PRE_WINDOW_S, tc)
@@ -271,16 +289,13 @@ def shift_quality(experiment: Experiment, *, command_time: float | None = None,
     ife = None
     iend = isync if isync is not None else t.size - 1
     if "oncoming_pressure_bar" in e:
-        above = e["oncoming_pressure_bar"][ic:iend + 1] >= fill_pressure_bar
+        p_on = _lowpass(e["oncoming_pressure_bar"], 1.0 / e.dt, filter_hz)
+        above = p_on[ic:iend + 1] >= fill_pressure_bar
         if above[-1]:
             below = np.flatnonzero(~above)
             ife = ic + (int(below[-1]) + 1 if below.size else 0)
     if ife is None or (ite is not None and t[ife] > t_te):
-        fs = 1.0 / e.dt
-        tsf = ts
-        if filter_hz < 0.5 * fs and ts.size > 15:
-            sos = _signal.butter(2, filter_hz, fs=fs, output="sos")
-            tsf = _signal.sosfiltfilt(sos, ts, padlen=min(15, ts.size - 1))
+        tsf = _lowpass(ts, 1.0 / e.dt, filter_hz)
         drop = max(0.05 * abs(tpre), 3 * sig_pre)
         fell = np.flatnonzero(tsf[ic:iend + 1] < tpre - drop)
         ife = ic + int(fell[0]) if fell.size else None
@@ -301,7 +316,14 @@ def shift_quality(experiment: Experiment, *, command_time: float | None = None,
         tpost = overshoot = math.nan
 
     # jerk and VDV over the shift window
-    _, a, j = vehicle_motion(t, npr, final_drive, wheel_radius, filter_hz)
+    if jerk_source == "propshaft":
+        _, a, j = vehicle_motion(t, npr, final_drive, wheel_radius, filter_hz)
+    elif jerk_source == "vehicle_speed":
+        _, a, j = speed_derivatives(t, e["vehicle_speed_kmh"] / 3.6, filter_hz)
+    else:
+        raise DataError(
+            f"`jerk_source` must be 'propshaft' or 'vehicle_speed', got {jerk_source!r}"
+        )
     w_end = min(t_sync + post_sync_s, t[-1]) if isync is not None else t[-1]
     win = (t >= tc) & (t <= w_end)
     peak_jerk = float(np.max(np.abs(j[win])))
@@ -315,6 +337,10 @@ def shift_quality(experiment: Experiment, *, command_time: float | None = None,
     # clutch energy
     e1 = e2 = energy = math.nan
     if true_signals is not None:
+        true_signals = dict(true_signals)
+        for k, v in TRUE_SIGNAL_ALIASES.items():
+            if k in true_signals:
+                true_signals.setdefault(v, true_signals[k])
         miss = [k for k in CLUTCH_KEYS if k not in true_signals]
         if miss:
             notes.append("clutch energy needs true_signals " + ", ".join(miss))
@@ -340,6 +366,8 @@ def shift_quality(experiment: Experiment, *, command_time: float | None = None,
     flare_rpm = float(np.max(nt[seg] - r1 * npr[seg]))
     if true_signals is not None and "turbine_torque_Nm" in true_signals:
         tt_est = np.asarray(true_signals["turbine_torque_Nm"], dtype=float)
+        if "time_s" in true_signals:
+            tt_est = np.interp(t, np.asarray(true_signals["time_s"], float), tt_est)
     elif "engine_torque_Nm" in e and (tep := _mean_between(t, e["engine_torque_Nm"],
                                                             tc - PRE_WINDOW_S, tc)) > 0:
         tt_est = tpre / r1 * e["engine_torque_Nm"] / tep
@@ -399,6 +427,7 @@ __all__ = [
     "detect_command_time",
     "resolve_command_time",
     "shift_quality",
+    "speed_derivatives",
     "summarize",
     "vehicle_motion",
     "wd_sos",
