@@ -26,7 +26,8 @@ gear ratio, ``tol`` = ``ratio_tol`` = 2 %):
   Butterworth (order 2 forward-backward, ``filter_hz`` = 10 Hz); a = dv/dt, jerk = da/dt
   (central differences).  Peak |jerk| and RMS jerk over the shift window
   [t_cmd, t_sync + ``post_sync_s`` (0.3 s)] (to the record end without sync).
-  ``jerk_source="vehicle_speed"`` uses the ``vehicle_speed_kmh`` channel instead: the
+  ``jerk_source="auto"`` (default) uses the ``vehicle_speed_kmh`` channel when present
+  and the propshaft speed otherwise; ``"vehicle_speed"`` / ``"propshaft"`` force one: the
   propshaft (transmission output) speed carries the 10-15 Hz driveline mode, which passes
   a 10 Hz filter, so propshaft-based jerk can be several times the vehicle's (about 10x
   on the nominal truth-plant shift).
@@ -241,7 +242,7 @@ def shift_quality(experiment: Experiment, *, command_time: float | None = None,
                   ratio_tol: float = 0.02, fill_pressure_bar: float = 1.0,
                   filter_hz: float = 10.0, post_sync_s: float = 0.3,
                   post_window_s: float = 0.3, flare_margin_rpm: float = 50.0,
-                  jerk_source: str = "propshaft") -> ShiftQuality:
+                  jerk_source: str = "auto") -> ShiftQuality:
     """Shift-quality metrics of one upshift (rules in the module docstring)."""
     e = experiment
     e.require(("turbine_speed_rpm", "propshaft_speed_rpm", "propshaft_torque_Nm"))
@@ -316,13 +317,15 @@ def shift_quality(experiment: Experiment, *, command_time: float | None = None,
         tpost = overshoot = math.nan
 
     # jerk and VDV over the shift window
+    if jerk_source == "auto":
+        jerk_source = "vehicle_speed" if "vehicle_speed_kmh" in e else "propshaft"
     if jerk_source == "propshaft":
         _, a, j = vehicle_motion(t, npr, final_drive, wheel_radius, filter_hz)
     elif jerk_source == "vehicle_speed":
         _, a, j = speed_derivatives(t, e["vehicle_speed_kmh"] / 3.6, filter_hz)
     else:
         raise DataError(
-            f"`jerk_source` must be 'propshaft' or 'vehicle_speed', got {jerk_source!r}"
+            f"`jerk_source` must be 'auto', 'propshaft' or 'vehicle_speed', got {jerk_source!r}"
         )
     w_end = min(t_sync + post_sync_s, t[-1]) if isync is not None else t[-1]
     win = (t >= tc) & (t <= w_end)
