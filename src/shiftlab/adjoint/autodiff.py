@@ -12,7 +12,7 @@ from shiftlab.adjoint.discrete import value as _value
 from shiftlab.adjoint.terms import CostData, CostSpec
 
 
-def value_and_grad(spec: CostSpec, theta, q0, d: CostData):
+def value_and_grad(spec: CostSpec, theta, q0, d: CostData, wrt=("theta", "u")):
     def J(th, q0_, u):
         return _value(spec, th, q0_, d._replace(u=u))
 

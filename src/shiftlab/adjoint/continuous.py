@@ -33,7 +33,7 @@ from shiftlab.adjoint.terms import (
 from shiftlab.integrate import forward_states, make_step
 
 
-def value_and_grad(spec: CostSpec, theta, q0, d: CostData):
+def value_and_grad(spec: CostSpec, theta, q0, d: CostData, wrt=("theta", "u")):
     rhs = spec.model.rhs
     qs = forward_states(make_step(rhs, spec.substeps), theta, q0, d.u, d.h)
     E, K, n = qs.shape

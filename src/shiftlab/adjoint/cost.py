@@ -49,9 +49,9 @@ class AutoDiff:
     kernel = staticmethod(autodiff.value_and_grad)
 
 
-@partial(jax.jit, static_argnums=(0, 1))
-def _value_and_grad(adjoint, spec, theta, q0, d):
-    return adjoint.kernel(spec, theta, q0, d)
+@partial(jax.jit, static_argnums=(0, 1, 5))
+def _value_and_grad(adjoint, spec, theta, q0, d, wrt=("theta", "u")):
+    return adjoint.kernel(spec, theta, q0, d, wrt)
 
 
 @partial(jax.jit, static_argnums=(0,))
@@ -130,18 +130,26 @@ class TrajectoryCost:
 
     def value_and_grad(self, theta, q0, u=None):
         """(J, DJ/Dθ (p,), DJ/Dq0 (E, n)) from one forward and one adjoint solve."""
-        J, g_th, g_q0, _ = self.value_and_grad_all(theta, q0, u)
+        J, g_th, g_q0, _ = self._vg(theta, q0, u, ("theta",))
         return J, g_th, g_q0
 
     def value_and_grad_all(self, theta, q0, u=None):
         """(J, DJ/Dθ, DJ/Dq0, DJ/Du (E, K, n_inputs)) — every input sample's gradient too."""
-        J, g_th, g_q0, g_u = _value_and_grad(self.adjoint, self.spec,
-                                             *self._args(theta, q0, u))
-        return float(J), np.asarray(g_th), np.asarray(g_q0), np.asarray(g_u)
+        return self._vg(theta, q0, u, ("theta", "u"))
+
+    def value_and_grad_inputs(self, theta, q0, u=None):
+        """(J, DJ/Dq0, DJ/Du) without DJ/Dθ (what control optimization needs; cheaper)."""
+        J, _, g_q0, g_u = self._vg(theta, q0, u, ("u",))
+        return J, g_q0, g_u
 
     def grad_inputs(self, theta, q0, u=None) -> np.ndarray:
         """DJ/Du for every sample of every input, shape (E, K, n_inputs)."""
-        return self.value_and_grad_all(theta, q0, u)[3]
+        return self.value_and_grad_inputs(theta, q0, u)[2]
+
+    def _vg(self, theta, q0, u, wrt):
+        J, g_th, g_q0, g_u = _value_and_grad(self.adjoint, self.spec,
+                                             *self._args(theta, q0, u), wrt)
+        return float(J), np.asarray(g_th), np.asarray(g_q0), np.asarray(g_u)
 
     def with_adjoint(self, adjoint) -> TrajectoryCost:
         """The same cost with another adjoint strategy."""

@@ -42,8 +42,12 @@ def backward_recurrence(M, g):
     return jnp.swapaxes(jnp.concatenate([lams, gt[-1:]], axis=0), 0, 1)
 
 
-def value_and_grad(spec: CostSpec, theta, q0, d: CostData):
-    """(J, DJ/Dθ, DJ/Dq0, DJ/Du) by the discrete adjoint."""
+def value_and_grad(spec: CostSpec, theta, q0, d: CostData, wrt=("theta", "u")):
+    """(J, DJ/Dθ, DJ/Dq0, DJ/Du) by the discrete adjoint.
+
+    ``wrt`` (static) names the gradients wanted besides DJ/Dq0; the others come back as
+    zeros and cost nothing (identification needs no DJ/Du, control no DJ/Dθ).
+    """
     step = make_step(spec.model.rhs, spec.substeps)
     qs = forward_states(step, theta, q0, d.u, d.h)
     E, K, n = qs.shape
@@ -59,13 +63,15 @@ def value_and_grad(spec: CostSpec, theta, q0, d: CostData):
     M = jax.vmap(jax.jacfwd(step), in_axes=(0, None, 0, 0, 0))(qf, theta, u0, u1, hf)
     lam = backward_recurrence(M.reshape(E, K - 1, n, n), g)
 
-    def phi(th, a, b):
-        return jax.vmap(step, in_axes=(0, None, 0, 0, 0))(qf, th, a, b, hf)
-
-    _, vjp = jax.vjp(phi, theta, u0, u1)
-    g_th, g_u0, g_u1 = vjp(lam[:, 1:].reshape(-1, n))
-    g_u = jnp.zeros_like(d.u)
-    g_u = g_u.at[:, :-1].add(g_u0.reshape(E, K - 1, -1)).at[:, 1:].add(g_u1.reshape(E, K - 1, -1))
+    bstep = jax.vmap(step, in_axes=(0, None, 0, 0, 0))
+    cot = lam[:, 1:].reshape(-1, n)
+    g_th, g_u = jnp.zeros_like(theta), jnp.zeros_like(d.u)
+    if "theta" in wrt:
+        g_th = jax.vjp(lambda th: bstep(qf, th, u0, u1, hf), theta)[1](cot)[0]
+    if "u" in wrt:
+        g_u0, g_u1 = jax.vjp(lambda a, b: bstep(qf, theta, a, b, hf), u0, u1)[1](cot)
+        g_u = g_u.at[:, :-1].add(g_u0.reshape(E, K - 1, -1))
+        g_u = g_u.at[:, 1:].add(g_u1.reshape(E, K - 1, -1))
     J = guard(J_data + J_ic + J_pr, all_valid(spec, qs))
     return J, g_th + g_pr, lam[:, 0] + g_ic, g_u
 
