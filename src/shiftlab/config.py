@@ -96,3 +96,145 @@ def load_section(path, section: str, cls, sections: dict | None = None):
             raise ConfigError(f"{path}: unknown section `[{k}]`{suggest(k, sections)}; "
                               f"valid sections: {', '.join(sections)}")
     return build_options(cls, data.get(section, {}), f"{path} [{section}]")
+
+
+# --- the run configuration: one section per options dataclass ---------------------------
+
+
+@dataclasses.dataclass
+class DataOptions:
+    """How logs are read.  channel_map: your channel name -> canonical column (e.g.
+    EngSpeed = "engine_speed_rpm"); units: your channel name -> unit (rpm, rad/s, 1/min,
+    N*m, %, bar, kPa, ...); reference_torque_Nm: for torques logged in % of a reference;
+    rate_hz: resampling rate; segment: cut 1-2 upshifts out of long logs; before_s /
+    after_s: window around each shift command [s]."""
+
+    channel_map: dict = dataclasses.field(default_factory=dict)
+    units: dict = dataclasses.field(default_factory=dict)
+    reference_torque_Nm: float | None = None
+    rate_hz: float = 100.0
+    segment: bool = False
+    before_s: float = 0.3
+    after_s: float = 0.9
+
+    def __post_init__(self):
+        if self.rate_hz <= 0:
+            raise ConfigError(f"`rate_hz` must be > 0, got {self.rate_hz}")
+        if self.before_s < 0 or self.after_s <= 0:
+            raise ConfigError("`before_s` must be >= 0 and `after_s` > 0 [s]")
+
+    def channel_map_object(self):
+        from shiftlab.data import ChannelMap
+
+        if not self.channel_map:
+            return None
+        mapping = {k: (v, self.units.get(k)) for k, v in self.channel_map.items()}
+        return ChannelMap(mapping, reference_torque_Nm=self.reference_torque_Nm)
+
+
+@dataclasses.dataclass
+class EvaluateOptions:
+    """Plant evaluation of an optimized profile: shifts = number of plant variations,
+    seed = their random seed."""
+
+    shifts: int = 20
+    seed: int = 1
+
+    def __post_init__(self):
+        if self.shifts < 1:
+            raise ConfigError(f"`shifts` must be >= 1, got {self.shifts}")
+
+
+@dataclasses.dataclass
+class DemoOptions:
+    """`shiftlab demo`: train = shifts used for training, validate = held-out shifts,
+    seed = plant ensemble seed."""
+
+    train: int = 10
+    validate: int = 1
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.train < 1 or self.validate < 1:
+            raise ConfigError("`train` and `validate` must be >= 1")
+
+
+def _section_classes() -> dict:
+    from shiftlab.identify.options import IdentifyOptions
+
+    classes = {"data": DataOptions, "identify": IdentifyOptions}
+    from shiftlab.control import ControlOptions
+
+    classes["control"] = ControlOptions
+    classes["evaluate"] = EvaluateOptions
+    classes["demo"] = DemoOptions
+    return classes
+
+
+@dataclasses.dataclass
+class RunConfig:
+    """Every section of a config file as its options object."""
+
+    sections: dict
+    path: Path | None = None
+
+    def __getattr__(self, name):
+        try:
+            return self.__dict__["sections"][name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+
+def load_config(path=None) -> RunConfig:
+    """Read and validate a whole config file (defaults for every absent section)."""
+    classes = _section_classes()
+    data = read_toml(path) if path is not None else {}
+    unknown = set(data) - set(classes)
+    if unknown:
+        k = sorted(unknown)[0]
+        raise ConfigError(f"{path}: unknown section `[{k}]`{suggest(k, classes)}; "
+                          f"valid sections: {', '.join(classes)}")
+    return RunConfig({name: build_options(cls, data.get(name, {}), f"{path} [{name}]")
+                      for name, cls in classes.items()}, Path(path) if path else None)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(type(v))
+
+
+EXAMPLE_VALUES = {
+    "data": {"channel_map": {"EngSpeed": "engine_speed_rpm",
+                             "TransInputShaftSpeed": "turbine_speed_rpm"},
+             "units": {"TransInputShaftSpeed": "rad/s"}},
+}
+
+
+def example_config() -> str:
+    """A commented TOML file with every section and key at its default value."""
+    import textwrap
+
+    lines = ["# shiftlab run configuration (every key shown at its default).",
+             "# Use with: shiftlab identify/optimize/demo ... --config this.toml", ""]
+    for name, cls in _section_classes().items():
+        doc = " ".join((cls.__doc__ or "").split())
+        lines += ["# " + ln for ln in textwrap.wrap(doc, 88)]
+        lines.append(f"[{name}]")
+        default = cls()
+        for f in dataclasses.fields(cls):
+            v = EXAMPLE_VALUES.get(name, {}).get(f.name, getattr(default, f.name))
+            if v is None:
+                lines.append(f"# {f.name} = ...")
+            else:
+                lines.append(f"{f.name} = {_toml_value(v)}")
+        lines.append("")
+    return "\n".join(lines)
