@@ -1,0 +1,61 @@
+"""``shiftlab demo``: the whole pipeline on embedded defaults, with progress."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from shiftlab.cli.common import emit, handle_errors, prepare_out
+
+
+@handle_errors
+def demo(
+    out: Path = typer.Option(Path("shiftlab-demo"), "--out", help="output folder"),
+    config: Path = typer.Option(None, "--config", help="TOML run configuration"),
+    force: bool = typer.Option(False, "--force", help="overwrite an earlier demo's outputs"),
+    json_out: bool = typer.Option(False, "--json", help="print the summary as JSON"),
+):
+    """Plant ensemble -> identify (18 and 38 parameters) -> validate -> optimize
+    feedforward -> evaluate on the plant -> OUT/report.html.  No data files needed."""
+    import time
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from shiftlab.config import load_config
+    from shiftlab.pipeline import run_demo
+
+    cfg = load_config(config)
+    out = prepare_out(out, force, names=("summary.json", "report.html"))
+    console = Console(stderr=True, quiet=json_out)
+    t0 = time.perf_counter()
+    with console.status("starting") as status:
+        def step(name):
+            console.log(f"[bold]{name}[/] ...")
+            status.update(name)
+
+        summary = run_demo(out, cfg, step)
+
+    def human():
+        t = Table(title=f"shiftlab demo ({time.perf_counter() - t0:.0f} s) -> {out}")
+        t.add_column("step")
+        t.add_column("s", justify="right")
+        for k, v in summary["timings_s"].items():
+            t.add_row(k, f"{v:.1f}")
+        Console().print(t)
+        for key, label in (("torque_converter", "TorqueConverter"), ("combined", "Combined")):
+            val = summary[key]["fit"].get("validate", {})
+            for shift, ch in val.items():
+                fits = ", ".join(f"{c} {v:.1f} %" for c, v in ch.items())
+                typer.echo(f"{label} validation on {shift}: {fits}")
+        c = summary["control"]
+        typer.echo(f"feedforward: J {c['cost_initial']:.4g} -> {c['cost_final']:.4g} "
+                   f"({c['status']})")
+        b, o = summary["evaluation"]["baseline"], summary["evaluation"]["optimized"]
+        for m in ("torque_dip_Nm", "peak_jerk_m_s3", "shift_time_s"):
+            if m in b:
+                typer.echo(f"plant {m}: baseline {b[m]:.4g} -> optimized {o[m]:.4g}")
+        typer.echo(f"report: {summary['report']}")
+
+    emit(summary, json_out, human)

@@ -1,0 +1,174 @@
+"""The whole job end to end, as ``shiftlab demo`` runs it (no data files needed).
+
+plant ensemble -> identify TorqueConverter (18 θ, ensemble) and Combined (38 θ, one shift)
+-> validate on held-out shifts -> optimize the feedforward on the identified Combined
+model -> evaluate baseline vs optimized on plant variations -> figures + HTML report.
+Each step writes into its own sub-folder of ``out`` exactly what the matching CLI
+command writes, so every artefact can be reproduced or continued step by step.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from shiftlab.cli.common import write_json_atomic
+from shiftlab.config import RunConfig, load_config
+
+
+def _save_fig(fig, path: Path) -> Path:
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    return path
+
+
+def run_demo(out, config: RunConfig | None = None,
+             step: Callable[[str], None] = lambda s: None) -> dict:
+    """Run the pipeline into folder ``out``; returns a summary dict (also summary.json).
+
+    ``step(description)`` is called as each step starts (progress display).
+    """
+    import dataclasses
+
+    import numpy as np
+
+    from shiftlab import plant
+    from shiftlab.control import ControlResult, ShiftControlProblem, optimize_control
+    from shiftlab.control.api import evaluate_file
+    from shiftlab.control.export import export_calibration
+    from shiftlab.data import write_experiment
+    from shiftlab.identify import IdentificationProblem, fit
+    from shiftlab.models import Combined, TorqueConverter
+    from shiftlab.report.figures import plot_experiment
+    from shiftlab.report.html import write_report
+
+    cfg = config or load_config(None)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    demo, ident = cfg.demo, cfg.identify
+    scales = ident.scales()
+    timings: dict[str, float] = {}
+    summary: dict = {"timings_s": timings}
+
+    def timed(name):
+        class _T:
+            def __enter__(self):
+                step(name)
+                self.t0 = time.perf_counter()
+
+            def __exit__(self, *exc):
+                timings[name] = round(time.perf_counter() - self.t0, 2)
+
+        return _T()
+
+    if cfg.path is not None:
+        (out / "config.toml").write_text(Path(cfg.path).read_text())
+    else:
+        from shiftlab.config import example_config
+
+        (out / "config.toml").write_text(example_config())
+
+    # 1. data -------------------------------------------------------------------------
+    with timed("plant ensemble"):
+        n = demo.train + demo.validate
+        shifts = plant.ensemble(n, seed=demo.seed)
+        data_dir = out / "data"
+        data_dir.mkdir(exist_ok=True)
+        for e in shifts:
+            write_experiment(e, data_dir / f"{e.name}.csv", overwrite=True)
+        train, val = shifts[: demo.train], shifts[demo.train:]
+        rows = [{"shift": e.name, "role": "train" if i < demo.train else "validate",
+                 "samples": e.time.size, "duration_s": float(e.time[-1] - e.time[0]),
+                 "engine_speed_rpm_start": float(e["engine_speed_rpm"][0]),
+                 "propshaft_torque_Nm_start": float(e["propshaft_torque_Nm"][0])}
+                for i, e in enumerate(shifts)]
+        write_json_atomic(out / "data_summary.json", {"shifts": rows, "seed": demo.seed})
+        _save_fig(plot_experiment(shifts[:10]), out / "data_ensemble.png")
+
+    # 2. identification: torque converter on the ensemble (paper Fig. 2) ----------------
+    with timed("identify torque converter (18 parameters, ensemble)"):
+        prob = IdentificationProblem(TorqueConverter(), train, scales=scales,
+                                     R0=ident.R0, Rbar=ident.Rbar)
+        tc = fit(prob, validate=val)
+        d = tc.save(out / "identify_torque_converter")
+        summary["torque_converter"] = {"fit": tc.fit, "status": tc.status}
+        _figures_identify(tc, prob, train, val, d)
+
+    # 3. identification: combined model on one shift (paper Fig. 3) ---------------------
+    with timed("identify combined model (38 parameters, one shift)"):
+        prob38 = IdentificationProblem(Combined(), train[:1], scales=scales)
+        cb = fit(prob38, validate=val)
+        d38 = cb.save(out / "identify_combined")
+        summary["combined"] = {"fit": cb.fit, "status": cb.status}
+        _figures_identify(cb, prob38, train[:1], val, d38)
+
+    # 4. feedforward optimization on the identified combined model (Figs. 4-5) ----------
+    with timed("optimize feedforward"):
+        copts = cfg.control
+        cres = optimize_control(ShiftControlProblem(cb, train[0], copts))
+        cdir = out / "control"
+        cdir.mkdir(exist_ok=True)
+        cres.fit_source = str(d38 / "result.json")
+        cres.shift_source = str(data_dir / f"{train[0].name}.csv")
+        cres.save(cdir)
+        export_calibration(cres, cdir)
+        _figures_control(cres, train[0], cdir)
+        summary["control"] = {"cost_initial": cres.cost_initial,
+                              "cost_final": cres.cost_final, "status": cres.status}
+
+    # 5. evaluation on plant variations -------------------------------------------------
+    with timed("evaluate on the plant"):
+        ev_opts = cfg.evaluate
+        ev = evaluate_file(cdir / "control.json", ev_opts.shifts, ev_opts.seed)
+        edir = out / "evaluate"
+        edir.mkdir(exist_ok=True)
+        write_json_atomic(edir / "evaluation.json", ev)
+        _figures_evaluation(ControlResult.load(cdir / "control.json"), ev_opts, edir)
+        summary["evaluation"] = {k: ev[k]["mean"] for k in ("baseline", "optimized")}
+
+    # 6. report -------------------------------------------------------------------------
+    with timed("report"):
+        write_json_atomic(out / "summary.json", json.loads(json.dumps(summary, default=float)))
+        report = write_report(out, title="shiftlab demo: 1-2 upshift, identification and "
+                                         "feedforward optimization")
+    summary["report"] = str(report)
+    summary["config"] = {k: dataclasses.asdict(v) for k, v in cfg.sections.items()}
+    summary["total_s"] = round(sum(timings.values()), 2)
+    write_json_atomic(out / "summary.json",
+                      json.loads(json.dumps(summary, default=lambda o: np.asarray(o).tolist())))
+    return summary
+
+
+def _figures_identify(res, problem, train, val, folder: Path):
+    """Paper Fig. 2 / Fig. 3 equivalents, if the identify module provides them."""
+    try:
+        from shiftlab.identify import plots
+    except ImportError:
+        return
+    for name in dir(plots):
+        if name.startswith("plot_") or name.startswith("fig"):
+            pass
+    fn = getattr(plots, "figure_identification", None)
+    if fn is not None:
+        _save_fig(fn(res, problem, train, val), folder / "identification.png")
+
+
+def _figures_control(res, shift, folder: Path):
+    from shiftlab.control import plots
+
+    _save_fig(plots.plot_inputs(res, shift), folder / "fig4_inputs.png")
+    _save_fig(plots.plot_outputs(res), folder / "fig5_outputs.png")
+
+
+def _figures_evaluation(res, ev_opts, folder: Path):
+    from shiftlab.control import plots
+    from shiftlab.control.plant_eval import to_commands
+    from shiftlab.plant import simulate_shift
+
+    try:
+        base = simulate_shift()
+        opt = simulate_shift(commands=to_commands(res))
+        _save_fig(plots.plot_plant_comparison(base, opt), folder / "plant_before_after.png")
+    except Exception:  # noqa: BLE001 - a figure must not fail the run
+        pass
