@@ -34,7 +34,8 @@ def run_demo(out, config: RunConfig | None = None,
     import numpy as np
 
     from shiftlab import plant
-    from shiftlab.control import ControlResult, ShiftControlProblem, optimize_control
+    from shiftlab.control.optimize import ControlResult, optimize_control
+    from shiftlab.control.problem import ShiftControlProblem
     from shiftlab.control.api import evaluate_file
     from shiftlab.control.export import export_calibration
     from shiftlab.data import write_experiment
@@ -106,7 +107,7 @@ def run_demo(out, config: RunConfig | None = None,
     # 4. feedforward optimization on the identified combined model (Figs. 4-5) ----------
     with timed("optimize feedforward"):
         copts = cfg.control
-        cres = optimize_control(ShiftControlProblem(cb, train[0], copts))
+        cres = optimize_control(ShiftControlProblem(cb.to_dict(), train[0], copts))
         cdir = out / "control"
         cdir.mkdir(exist_ok=True)
         cres.fit_source = str(d38 / "result.json")
