@@ -43,3 +43,22 @@ __all__ = [
     "SimulationError",
     "__version__",
 ]
+
+_LAZY = {
+    "IdentificationProblem": "shiftlab.identify",
+    "FitResult": "shiftlab.identify",
+    "ShiftControlProblem": "shiftlab.control.problem",
+    "ControlResult": "shiftlab.control.optimize",
+}
+_SUBMODULES = ("models", "plant", "metrics", "identify", "control", "data", "distributed",
+               "report", "adjoint", "config")
+
+
+def __getattr__(name):  # lazy: `import shiftlab` stays fast and cycle-free
+    import importlib
+
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    if name in _SUBMODULES:
+        return importlib.import_module(f"shiftlab.{name}")
+    raise AttributeError(f"module 'shiftlab' has no attribute {name!r}")
