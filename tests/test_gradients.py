@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
-from helpers import MODELS, initial_states, shift_inputs
 
 import shiftlab
+from helpers import MODELS, initial_states, shift_inputs
 from shiftlab.adjoint import (
     AutoDiff,
     ContinuousAdjoint,

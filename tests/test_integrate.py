@@ -3,10 +3,10 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import MODELS, initial_states, shift_inputs
 from scipy.integrate import solve_ivp
 
 import shiftlab
+from helpers import MODELS, initial_states, shift_inputs
 from shiftlab.errors import DataError, SimulationError
 from shiftlab.models import Combined, TorqueConverter
 

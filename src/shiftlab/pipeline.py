@@ -34,10 +34,10 @@ def run_demo(out, config: RunConfig | None = None,
     import numpy as np
 
     from shiftlab import plant
-    from shiftlab.control.optimize import ControlResult, optimize_control
-    from shiftlab.control.problem import ShiftControlProblem
     from shiftlab.control.api import evaluate_file
     from shiftlab.control.export import export_calibration
+    from shiftlab.control.optimize import ControlResult, optimize_control
+    from shiftlab.control.problem import ShiftControlProblem
     from shiftlab.data import write_experiment
     from shiftlab.identify import IdentificationProblem, fit
     from shiftlab.models import Combined, TorqueConverter

@@ -6,7 +6,6 @@ from dataclasses import dataclass
 from functools import partial
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from shiftlab.adjoint import discrete
@@ -26,7 +25,7 @@ def central_difference(fun, x, rel_step=1e-5, richardson=True) -> np.ndarray:
     for i in range(x.size):
         hi = rel_step * max(1.0, abs(x[i]))
 
-        def d(h):
+        def d(h, i=i):
             e = np.zeros_like(x)
             e[i] = h
             return (fun(x + e) - fun(x - e)) / (2 * h)
