@@ -1,0 +1,90 @@
+"""``shiftlab optimize`` and ``shiftlab evaluate``: feedforward control of the 1-2 upshift."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from shiftlab.cli.common import emit, handle_errors, prepare_out, write_json_atomic
+from shiftlab.errors import ConfigError, DataError
+
+
+def read_fit_json(path) -> dict:
+    """result.json of an identification (keys ``model``, ``theta``, ``scales``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: fit result not found; pass --fit DIR/result.json")
+    try:
+        d = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise DataError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+    if not isinstance(d, dict) or "theta" not in d:
+        raise DataError(f"{path}: no `theta` key; expected an identification result.json")
+    if d.get("model", "combined") != "combined":
+        raise DataError(f"{path}: model is `{d.get('model')}`, control needs a `combined` fit")
+    return d
+
+
+@handle_errors
+def optimize(
+    fit: Path = typer.Option(..., "--fit", help="identification result.json (combined θ)"),
+    shift: Path = typer.Option(..., "--shift", help="measured shift file (CSV/Parquet)"),
+    out: Path = typer.Option(..., "--out", help="output folder"),
+    config: Path = typer.Option(None, "--config", help="TOML file with a [control] section"),
+    force: bool = typer.Option(False, "--force", help="overwrite existing files"),
+    json_out: bool = typer.Option(False, "--json", help="print a JSON summary on stdout"),
+):
+    """Optimize the feedforward controls on the identified model (paper §4)."""
+    from shiftlab.control.api import optimize_files
+
+    out = prepare_out(out, force, ("control.json",))
+    res, files = optimize_files(fit, shift, out, config)
+    summary = {"cost_initial": res.cost_initial, "cost_final": res.cost_final,
+               "iterations": res.iterations, "status": res.status,
+               "files": [str(f) for f in files]}
+    emit(summary, json_out, lambda: typer.echo(
+        f"J {res.cost_initial:.4g} -> {res.cost_final:.4g} in {res.iterations} iterations "
+        f"({res.status}); wrote {out / 'control.json'}"))
+
+
+@handle_errors
+def evaluate(
+    control: Path = typer.Option(..., "--control", help="control.json from `optimize`"),
+    shifts: int = typer.Option(20, "--shifts", help="number of plant variations"),
+    seed: int = typer.Option(0, "--seed", help="random seed of the variations"),
+    out: Path = typer.Option(..., "--out", help="output folder"),
+    force: bool = typer.Option(False, "--force", help="overwrite existing files"),
+    json_out: bool = typer.Option(False, "--json", help="print a JSON summary on stdout"),
+):
+    """Run baseline and optimized commands on SHIFTS plant variations; compare metrics."""
+    from shiftlab.control.optimize import ControlResult
+    from shiftlab.control.plant_eval import EVAL_METRICS, evaluate_result
+
+    if shifts < 1:
+        raise ConfigError(f"--shifts must be >= 1, got {shifts}")
+    if not Path(control).is_file():
+        raise DataError(f"{control}: control result not found; pass --control DIR/control.json")
+    res = ControlResult.load(control)
+    out = prepare_out(out, force, ("evaluation.json",))
+    ev = evaluate_result(res, n_shifts=shifts, seed=seed)
+    ev["shifts"], ev["seed"] = shifts, seed
+    write_json_atomic(out / "evaluation.json", ev)
+    summary = {k: {"baseline": ev["baseline"]["mean"][k], "optimized": ev["optimized"]["mean"][k],
+                   "change_pct": ev["change_pct"][k]} for k in EVAL_METRICS}
+
+    def human():
+        for k, v in summary.items():
+            b, o, c = v["baseline"], v["optimized"], v["change_pct"]
+            fmt = lambda x: "nan" if x is None else f"{x:.4g}"  # noqa: E731
+            typer.echo(f"{k:18s} baseline {fmt(b):>9s}  optimized {fmt(o):>9s}  "
+                       f"({fmt(c)} %)")
+        typer.echo(f"wrote {out / 'evaluation.json'}")
+
+    emit({"metrics": summary, "file": str(out / "evaluation.json")}, json_out, human)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("optimize")(optimize)
+    app.command("evaluate")(evaluate)

@@ -1,0 +1,123 @@
+"""Export optimized profiles as a calibration table a controller can take.
+
+Two formats, both on the axis "time since shift command" [s] (τ ≥ 0 only):
+
+**CSV** (``calibration.csv``): columns ``time_since_shift_command_s``,
+``engine_torque_Nm``, ``engine_torque_reduction`` (fraction 0..1 of the map torque, the
+plant mapping of :mod:`shiftlab.control.plant_eval`), ``oncoming_pressure_cmd_bar``,
+``offgoing_pressure_cmd_bar``.
+
+**DCM-style text** (``calibration.dcm``), an ASAM CDF/DCM 2.0-like subset::
+
+    KONSERVIERUNG_FORMAT 2.0
+
+    KENNLINIE <name> <n>
+      LANGNAME "<description>"
+      EINHEIT_X "s"
+      EINHEIT_W "<unit>"
+      ST/X <x1> <x2> ... (at most 6 values per line, lines repeated)
+      WERT <w1> <w2> ...
+    END
+
+One KENNLINIE (curve) per exported signal: ``SHIFT12_ENG_TQ_REDN`` (-),
+``SHIFT12_ONC_PRES_CMD`` (bar), ``SHIFT12_OFG_PRES_CMD`` (bar), ``SHIFT12_ENG_TQ`` (Nm).
+Comment lines start with ``*``.  :func:`read_dcm` parses this subset back.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from shiftlab.errors import DataError
+
+CURVES = {
+    "SHIFT12_ENG_TQ": ("engine_torque_Nm", "Nm", "engine torque target, 1-2 upshift"),
+    "SHIFT12_ENG_TQ_REDN": ("engine_torque_reduction", "-",
+                            "engine torque reduction vs map, 1-2 upshift"),
+    "SHIFT12_ONC_PRES_CMD": ("oncoming_pressure_cmd_bar", "bar",
+                             "on-coming clutch pressure command, 1-2 upshift"),
+    "SHIFT12_OFG_PRES_CMD": ("offgoing_pressure_cmd_bar", "bar",
+                             "off-going clutch pressure command, 1-2 upshift"),
+}
+
+
+def calibration_table(result, mapping=None):
+    """pandas DataFrame of the calibration (columns above) on the command grid τ ≥ 0."""
+    import pandas as pd
+
+    from .plant_eval import to_commands
+
+    c = to_commands(result, mapping)
+    tau = c.time[c.time >= 0]
+    at = c.at(tau)
+    T = float(result.scales.get("torque_Nm", 500.0))
+    eng = np.interp(tau, result.time, result.profiles["engine_torque"]) * T
+    return pd.DataFrame({
+        "time_since_shift_command_s": tau, "engine_torque_Nm": eng,
+        "engine_torque_reduction": at["torque_reduction"],
+        "oncoming_pressure_cmd_bar": at["oncoming_pressure_cmd_bar"],
+        "offgoing_pressure_cmd_bar": at["offgoing_pressure_cmd_bar"],
+    })
+
+
+def _rows(label, values, per_line=6):
+    out = []
+    for i in range(0, len(values), per_line):
+        out.append(f"  {label} " + " ".join(f"{v:.6g}" for v in values[i:i + per_line]))
+    return out
+
+
+def write_dcm(table, path) -> Path:
+    """Write the DCM-style text file (format in the module docstring)."""
+    lines = ["* shiftlab feedforward calibration (time since shift command)",
+             "KONSERVIERUNG_FORMAT 2.0", ""]
+    x = np.asarray(table["time_since_shift_command_s"], float)
+    for name, (col, unit, desc) in CURVES.items():
+        w = np.asarray(table[col], float)
+        lines += [f"KENNLINIE {name} {x.size}", f'  LANGNAME "{desc}"', '  EINHEIT_X "s"',
+                  f'  EINHEIT_W "{unit}"', *_rows("ST/X", x), *_rows("WERT", w), "END", ""]
+    path = Path(path)
+    path.write_text("\n".join(lines))
+    return path
+
+
+def read_dcm(path) -> dict[str, dict]:
+    """Parse the DCM subset: {name: {"x": array, "values": array, "unit": str}}."""
+    out, cur = {}, None
+    for n, raw in enumerate(Path(path).read_text().splitlines(), 1):
+        line = raw.strip()
+        if not line or line.startswith("*") or line.startswith("KONSERVIERUNG"):
+            continue
+        tok = line.split()
+        if tok[0] == "KENNLINIE":
+            if len(tok) != 3:
+                raise DataError(f"{path}:{n}: KENNLINIE needs a name and a count")
+            cur = {"name": tok[1], "n": int(tok[2]), "x": [], "values": [], "unit": ""}
+        elif cur is None:
+            raise DataError(f"{path}:{n}: `{tok[0]}` outside a KENNLINIE block")
+        elif tok[0] == "ST/X":
+            cur["x"] += [float(v) for v in tok[1:]]
+        elif tok[0] == "WERT":
+            cur["values"] += [float(v) for v in tok[1:]]
+        elif tok[0] == "EINHEIT_W":
+            cur["unit"] = line.split(None, 1)[1].strip('"')
+        elif tok[0] == "END":
+            if not len(cur["x"]) == len(cur["values"]) == cur["n"]:
+                raise DataError(f"{path}:{n}: {cur['name']} has {len(cur['x'])} ST/X and "
+                                f"{len(cur['values'])} WERT values, expected {cur['n']}")
+            out[cur["name"]] = {"x": np.array(cur["x"]), "values": np.array(cur["values"]),
+                                "unit": cur["unit"]}
+            cur = None
+    return out
+
+
+def export_calibration(result, folder, mapping=None) -> tuple[Path, Path]:
+    """Write ``calibration.csv`` and ``calibration.dcm`` into ``folder``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tab = calibration_table(result, mapping)
+    pc = folder / "calibration.csv"
+    tab.to_csv(pc, index=False, float_format="%.6g")
+    return pc, write_dcm(tab, folder / "calibration.dcm")

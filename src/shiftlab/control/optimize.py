@@ -1,0 +1,300 @@
+"""Optimizers for the control problem and the result object.
+
+Two strategies, both generic in (fun_and_grad, x0, bounds):
+
+* :func:`line_minimization` — the paper's method: steepest descent on the projected
+  gradient, each step scaled by a line minimization (bracketing by doubling/halving, then
+  a safeguarded parabolic step); +inf (left the model's valid region) is rejected.
+* :func:`lbfgsb` — scipy's L-BFGS-B with the box bounds.
+
+:func:`optimize_control` runs one on a :class:`ShiftControlProblem` and returns a
+:class:`ControlResult` (profiles, cost history, outputs vs setpoints, status), saved as
+JSON (``control.json``) + CSV (``control.csv``).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from shiftlab.errors import DataError
+
+from .problem import OUTPUT_NAMES, ShiftControlProblem
+
+
+def _project(x, lo, hi):
+    return np.clip(x, lo, hi)
+
+
+def _bounds_arrays(bounds, n):
+    if bounds is None:
+        return np.full(n, -np.inf), np.full(n, np.inf)
+    lo = np.array([-np.inf if b[0] is None else b[0] for b in bounds], float)
+    hi = np.array([np.inf if b[1] is None else b[1] for b in bounds], float)
+    return lo, hi
+
+
+def line_minimization(fun_and_grad, x0, bounds=None, max_iter: int = 100, tol: float = 1e-10,
+                      callback=None):
+    """Projected steepest descent with a line minimization per step.
+
+    Returns dict(x, fun, nit, nfev, success, message, history).
+    """
+    x = np.asarray(x0, float).copy()
+    lo, hi = _bounds_arrays(bounds, x.size)
+    x = _project(x, lo, hi)
+    J, g = fun_and_grad(x)
+    nfev = 1
+    if not np.isfinite(J):
+        return dict(x=x, fun=J, nit=0, nfev=nfev, success=False, history=[J],
+                    message="the initial guess leaves the model's valid region")
+    hist = [J]
+    alpha = 1.0 / max(np.linalg.norm(g), 1e-300)
+    message, success = "maximum number of iterations reached", False
+    it = 0
+    for it in range(1, max_iter + 1):  # noqa: B007 - `it` is the count after the loop
+        d = -g
+
+        def phi(a, x=x, d=d):
+            return fun_and_grad(_project(x + a * d, lo, hi))[0]
+
+        # bracket: grow while improving, shrink until improving
+        a, fa = alpha, phi(alpha)
+        nfev += 1
+        shrink = 0
+        while not (fa < J) and shrink < 40:
+            a *= 0.3
+            fa = phi(a)
+            nfev += 1
+            shrink += 1
+        if not fa < J:
+            message, success = "line search found no decrease (stationary point)", True
+            break
+        b, fb = a, fa
+        if shrink == 0:
+            for _ in range(20):
+                c = 2.0 * b
+                fc = phi(c)
+                nfev += 1
+                if not fc < fb:
+                    break
+                a, fa, b, fb = b, fb, c, fc
+            else:
+                c, fc = b, fb
+            # parabola through (a, fa), (b, fb), (c, fc) when bracketed
+            if np.isfinite(fc) and c > b > a:
+                num = (b - a) ** 2 * (fb - fc) - (b - c) ** 2 * (fb - fa)
+                den = (b - a) * (fb - fc) - (b - c) * (fb - fa)
+                if den != 0:
+                    p = b - 0.5 * num / den
+                    if a < p < c:
+                        fp = phi(p)
+                        nfev += 1
+                        if fp < fb:
+                            b, fb = p, fp
+        x_new = _project(x + b * d, lo, hi)
+        J_new, g = fun_and_grad(x_new)
+        nfev += 1
+        alpha = b
+        dec = J - J_new
+        x, J = x_new, J_new
+        hist.append(J)
+        if callback is not None:
+            callback(x)
+        if dec <= tol * max(1.0, abs(J)):
+            message, success = "relative decrease below tol", True
+            break
+    return dict(x=x, fun=J, nit=it, nfev=nfev, success=success, message=message,
+                history=hist)
+
+
+def lbfgsb(fun_and_grad, x0, bounds=None, max_iter: int = 200, tol: float = 1e-10):
+    """scipy L-BFGS-B; +inf costs are mapped to a large value with a zero gradient."""
+    from scipy.optimize import minimize
+
+    hist = []
+
+    def f(x):
+        J, g = fun_and_grad(x)
+        if not np.isfinite(J):
+            return 1e30, np.zeros_like(x)
+        return J, g
+
+    def cb(xk):
+        hist.append(fun_and_grad(xk)[0])
+
+    J0 = fun_and_grad(np.asarray(x0, float))[0]
+    r = minimize(f, np.asarray(x0, float), jac=True, method="L-BFGS-B", bounds=bounds,
+                 callback=cb, options={"maxiter": int(max_iter), "ftol": tol, "gtol": 1e-12})
+    return dict(x=np.asarray(r.x), fun=float(r.fun), nit=int(r.nit), nfev=int(r.nfev),
+                success=bool(r.success) or r.nit >= max_iter, message=str(r.message),
+                history=[J0, *hist])
+
+
+@dataclass
+class ControlResult:
+    """Optimized feedforward profiles of one control problem.
+
+    ``time`` [s] relative to the shift command; profiles (normalized, see ``scales``):
+    ``engine_torque_rate`` [1/s], ``engine_torque``, ``oncoming_clutch`` (optimized),
+    ``initial_*`` (initial guess), ``measured_*`` (the shift's measured inputs),
+    ``offgoing_clutch`` (exogenous); ``outputs`` / ``initial_outputs``: (K, 5) model
+    outputs (``output_names``), ``setpoints`` (K, 5); ``states`` (K, 7) optimized;
+    ``cost_history`` per iteration, ``status`` ("converged" / "max_iter" / "failed") and
+    ``message``.  Physical units: multiply torques by ``scales['torque_Nm']``.
+    """
+
+    time: np.ndarray
+    profiles: dict
+    outputs: np.ndarray
+    initial_outputs: np.ndarray
+    setpoints: np.ndarray
+    states: np.ndarray
+    cost_initial: float
+    cost_final: float
+    cost_history: list
+    iterations: int
+    status: str
+    message: str
+    optimizer: str
+    scales: dict
+    theta: list
+    knots: dict = field(default_factory=dict)
+    breakdown: dict = field(default_factory=dict)
+    fit_source: str = ""
+    shift_source: str = ""
+    output_names: tuple = OUTPUT_NAMES
+
+    def to_dict(self) -> dict:
+        d = {
+            "cost_initial": self.cost_initial, "cost_final": self.cost_final,
+            "iterations": self.iterations, "status": self.status, "message": self.message,
+            "optimizer": self.optimizer, "cost_history": list(map(float, self.cost_history)),
+            "time": self.time.tolist(),
+            "profiles": {k: np.asarray(v).tolist() for k, v in self.profiles.items()},
+            "output_names": list(self.output_names),
+            "outputs": self.outputs.tolist(), "initial_outputs": self.initial_outputs.tolist(),
+            "setpoints": self.setpoints.tolist(), "states": self.states.tolist(),
+            "scales": dict(self.scales), "theta": list(map(float, self.theta)),
+            "knots": {k: np.asarray(v).tolist() for k, v in self.knots.items()},
+            "breakdown": self.breakdown, "fit_source": self.fit_source,
+            "shift_source": self.shift_source,
+        }
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ControlResult:
+        need = ("time", "profiles", "cost_initial", "cost_final", "status")
+        for k in need:
+            if k not in d:
+                raise DataError(f"control result: missing key `{k}`")
+        prof = {k: np.asarray(v, float) for k, v in d["profiles"].items()}
+        for k in ("engine_torque", "oncoming_clutch", "offgoing_clutch"):
+            if k not in prof:
+                raise DataError(f"control result: missing profile `{k}`")
+        arr = lambda k: np.asarray(d.get(k, []), float)  # noqa: E731
+        return cls(time=np.asarray(d["time"], float), profiles=prof, outputs=arr("outputs"),
+                   initial_outputs=arr("initial_outputs"), setpoints=arr("setpoints"),
+                   states=arr("states"), cost_initial=float(d["cost_initial"]),
+                   cost_final=float(d["cost_final"]), cost_history=list(d.get("cost_history", [])),
+                   iterations=int(d.get("iterations", 0)), status=str(d["status"]),
+                   message=str(d.get("message", "")), optimizer=str(d.get("optimizer", "")),
+                   scales=dict(d.get("scales", {})), theta=list(d.get("theta", [])),
+                   knots={k: np.asarray(v) for k, v in d.get("knots", {}).items()},
+                   breakdown=dict(d.get("breakdown", {})), fit_source=d.get("fit_source", ""),
+                   shift_source=d.get("shift_source", ""),
+                   output_names=tuple(d.get("output_names", OUTPUT_NAMES)))
+
+    def save(self, folder) -> tuple[Path, Path]:
+        """Write ``control.json`` and ``control.csv`` into ``folder``."""
+        from shiftlab.cli.common import write_json_atomic
+
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        pj = write_json_atomic(folder / "control.json", self.to_dict())
+        pc = folder / "control.csv"
+        self.to_frame().to_csv(pc, index=False, float_format="%.9g")
+        return pj, pc
+
+    @classmethod
+    def load(cls, path) -> ControlResult:
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise DataError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+        if not isinstance(d, dict):
+            raise DataError(f"{path}: expected a JSON object")
+        return cls.from_dict(d)
+
+    def to_frame(self):
+        """pandas DataFrame: time, every profile, outputs and setpoints on the grid."""
+        import pandas as pd
+
+        cols = {"time_s": self.time}
+        cols.update({k: v for k, v in self.profiles.items()})
+        for j, n in enumerate(self.output_names):
+            if self.outputs.size:
+                cols[f"output_{n}"] = self.outputs[:, j]
+            if self.setpoints.size:
+                cols[f"setpoint_{n}"] = self.setpoints[:, j]
+        return pd.DataFrame(cols)
+
+
+def optimize_control(problem: ShiftControlProblem, x0=None, optimizer: str | None = None,
+                     max_iter: int | None = None, tol: float | None = None) -> ControlResult:
+    """Minimize the problem's J over its knot values from the initial guess (or ``x0``)."""
+    opt = problem.options
+    optimizer = optimizer or opt.optimizer
+    max_iter = max_iter or opt.max_iter
+    tol = opt.tol if tol is None else tol
+    base = problem.initial_profiles()
+    x0 = problem.x_from_profiles(*base) if x0 is None else np.asarray(x0, float)
+    lo, hi = _bounds_arrays(problem.bounds(), x0.size)
+    x0 = np.clip(x0, lo, hi)
+    fg = problem.value_and_grad
+    if optimizer == "lbfgsb":
+        r = lbfgsb(fg, x0, problem.bounds(), max_iter, tol)
+    elif optimizer == "linemin":
+        r = line_minimization(fg, x0, problem.bounds(), max_iter, tol)
+    else:
+        raise DataError(f"unknown optimizer {optimizer!r}; use 'lbfgsb' or 'linemin'")
+    J0 = float(r["history"][0])
+    Jf = float(r["fun"])
+    if not np.isfinite(Jf):
+        status = "failed"
+    elif r["nit"] >= max_iter and not r["message"].startswith("CONV"):
+        status = "max_iter"
+    else:
+        status = "converged" if r["success"] else "failed"
+    return result_from_x(problem, r["x"], x0, J0, Jf, r["history"], r["nit"], status,
+                         r["message"], optimizer)
+
+
+def result_from_x(problem, x, x0, J0, Jf, history, nit, status, message, optimizer):
+    rate, clutch = problem.profiles(x)
+    rate0, clutch0 = problem.profiles(x0)
+    q, h = problem.simulate(profiles=(rate, clutch))
+    _, h0 = problem.simulate(profiles=(rate0, clutch0))
+    mi = problem.measured_inputs[0]
+    prof = {
+        "engine_torque_rate": rate, "engine_torque": problem.engine_torque(rate),
+        "oncoming_clutch": clutch, "offgoing_clutch": mi[:, 2],
+        "initial_engine_torque_rate": rate0, "initial_engine_torque": problem.engine_torque(rate0),
+        "initial_oncoming_clutch": clutch0,
+        "measured_engine_torque": mi[:, 0], "measured_oncoming_clutch": mi[:, 1],
+        "model_engine_speed": q[0, :, 0],
+    }
+    bd = problem.cost_breakdown(profiles=(rate, clutch))
+    bd0 = problem.cost_breakdown(profiles=(rate0, clutch0))
+    bd = {"final": bd, "initial": bd0}
+    return ControlResult(
+        time=problem.tau.copy(), profiles=prof, outputs=h[0], initial_outputs=h0[0],
+        setpoints=problem.setpoints.copy(), states=q[0], cost_initial=J0, cost_final=Jf,
+        cost_history=list(history), iterations=int(nit), status=status, message=message,
+        optimizer=optimizer, scales=problem.scales.to_dict(), theta=list(problem.theta),
+        knots={"engine_torque_rate": problem.knots[0], "oncoming_clutch": problem.knots[1]},
+        breakdown=bd)

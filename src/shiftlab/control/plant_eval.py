@@ -1,0 +1,166 @@
+"""Closed evaluation on the truth plant: optimized profiles → plant commands → metrics.
+
+Mapping (documented, nominal-plant values; see :class:`CommandMapping`):
+
+* **On-coming pressure.**  The identified model's clutch input is the *measured* clutch
+  pressure times ``Scales.clutch_gain_Nm_per_bar`` over ``Scales.torque_Nm`` (exactly how
+  :meth:`Experiment.signals` built it — no return-spring subtraction), so the desired
+  actual pressure is p(t) = Ῡc1(t)·torque_Nm/clutch_gain + ``return_spring_bar`` (0 by
+  default, the right inverse of that convention; set it to p_rs for a model identified on
+  torque above the return spring).  The plant's hydraulics sit between command and actual
+  pressure: a fill (no pressure until the fill volume is in), a 10 ms transport delay and a
+  2nd-order lag (10 Hz, ζ 0.7).  Hence the command keeps the baseline's fast-fill + fill
+  hold until the measured fill end, and after it p_cmd(τ) = p(τ + ``oncoming_lead_s``)
+  with lead = delay + 2ζ/ω_n ≈ 32 ms (the low-frequency group delay of the hydraulics).
+* **Engine torque.**  The plant delivers T_e = map(N_e)·(1 − reduction) through a fast
+  spark-retard path (15 ms delay, 10 ms lag).  The optimized engine-torque state is mapped
+  to a reduction relative to the map-scaled pre-shift level: reduction(τ) = clip(1 −
+  Ῡf(τ + lead)/(Ῡf_pre·m(N̄f(τ + lead))), 0, ``max_reduction``), with m the map ratio at
+  the model's engine speed and lead = ``reduction_lead_s`` (25 ms).  The request stays the
+  engine map (as in the baseline), so the driver's torque is never exceeded.
+* **Off-going pressure**: exogenous in eq. (11) — the baseline command, unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from shiftlab.errors import DataError
+from shiftlab.metrics import METRIC_NAMES, shift_quality, summarize
+
+#: metrics reported by the evaluation (all in shift_quality's units)
+EVAL_METRICS = ("torque_dip_Nm", "peak_jerk_m_s3", "rms_jerk_m_s3", "vdv_m_s175",
+                "shift_time_s", "clutch_energy_J")
+
+
+@dataclass(frozen=True)
+class CommandMapping:
+    """How normalized profiles become plant commands (units in the names)."""
+
+    torque_scale_Nm: float = 500.0
+    clutch_gain_Nm_per_bar: float = 45.0
+    return_spring_bar: float = 0.0
+    oncoming_lead_s: float = 0.032
+    reduction_lead_s: float = 0.025
+    max_reduction: float = 0.7
+    line_pressure_bar: float = 15.0
+    throttle_pct: float = 30.0
+    speed_scale_rpm: float = 5000.0
+
+    @classmethod
+    def from_scales(cls, scales: dict, **kw) -> CommandMapping:
+        return cls(torque_scale_Nm=float(scales.get("torque_Nm", 500.0)),
+                   clutch_gain_Nm_per_bar=float(scales.get("clutch_gain_Nm_per_bar", 45.0)),
+                   speed_scale_rpm=float(scales.get("speed_rpm", 5000.0)), **kw)
+
+
+def to_commands(result, mapping: CommandMapping | None = None, baseline=None):
+    """Plant :class:`~shiftlab.plant.Commands` for a :class:`ControlResult` (mapping above)."""
+    from shiftlab.plant import Commands
+    from shiftlab.plant.tables import engine_torque
+
+    m = mapping or CommandMapping.from_scales(result.scales)
+    base = baseline or Commands.nominal()
+    p = result.profiles
+    t = np.asarray(result.time, float)
+    pos = t >= 0
+    # on-coming pressure
+    fill_end = float(result.knots.get("oncoming_clutch", [0.15])[0]) if result.knots else 0.15
+    tau = np.unique(np.concatenate([base.time[base.time <= fill_end], t[pos & (t > fill_end)],
+                                    [base.time[-1]]]))
+    p_des = p["oncoming_clutch"] * m.torque_scale_Nm / m.clutch_gain_Nm_per_bar \
+        + m.return_spring_bar
+    p_on = np.interp(tau + m.oncoming_lead_s, t, p_des)
+    b = base.at(tau)
+    on = np.where(tau <= fill_end, b["oncoming_pressure_cmd_bar"], p_on)
+    on = np.clip(on, 0.0, m.line_pressure_bar)
+    # engine torque -> reduction of the map torque
+    yf = p["engine_torque"]
+    pre = t < 0
+    yf_pre = float(np.mean(yf[pre])) if pre.any() else float(yf[0])
+    nf = p.get("model_engine_speed")
+    if nf is None:
+        nf = np.full_like(t, np.nan)
+    rpm = np.asarray(nf) * m.speed_scale_rpm
+    rpm_pre = float(np.mean(rpm[pre])) if pre.any() else float(rpm[0])
+    mr = engine_torque(rpm, m.throttle_pct) / engine_torque(rpm_pre, m.throttle_pct)
+    target = yf / (yf_pre * mr)
+    red = np.clip(1.0 - np.interp(tau + m.reduction_lead_s, t, target), 0.0, m.max_reduction)
+    red[tau <= 0] = 0.0
+    return Commands.from_arrays(tau, b["offgoing_pressure_cmd_bar"], on, None, red)
+
+
+def _metrics(traj, rate=1000.0):
+    exp = traj.to_experiment(rate=rate)
+    q = shift_quality(exp, command_time=0.0, true_signals=traj.true_signals(exp.time))
+    return q
+
+
+def evaluate_commands(commands_by_label: dict, n_shifts: int = 20, seed: int = 0,
+                      keep_trajectories: bool = False, sim_kw: dict | None = None) -> dict:
+    """Run each command set on the same ``n_shifts`` plant variations (draw_params).
+
+    Returns {label: {"per_shift": [metrics...], "mean": {metric: value}, "std": {...}}}
+    (+ "trajectories" when ``keep_trajectories``).  A shift that fails to simulate gets
+    ``{"error": message}`` and is left out of the means.
+    """
+    from shiftlab.errors import ShiftlabError
+    from shiftlab.plant import draw_params, simulate_shift
+
+    if n_shifts < 1:
+        raise DataError(f"--shifts must be >= 1, got {n_shifts}")
+    kw = {"t_before": 0.3, "t_after": 1.2, "dt": 2e-4, **(sim_kw or {})}
+    params = [draw_params(np.random.default_rng([int(seed), i, 0])) for i in range(n_shifts)]
+    out = {}
+    for label, cmds in commands_by_label.items():
+        per, qs, trajs = [], [], []
+        for i, pp in enumerate(params):
+            try:
+                tr = simulate_shift(pp, cmds, **kw)
+                q = _metrics(tr)
+            except ShiftlabError as e:
+                per.append({"shift": i, "error": str(e).splitlines()[0]})
+                continue
+            qs.append(q)
+            d = {"shift": i}
+            d.update({k: _clean(getattr(q, k)) for k in METRIC_NAMES})
+            per.append(d)
+            if keep_trajectories:
+                trajs.append(tr)
+        s = summarize(qs) if qs else {}
+        out[label] = {"per_shift": per,
+                      "mean": {k: _clean(s[k]["mean"]) if s else None for k in METRIC_NAMES},
+                      "std": {k: _clean(s[k]["std"]) if s else None for k in METRIC_NAMES},
+                      "n_ok": len(qs)}
+        if keep_trajectories:
+            out[label]["trajectories"] = trajs
+    return out
+
+
+def _clean(v):
+    if isinstance(v, (bool, np.bool_)):
+        return bool(v)
+    v = float(v)
+    return v if np.isfinite(v) else None
+
+
+def evaluate_result(result, n_shifts: int = 20, seed: int = 0,
+                    mapping: CommandMapping | None = None, keep_trajectories=False) -> dict:
+    """{"baseline": ..., "optimized": ..., "change_pct": {metric: %}} on the plant."""
+    from shiftlab.plant import Commands
+
+    ev = evaluate_commands({"baseline": Commands.nominal(),
+                            "optimized": to_commands(result, mapping)}, n_shifts, seed,
+                           keep_trajectories)
+    ev["change_pct"] = change_pct(ev["baseline"]["mean"], ev["optimized"]["mean"])
+    return ev
+
+
+def change_pct(base: dict, new: dict) -> dict:
+    out = {}
+    for k in EVAL_METRICS:
+        b, n = base.get(k), new.get(k)
+        out[k] = None if b in (None, 0) or n is None else 100.0 * (n - b) / abs(b)
+    return out

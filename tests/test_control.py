@@ -1,0 +1,198 @@
+"""Control optimization (paper §4): gradients, cost reduction, bounds, exports, CLI."""
+
+from __future__ import annotations
+
+import json
+import sys
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from shiftlab import plant
+from shiftlab.adjoint import AutoDiff, central_difference, rel_error
+from shiftlab.control import ControlOptions, ShiftControlProblem
+from shiftlab.control.export import calibration_table, read_dcm, write_dcm
+from shiftlab.control.optimize import ControlResult, line_minimization, optimize_control
+from shiftlab.control.plant_eval import EVAL_METRICS, evaluate_result, to_commands
+from shiftlab.models import Combined
+
+
+@pytest.fixture(scope="module")
+def shift():
+    return plant.ensemble(1, seed=3)[0]
+
+
+@pytest.fixture(scope="module")
+def problem(shift):
+    opts = ControlOptions(knot_spacing_s=0.05, max_iter=40)
+    return ShiftControlProblem(Combined().nominal_theta(), shift, opts)
+
+
+@pytest.fixture(scope="module")
+def result(problem):
+    return optimize_control(problem)
+
+
+def test_gradient_knots_vs_fd(problem):
+    x = problem.x_from_profiles(*problem.initial_profiles())
+    J, g = problem.value_and_grad(x)
+    assert np.isfinite(J)
+    n0 = problem.n_knots[0]
+    idx = [2, n0 // 2, n0 + 1, n0 + problem.n_knots[1] // 2]
+
+    def f(v):
+        return problem.value(x + np.eye(x.size)[idx].T @ v)
+
+    fd = central_difference(f, np.zeros(len(idx)), rel_step=1e-4)
+    assert rel_error(g[idx], fd) <= 1e-6
+
+
+def test_gradient_every_sample_vs_jax_grad(problem):
+    rate, clutch = problem.initial_profiles()
+    g_adj = problem.grad_inputs(rate, clutch)
+    cost = problem.cost.with_adjoint(AutoDiff())
+    u = problem._inputs_from_profiles(rate, clutch)
+    g_ad = cost.grad_inputs(problem.theta, problem.q0, u=u).sum(0)[:, :2]
+    g_ad = g_ad / problem.cost.n_experiments
+    g_ad[:, 1] += problem._tracking_penalty(clutch)[1]
+    assert rel_error(g_adj, g_ad) <= 1e-9
+    # and DJ/Dx = Bᵀ DJ/Du against jax.grad through the knot basis
+    x = problem.x_from_profiles(rate, clutch)
+    B0, B1 = (jnp.asarray(b) for b in problem.B)
+    n0 = problem.n_knots[0]
+    inside0, inside1 = (jnp.asarray(b.sum(1) > 0) for b in problem.B)
+    r0, c0 = jnp.asarray(rate), jnp.asarray(clutch)
+    from shiftlab.adjoint.cost import _value
+
+    def J(xx):
+        r = jnp.where(inside0, B0 @ xx[:n0], r0)
+        c = jnp.where(inside1, B1 @ xx[n0:], c0)
+        uu = jnp.stack([r, c, jnp.asarray(problem.measured_inputs[0, :, 2])], -1)[None]
+        th, q0, d = problem.cost._args(problem.theta, problem.q0, uu)
+        return _value(problem.cost.spec, th, q0, d)
+
+    gj = np.asarray(jax.grad(J)(jnp.asarray(x)))
+    _, g = problem.value_and_grad(x)
+    gt = np.concatenate([np.zeros(n0), problem.B[1].T @ problem._tracking_penalty(clutch)[1]])
+    assert rel_error(g - gt, gj) <= 1e-8
+
+
+def test_cost_reduction_and_bounds(problem, result):
+    # nominal (not identified) θ and 40 iterations; the 0.3 goal is shown with a fit
+    assert result.cost_final <= 0.5 * result.cost_initial
+    assert np.all(np.diff(result.cost_history) <= 1e-12 * result.cost_initial + 0)
+    win = result.time >= problem.knots[1][0]  # before the fill end: the measured input
+    c = result.profiles["oncoming_clutch"][win]
+    assert c.min() >= -1e-12 and c.max() <= problem.options.clutch_max + 1e-12
+    assert result.status in ("converged", "max_iter")
+
+
+def test_line_minimization_generic():
+    A = np.diag([1.0, 10.0])
+    r = line_minimization(lambda x: (0.5 * x @ A @ x, A @ x), [1.0, 1.0],
+                          bounds=[(0.2, None), (None, None)], max_iter=200)
+    assert np.allclose(r["x"], [0.2, 0.0], atol=1e-6)
+
+
+def test_result_json_csv_round_trip(result, tmp_path):
+    pj, pc = result.save(tmp_path)
+    back = ControlResult.load(pj)
+    assert back.cost_final == result.cost_final and back.status == result.status
+    for k, v in result.profiles.items():
+        assert np.allclose(back.profiles[k], v)
+    assert np.allclose(back.outputs, result.outputs)
+    import pandas as pd
+
+    df = pd.read_csv(pc)
+    assert np.allclose(df["oncoming_clutch"], result.profiles["oncoming_clutch"], rtol=1e-8)
+
+
+def test_export_formats_parse_back(result, tmp_path):
+    tab = calibration_table(result)
+    p = write_dcm(tab, tmp_path / "cal.dcm")
+    curves = read_dcm(p)
+    c = curves["SHIFT12_ONC_PRES_CMD"]
+    assert c["unit"] == "bar"
+    assert np.allclose(c["x"], tab["time_since_shift_command_s"], atol=1e-6)
+    assert np.allclose(c["values"], tab["oncoming_pressure_cmd_bar"], rtol=1e-5, atol=1e-6)
+    cmds = to_commands(result)
+    assert np.all(cmds.torque_reduction >= 0) and np.all(cmds.oncoming_pressure_cmd_bar >= 0)
+
+
+def test_plant_evaluation_keys(result):
+    ev = evaluate_result(result, n_shifts=2, seed=1)
+    for lab in ("baseline", "optimized"):
+        assert len(ev[lab]["per_shift"]) == 2
+        for k in EVAL_METRICS:
+            assert k in ev[lab]["mean"]
+
+
+def _app():
+    try:
+        import shiftlab.cli.demo_cmd  # noqa: F401
+    except ImportError:  # another engineer's command, possibly not there yet
+        m = types.ModuleType("shiftlab.cli.demo_cmd")
+        m.demo = lambda: None
+        sys.modules["shiftlab.cli.demo_cmd"] = m
+    from shiftlab.cli import app
+
+    return app
+
+
+def test_cli_optimize_evaluate(tmp_path, shift):
+    from typer.testing import CliRunner
+
+    from shiftlab.data import write_experiment
+
+    fit = tmp_path / "fit" / "result.json"
+    fit.parent.mkdir()
+    fit.write_text(json.dumps({"model": "combined",
+                               "theta": Combined().theta_to_dict(Combined().nominal_theta()),
+                               "scales": {"speed_rpm": 5000.0, "torque_Nm": 500.0,
+                                          "clutch_gain_Nm_per_bar": 45.0}}))
+    sf = write_experiment(shift, tmp_path / "shift.csv")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[control]\nmax_iter = 5\nknot_spacing_s = 0.05\n")
+    app, run = _app(), CliRunner()
+    r = run.invoke(app, ["optimize", "--fit", str(fit), "--shift", str(sf), "--out",
+                         str(tmp_path / "opt"), "--config", str(cfg), "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads((tmp_path / "opt" / "control.json").read_text())
+    for k in ("cost_initial", "cost_final", "iterations", "status", "profiles"):
+        assert k in d
+    r = run.invoke(app, ["evaluate", "--control", str(tmp_path / "opt" / "control.json"),
+                         "--shifts", "2", "--seed", "0", "--out", str(tmp_path / "ev")])
+    assert r.exit_code == 0, r.output
+    ev = json.loads((tmp_path / "ev" / "evaluation.json").read_text())
+    assert set(ev["baseline"]) >= {"per_shift", "mean"} and "optimized" in ev
+    # again without --force: refused, one line
+    r = run.invoke(app, ["evaluate", "--control", str(tmp_path / "opt" / "control.json"),
+                         "--out", str(tmp_path / "ev")])
+    assert r.exit_code != 0
+
+
+@pytest.mark.parametrize("args", [
+    ["optimize", "--fit", "missing.json", "--shift", "x.csv", "--out", "o"],
+    ["evaluate", "--control", "missing.json", "--out", "o"],
+    ["evaluate", "--control", "missing.json", "--shifts", "0", "--out", "o"],
+])
+def test_cli_bad_input_one_line(args, tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    monkeypatch.chdir(tmp_path)
+    r = CliRunner().invoke(_app(), args)
+    assert r.exit_code != 0
+    assert len(r.output.strip().splitlines()) == 1, r.output
+
+
+def test_bad_config_key(tmp_path, shift):
+    from shiftlab.config import load_section
+    from shiftlab.errors import ConfigError
+
+    p = tmp_path / "c.toml"
+    p.write_text("[control]\nmax_itr = 3\n")
+    with pytest.raises(ConfigError, match="max_iter"):
+        load_section(p, "control", ControlOptions)
