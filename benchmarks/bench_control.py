@@ -36,7 +36,7 @@ def main():
     x = P.x_from_profiles(*P.initial_profiles())
     J, g = P.value_and_grad(x)
     n0 = P.n_knots[0]
-    idx = [3, n0 // 2, n0 + 2, n0 + P.n_knots[1] // 2, P.x_from_profiles(*P.initial_profiles()).size - 3]
+    idx = [3, n0 // 2, n0 + 2, n0 + P.n_knots[1] // 2, x.size - 3]
     fd = central_difference(lambda v: P.value(x + np.eye(x.size)[idx].T @ v), np.zeros(len(idx)),
                             rel_step=1e-4)
     print(f"gradient check (knots {idx}): rel err vs FD {rel_error(g[idx], fd):.2e}")
