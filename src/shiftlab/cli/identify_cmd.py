@@ -1,0 +1,85 @@
+"""``shiftlab identify``: fit a model to shift files, validate on held-out ones."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from shiftlab.cli.common import emit, handle_errors
+
+
+@handle_errors
+def identify(
+    model: str = typer.Option("torque-converter", "--model",
+                              help="torque-converter (eq. 3, 18 θ) or combined (eqs. 3&4, 38 θ)"),
+    train: list[Path] = typer.Option(..., "--train", help="training shift files"),
+    validate: list[Path] = typer.Option([], "--validate", help="held-out shift files"),
+    out: Path = typer.Option(..., "--out", help="output folder (result.json, result.npz)"),
+    config: Path = typer.Option(None, "--config", help="TOML file with an [identify] section"),
+    optimizer: str = typer.Option(None, "--optimizer",
+                                  help="lbfgsb, cg, steepest or gauss-newton"),
+    max_iter: int = typer.Option(None, "--max-iter", help="iteration limit"),
+    force: bool = typer.Option(False, "--force", help="overwrite an existing result"),
+    json_out: bool = typer.Option(False, "--json", help="print the result JSON on stdout"),
+):
+    """Identify MODEL's parameters from TRAIN shifts; report fit on VALIDATE shifts."""
+    import dataclasses
+
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from shiftlab.cli.common import prepare_out
+    from shiftlab.config import load_section
+    from shiftlab.identify.api import identify_files
+    from shiftlab.identify.options import IdentifyOptions
+
+    opts = load_section(config, "identify", IdentifyOptions)
+    over = {"model": model}
+    if config is not None and model == "torque-converter":
+        over = {}  # the flag's default does not override the file
+    if optimizer is not None:
+        over["optimizer"] = optimizer
+    if max_iter is not None:
+        over["max_iter"] = max_iter
+    opts = IdentifyOptions(**{**dataclasses.asdict(opts), **over})
+    prepare_out(out, force, ("result.json",))
+    with Progress(TextColumn("[bold]identify[/] {task.description}"), BarColumn(),
+                  TextColumn("it {task.completed:.0f}/{task.total:.0f}  J={task.fields[J]}"),
+                  TimeElapsedColumn(), disable=json_out, transient=True) as prog:
+        task = prog.add_task(f"{opts.model} on {len(train)} shifts", total=opts.max_iter,
+                             J="-")
+
+        def cb(it, J, g):
+            prog.update(task, completed=it, J=f"{J:.4g}")
+
+        import warnings
+
+        with warnings.catch_warnings():  # the summary prints the warnings itself
+            warnings.simplefilter("ignore")
+            res = identify_files(train, validate, out, opts, callback=cb, force=True)
+    payload = res.to_dict()
+    emit(payload, json_out, lambda: _print_summary(res, out))
+
+
+def _print_summary(res, out):
+    from rich.table import Table
+
+    from shiftlab.cli.common import console
+
+    t = Table(title=f"{res.model}: {res.status} after {res.iterations} iterations, "
+                    f"J {res.cost_start:.4g} -> {res.cost:.4g}")
+    for c in ("split", "shift", "channel", "fit %", "RMSE"):
+        t.add_column(c, justify="right" if c in ("fit %", "RMSE") else "left")
+    from shiftlab.identify.api import summary_rows
+
+    for split, shift, ch, f, r, unit in summary_rows(res):
+        t.add_row(split, Path(shift).name, ch, f"{f:.1f}", f"{r:.3g} {unit}")
+    console.print(t)
+    if res.poorly_identifiable:
+        console.print(f"[yellow]warning:[/] poorly identifiable: "
+                      f"{', '.join(res.poorly_identifiable)}")
+    console.print(f"wrote {Path(out) / 'result.json'}")
+
+
+def register(app):
+    app.command("identify")(identify)

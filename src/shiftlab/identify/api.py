@@ -1,0 +1,91 @@
+"""The quick path shared by ``shiftlab identify`` and ``shiftlab demo``."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from shiftlab.errors import ConfigError
+from shiftlab.identify.fit import fit
+from shiftlab.identify.optimizers import make_optimizer
+from shiftlab.identify.options import IdentifyOptions
+from shiftlab.identify.problem import IdentificationProblem
+from shiftlab.identify.result import FitResult
+
+
+def build_model(name: str):
+    from shiftlab.models import Combined, TorqueConverter
+
+    models = {"torque-converter": TorqueConverter, "combined": Combined}
+    if name not in models:
+        from shiftlab.errors import suggest
+
+        raise ConfigError(f"unknown model `{name}`{suggest(name, models)}; choose "
+                          f"{' or '.join(models)}")
+    return models[name]()
+
+
+def identify_experiments(train, validate=(), options: IdentifyOptions | None = None,
+                         callback=None, theta0=None) -> FitResult:
+    """Fit ``options.model`` on Experiments ``train``, validate on ``validate``."""
+    o = options or IdentifyOptions()
+    model = build_model(o.model)
+    bounds = {k: tuple(v) for k, v in o.bounds.items()}
+    prob = IdentificationProblem(
+        model, train, measured=o.measured, scales=o.scales(),
+        Q="auto" if o.weighting == "variance" else 1.0, weights=o.weights, R0=o.R0,
+        Rbar=o.Rbar, fixed=o.fixed or None, bounds=bounds, estimate_q0=o.estimate_q0,
+        substeps=o.substeps, savgol_window=o.savgol_window)
+    opt = make_optimizer(o.optimizer, max_iter=o.max_iter, gtol=o.gtol, ftol=o.ftol)
+    return fit(prob, theta0=theta0, optimizer=opt, init=o.init, validate=list(validate),
+               callback=callback, covariance=o.covariance,
+               options=dataclasses.asdict(o))
+
+
+def identify_files(train, validate=(), out=None, options: IdentifyOptions | None = None,
+                   callback=None, force: bool = False) -> FitResult:
+    """Load shift files, fit, validate; write ``out/result.json`` (+ .npz) if ``out``.
+
+    ``fit`` in the result is keyed by file name: {"train": {file: {channel: NRMSE %}}}.
+    """
+    from shiftlab.data import load_shift_file
+
+    train = [Path(p) for p in train]
+    validate = [Path(p) for p in validate]
+    if not train:
+        raise ConfigError("no training files; pass --train FILE...")
+    for p in train + validate:
+        if not p.exists():
+            raise ConfigError(f"{p}: no such file; check the path")
+    tr = [load_shift_file(p) for p in train]
+    va = [load_shift_file(p) for p in validate]
+    for e, p in zip(tr + va, train + validate, strict=True):
+        e.name = p.name
+    names = [e.name for e in tr + va]
+    if len(set(names)) != len(names):
+        raise ConfigError("two input files share a file name; rename one of them")
+    res = identify_experiments(tr, va, options, callback)
+    res.train = [str(p) for p in train]
+    res.validate = [str(p) for p in validate]
+    if out is not None:
+        from shiftlab.cli.common import prepare_out
+
+        prepare_out(Path(out), force, ("result.json",))
+        res.save(out)
+    return res
+
+
+def summary_rows(res: FitResult):
+    """(split, shift, channel, fit %, rmse, unit) rows for tables."""
+    rows = []
+    for split in ("train", "validate"):
+        for shift, chans in res.metrics.get(split, {}).items():
+            for c, m in chans.items():
+                rows.append((split, shift, c, m["fit"], m["rmse"], m["unit"]))
+    return rows
+
+
+def _finite(x):
+    return x if x is not None and np.isfinite(x) else float("nan")

@@ -1,0 +1,328 @@
+"""Fit an :class:`IdentificationProblem`: start, optimize, validate, quantify uncertainty."""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import numpy as np
+
+from shiftlab.identify.metrics import channel_metrics
+from shiftlab.identify.optimizers import LBFGSB, GaussNewton, OptimizeResult, Status
+from shiftlab.identify.problem import IdentificationProblem, output_jacobian
+from shiftlab.identify.result import FitResult
+
+Q0_SCALE = 0.05  # normalized-state scale of the q0 variables (5 % of full scale)
+
+
+class Variables:
+    """Map between normalized optimization variables z and (θ, q0).
+
+    z = [θ_free / s_θ, (q0_free − q0_start) / s_q]; s_θ = max(|θ0|, 5 % of median |θ0|).
+    """
+
+    def __init__(self, problem: IdentificationProblem, theta0, q0_start, cost):
+        self.problem, self.cost = problem, cost
+        self.theta0 = np.asarray(theta0, float).copy()
+        self.q0s = np.asarray(q0_start, float).copy()
+        self.fi = np.flatnonzero(problem.free)
+        a = np.abs(self.theta0)
+        floor = 0.05 * np.median(a[a > 0]) if np.any(a > 0) else 1.0
+        self.s_theta = np.maximum(a, floor)
+        self.qmask = problem.q0_mask.copy()
+        self.nq = int(self.qmask.sum())
+
+    @property
+    def size(self) -> int:
+        return self.fi.size + self.nq
+
+    def pack(self, theta, q0) -> np.ndarray:
+        zt = np.asarray(theta, float)[self.fi] / self.s_theta[self.fi]
+        zq = ((np.asarray(q0, float) - self.q0s) / Q0_SCALE)[self.qmask]
+        return np.concatenate([zt, zq])
+
+    def unpack(self, z):
+        z = np.asarray(z, float)
+        th = self.theta0.copy()
+        th[self.fi] = z[: self.fi.size] * self.s_theta[self.fi]
+        q0 = self.q0s.copy()
+        q0[self.qmask] += Q0_SCALE * z[self.fi.size:]
+        return th, q0
+
+    def bounds(self):
+        p = self.problem
+        lb = np.concatenate([p.lower[self.fi] / self.s_theta[self.fi], np.full(self.nq, -np.inf)])
+        ub = np.concatenate([p.upper[self.fi] / self.s_theta[self.fi], np.full(self.nq, np.inf)])
+        if np.all(np.isinf(lb)) and np.all(np.isinf(ub)):
+            return None
+        return lb, ub
+
+    def fun(self, z):
+        return self.cost.value(*self.unpack(z))
+
+    def fun_grad(self, z):
+        th, q0 = self.unpack(z)
+        J, gt, gq = self.cost.value_and_grad(th, q0)
+        return J, np.concatenate([gt[self.fi] * self.s_theta[self.fi],
+                                  (gq * Q0_SCALE)[self.qmask]])
+
+    def residuals(self, z):
+        """Weighted residual vector r (½‖r‖² = J) and its Jacobian wrt z."""
+        p = self.problem
+        th, q0 = self.unpack(z)
+        yhat, jt, jq = output_jacobian(p, th, q0)
+        w = np.asarray(self.cost.data.w)  # (K,)
+        Qd = np.diag(p.Q)
+        sw = np.sqrt(w)[None, :, None] * np.sqrt(Qd)[None, None, :]
+        r = (sw * (yhat - p.y)).reshape(-1)
+        E, K, m = p.y.shape
+        n = p.model.n_states
+        Jt = (sw[..., None] * jt[..., self.fi] * self.s_theta[self.fi]).reshape(-1, self.fi.size)
+        Jq = np.zeros((E * K * m, E * n))
+        jqs = sw[..., None] * jq * Q0_SCALE  # (E,K,m,n)
+        for e in range(E):
+            Jq[e * K * m:(e + 1) * K * m, e * n:(e + 1) * n] = jqs[e].reshape(K * m, n)
+        Jr = np.hstack([Jt, Jq[:, self.qmask.reshape(-1)]])
+        rows_r, rows_J = [r], [Jr]
+        Rbar = np.asarray(self.cost.data.Rbar)
+        if np.any(Rbar):
+            L = np.linalg.cholesky(Rbar + 1e-300 * np.eye(Rbar.shape[0]))
+            ref = np.asarray(self.cost.data.theta_ref)
+            rows_r.append(L.T @ (th - ref))
+            Jp = np.zeros((Rbar.shape[0], Jr.shape[1]))
+            Jp[:, : self.fi.size] = (L.T)[:, self.fi] * self.s_theta[self.fi]
+            rows_J.append(Jp)
+        R0 = np.asarray(self.cost.data.R0)
+        if np.any(R0):
+            L0 = np.linalg.cholesky(R0)
+            idx = p.meas_idx
+            y0 = np.asarray(self.cost.data.y0)
+            for e in range(E):
+                rows_r.append(L0.T @ (q0[e, idx] - y0[e]))
+                Je = np.zeros((len(idx), E, n))
+                Je[:, e, idx] = L0.T * Q0_SCALE
+                rows_J.append(np.hstack([np.zeros((len(idx), self.fi.size)),
+                                         Je.reshape(len(idx), -1)[:, self.qmask.reshape(-1)]]))
+        return np.concatenate(rows_r), np.vstack(rows_J)
+
+
+def start_point(problem: IdentificationProblem, init: str = "equation-error", theta0=None):
+    """(θ0, info): the equation-error fit (default) or the model's nominal θ."""
+    from shiftlab.identify.initial import equation_error
+
+    base = problem.model.nominal_theta() if theta0 is None else np.asarray(theta0, float)
+    if init == "nominal" or theta0 is not None and init != "equation-error":
+        return np.asarray(base, float), {"method": "given" if theta0 is not None else "nominal"}
+    th, info = equation_error(problem, theta_base=base)
+    info["method"] = "equation-error"
+    cost = problem.cost()
+    J = cost.value(th, problem.initial_states(th))
+    info["cost"] = J
+    if not np.isfinite(J):  # the linear fit simulates badly: fall back, say so
+        Jb = cost.value(base, problem.initial_states(base))
+        info["fallback"] = info.get("fallback", []) + [
+            "equation-error θ simulates outside the valid region; using "
+            + ("the given θ" if theta0 is not None else "the nominal θ")]
+        info["cost"] = Jb
+        return np.asarray(base, float), info
+    return th, info
+
+
+def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
+        init: str = "equation-error", validate=(), callback=None, covariance: bool = True,
+        polish: bool = False, options: dict | None = None) -> FitResult:
+    """Identify θ (and every shift's q0) of ``problem``.
+
+    theta0: start θ (default: equation-error fit; ``init="nominal"`` uses the model's
+    nominal θ).  optimizer: an optimizer object (default :class:`LBFGSB`).  validate:
+    held-out Experiments simulated from their first samples.  callback(it, J, |g|) is
+    called once per iteration.  polish: finish with a few Gauss-Newton steps.
+    """
+    timings = {}
+    t_all = time.perf_counter()
+    optimizer = optimizer or LBFGSB()
+    t0 = time.perf_counter()
+    if theta0 is None:
+        th0, init_info = start_point(problem, init)
+    else:
+        th0, init_info = np.asarray(theta0, float), {"method": "given"}
+        if init == "equation-error-free":
+            th0, init_info = start_point(problem, "equation-error", theta0)
+    timings["init_s"] = time.perf_counter() - t0
+    q0s = problem.initial_states(th0) if q0 is None else np.asarray(q0, float)
+    ref = problem.theta_ref if problem.theta_ref is not None else th0
+    Rbar = problem.Rbar
+    a = np.abs(th0)
+    floor = 0.05 * np.median(a[a > 0]) if np.any(a > 0) else 1.0
+    if np.ndim(Rbar) == 0:
+        Rbar = float(Rbar) * np.diag(1.0 / np.maximum(a, floor) ** 2)
+    cost = problem.cost(theta_ref=ref, Rbar=Rbar)
+    v = Variables(problem, th0, q0s, cost)
+    z0 = v.pack(th0, q0s)
+    t0 = time.perf_counter()
+    J0 = v.fun_grad(z0)[0]  # compiles forward + adjoint once
+    timings["jit_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res: OptimizeResult = optimizer.minimize(v.fun, v.fun_grad, z0, bounds=v.bounds(),
+                                             callback=callback, residuals=v.residuals)
+    hist_c, hist_g = list(res.cost_history), list(res.grad_norm_history)
+    if polish and res.status != Status.INVALID_START and not isinstance(optimizer, GaussNewton):
+        r2 = GaussNewton(max_iter=30, gtol=getattr(optimizer, "gtol", 1e-9)).minimize(
+            v.fun, v.fun_grad, res.x, bounds=v.bounds(), residuals=v.residuals)
+        if np.isfinite(r2.fun) and r2.fun <= res.fun:
+            hist_c += r2.cost_history[1:]
+            hist_g += r2.grad_norm_history[1:]
+            res = OptimizeResult(r2.x, r2.fun, r2.jac, res.nit + r2.nit, res.nfev + r2.nfev,
+                                 res.ngev + r2.ngev, r2.status,
+                                 f"{res.message}; polished by Gauss-Newton: {r2.message}")
+    timings["optimize_s"] = time.perf_counter() - t0
+    theta, q0 = v.unpack(res.x)
+    model = problem.model
+    names = list(model.param_names)
+    warn = []
+    # --- training metrics
+    t0 = time.perf_counter()
+    states = problem.predict(theta, q0)
+    yhat = states[..., problem.meas_idx]
+    metrics = {"train": {}, "validate": {}}
+    for e, exp in enumerate(problem.experiments):
+        metrics["train"][exp.name] = channel_metrics(problem.y[e], yhat[e], problem.measured,
+                                                     problem.scales)
+    vstates = None
+    vnames = []
+    if validate:
+        vres = evaluate(model, theta, validate, problem.measured, problem.scales,
+                        problem.substeps, problem.savgol_window)
+        metrics["validate"] = vres["metrics"]
+        vstates = vres["states"]
+        vnames = [e.name for e in validate]
+    timings["validate_s"] = time.perf_counter() - t0
+    # --- uncertainty
+    ci, std, poor, noise, cov, corr = {}, {}, [], {}, None, None
+    if covariance and np.isfinite(res.fun):
+        t0 = time.perf_counter()
+        try:
+            u = gauss_newton_covariance(problem, theta, q0, v)
+            cov, corr, noise = u["covariance"], u["correlation"], u["noise_std"]
+            for j, k in enumerate(np.flatnonzero(problem.free)):
+                s = float(np.sqrt(max(cov[j, j], 0.0)))
+                std[names[k]] = s
+                ci[names[k]] = [theta[k] - 1.96 * s, theta[k] + 1.96 * s]
+            poor = u["poorly_identifiable"]
+            if poor:
+                warn.append(f"poorly identifiable (95 % CI wider than the value, or in a "
+                            f"flat direction of the cost): {', '.join(poor)}")
+        except np.linalg.LinAlgError as e:  # pragma: no cover - defensive
+            warn.append(f"covariance not computed: {e}")
+        timings["covariance_s"] = time.perf_counter() - t0
+    timings["total_s"] = time.perf_counter() - t_all
+    for w in warn:
+        warnings.warn(w, stacklevel=2)
+    fitpct = {k: {e: {c: m["fit"] for c, m in d.items()} for e, d in metrics[k].items()}
+              for k in metrics}
+    return FitResult(
+        model=model.name, param_names=names, theta=model.theta_to_dict(theta),
+        free=[names[k] for k in np.flatnonzero(problem.free)],
+        state_names=list(model.state_names), measured=list(problem.measured),
+        q0={exp.name: dict(zip(model.state_names, map(float, q0[e]), strict=True))
+            for e, exp in enumerate(problem.experiments)},
+        cost=float(res.fun), cost_start=float(J0), grad_norm=float(np.linalg.norm(res.jac)),
+        iterations=int(res.nit), nfev=int(res.nfev), status=res.status.value,
+        message=res.message, optimizer=getattr(optimizer, "name", type(optimizer).__name__),
+        scales=problem.scales.to_dict(), fit=fitpct, metrics=metrics, ci=ci, std=std,
+        poorly_identifiable=poor, noise_std=noise, warnings=warn, timings=timings,
+        init=_jsonable_info(init_info), roles=problem.roles.to_dict(), train=problem.names,
+        validate=vnames, options=dict(options or {}), theta_array=theta, q0_array=q0,
+        cost_history=np.array(hist_c), grad_norm_history=np.array(hist_g),
+        covariance=cov, correlation=corr, train_states=states, validate_states=vstates,
+        t=problem.t)
+
+
+def _jsonable_info(info):
+    return {k: (float(v) if isinstance(v, (np.floating, float)) else v) for k, v in info.items()}
+
+
+def evaluate(model, theta, experiments, measured=None, scales=None, substeps: int = 1,
+             savgol_window: int = 11, q0=None) -> dict:
+    """Simulate ``experiments`` with θ from their first samples (or ``q0``) and score them.
+
+    Returns {"metrics": {shift: {channel: {...}}}, "states": (E, K, n), "q0": (E, n),
+    "problem": the IdentificationProblem holding their data}.
+    """
+    vp = IdentificationProblem(model, experiments, measured=measured, scales=scales,
+                               substeps=substeps, savgol_window=savgol_window)
+    q0v = vp.initial_states(theta) if q0 is None else np.asarray(q0, float)
+    st = vp.predict(theta, q0v)
+    yh = st[..., vp.meas_idx]
+    out = {e.name: channel_metrics(vp.y[i], yh[i], vp.measured, vp.scales)
+           for i, e in enumerate(vp.experiments)}
+    return {"metrics": out, "states": st, "q0": q0v, "problem": vp}
+
+
+def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables=None,
+                            rel_flat: float = 1e-15) -> dict:
+    """Parameter covariance (JᵀJ)⁻¹ of per-channel standardized residuals.
+
+    Noise variance per channel σ²_c = Σ r²/(N_c − p·N_c/N) from the fit residuals; the
+    shifts' free q0 are nuisance parameters (their uncertainty is marginalized, the θ
+    block of the inverse).  Poorly identifiable: 95 % CI half-width > |θ|, or a large
+    share of a near-flat direction (eigenvalue < rel_flat · max of the |θ|-scaled
+    information).
+    """
+    p = problem
+    yhat, jt, jq = output_jacobian(p, theta, q0)
+    E, K, m = p.y.shape
+    n = p.model.n_states
+    fi = np.flatnonzero(p.free)
+    qmask = p.q0_mask
+    nq = int(qmask.sum())
+    res = yhat - p.y
+    N = res.size
+    ptot = fi.size + nq
+    dof = max(N - ptot, 1)
+    sig2 = np.array([np.sum(res[..., c] ** 2) / max(dof * (1.0 / m), 1.0) for c in range(m)])
+    sig2 = np.maximum(sig2, 1e-30)
+    sd = 1.0 / np.sqrt(sig2)[None, None, :]
+    Jt = (jt[..., fi] * sd[..., None]).reshape(-1, fi.size)
+    Jq = np.zeros((E * K * m, E * n))
+    jqs = jq * sd[..., None]
+    for e in range(E):
+        Jq[e * K * m:(e + 1) * K * m, e * n:(e + 1) * n] = jqs[e].reshape(K * m, n)
+    J = np.hstack([Jt, Jq[:, qmask.reshape(-1)]])
+    F = J.T @ J
+    # scale by |θ| (and 1 for q0) for a conditioned inverse
+    sc = np.concatenate([np.maximum(np.abs(theta[fi]), 1e-12), np.ones(nq)])
+    Fs = F / np.outer(sc, sc)
+    w, V = np.linalg.eigh(Fs)
+    wmax = max(w.max(), 1e-300)
+    keep = w > rel_flat * wmax
+    Cs = (V[:, keep] / w[keep]) @ V[:, keep].T
+    C = Cs / np.outer(sc, sc)
+    Ct = C[: fi.size, : fi.size]
+    # flat directions in the θ block (q0 marginalized: Schur complement)
+    Ft = Fs[: fi.size, : fi.size]
+    if nq:
+        Fq = Fs[fi.size:, fi.size:]
+        Ftq = Fs[: fi.size, fi.size:]
+        Ft = Ft - Ftq @ np.linalg.pinv(Fq, rcond=1e-12) @ Ftq.T
+    wt, Vt = np.linalg.eigh(Ft)
+    flat = wt < rel_flat * max(wt.max(), 1e-300)
+    names = [p.model.param_names[k] for k in fi]
+    poor = set()
+    if np.any(flat):
+        share = np.sum(Vt[:, flat] ** 2, axis=1)
+        poor |= {names[j] for j in np.flatnonzero(share > 0.1)}
+        # a flat direction means an unbounded CI: report infinite std there
+        for j in np.flatnonzero(share > 0.1):
+            Ct[j, j] = np.inf
+    sd_t = np.sqrt(np.maximum(np.diag(Ct), 0.0))
+    for j in range(fi.size):
+        if not np.isfinite(sd_t[j]) or 1.96 * sd_t[j] > abs(theta[fi[j]]):
+            poor.add(names[j])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        dd = np.sqrt(np.abs(np.diag(C[: fi.size, : fi.size])))
+        corr = C[: fi.size, : fi.size] / np.outer(dd, dd)
+    return {"covariance": Ct, "correlation": corr,
+            "noise_std": {c: float(np.sqrt(sig2[i])) for i, c in enumerate(p.measured)},
+            "poorly_identifiable": [k for k in names if k in poor],
+            "flat_directions": int(np.sum(flat)), "information_eigs": wt}

@@ -1,0 +1,391 @@
+"""Optimizers as interchangeable objects, all minimizing f(z) on normalized variables z.
+
+* :class:`SteepestDescent` and :class:`NonlinearCG` (Polak-Ribière+ with restarts): the
+  paper's method - a gradient-based direction scaled by a Brent line minimization
+  (``scipy.optimize.minimize_scalar(method="bounded")`` on a bracket found by expansion).
+* :class:`LBFGSB`: SciPy's L-BFGS-B with bounds, driven by the adjoint gradient.
+* :class:`GaussNewton`: Levenberg-Marquardt on the residuals with their forward-mode
+  Jacobian (needs a ``residuals`` callable; used for final polishing / covariance-grade
+  convergence).
+
+A point where the simulation leaves the valid region has f = inf.  Line searches treat it
+as "too far" and backtrack; such a point is never accepted or returned.  Every optimizer
+returns an :class:`OptimizeResult` with the best finite point it evaluated.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+from scipy.optimize import minimize, minimize_scalar
+
+
+class Status(Enum):
+    """Outcome of an optimization; ``.message`` is one line for humans."""
+
+    CONVERGED = "converged"
+    MAX_ITER = "max_iter"
+    LINE_SEARCH_FAILED = "line_search_failed"
+    INVALID_START = "invalid_start"
+    FAILED = "failed"
+
+    @property
+    def message(self) -> str:
+        return {
+            "converged": "converged (gradient or cost change below tolerance)",
+            "max_iter": "stopped at the iteration limit before converging",
+            "line_search_failed": "line search found no decrease (at a minimum to precision)",
+            "invalid_start": "the start point simulates outside the valid region",
+            "failed": "optimizer failed",
+        }[self.value]
+
+
+@dataclass
+class OptimizeResult:
+    x: np.ndarray
+    fun: float
+    jac: np.ndarray
+    nit: int
+    nfev: int
+    ngev: int
+    status: Status
+    message: str
+    cost_history: list = field(default_factory=list)
+    grad_norm_history: list = field(default_factory=list)
+    wall_s: float = 0.0
+
+    @property
+    def success(self) -> bool:
+        return self.status in (Status.CONVERGED, Status.LINE_SEARCH_FAILED)
+
+
+class _Tracker:
+    """Counts evaluations, keeps the best finite point, reports progress."""
+
+    def __init__(self, fun, fun_grad, callback):
+        self._f, self._fg, self.callback = fun, fun_grad, callback
+        self.nfev = self.ngev = 0
+        self.best_x, self.best_f, self.best_g = None, np.inf, None
+        self.costs, self.gnorms = [], []
+
+    def f(self, x):
+        self.nfev += 1
+        v = float(self._f(x))
+        if not np.isfinite(v):
+            return np.inf
+        if v < self.best_f and self.best_g is None:
+            pass
+        return v
+
+    def fg(self, x):
+        self.nfev += 1
+        self.ngev += 1
+        v, g = self._fg(x)
+        v = float(v)
+        g = np.asarray(g, float)
+        if not np.isfinite(v) or not np.all(np.isfinite(g)):
+            return np.inf, None
+        if v <= self.best_f:
+            self.best_x, self.best_f, self.best_g = np.array(x, float), v, g
+        return v, g
+
+    def iterate(self, f, g):
+        self.costs.append(float(f))
+        self.gnorms.append(float(np.linalg.norm(g)))
+        if self.callback is not None:
+            self.callback(len(self.costs) - 1, float(f), float(np.linalg.norm(g)))
+
+
+def _project(x, lb, ub):
+    return np.clip(x, lb, ub) if lb is not None else x
+
+
+def _proj_grad(x, g, lb, ub):
+    """Projected gradient (zero where a bound is active and g pushes outward)."""
+    if lb is None:
+        return g
+    pg = g.copy()
+    pg[(x <= lb) & (g > 0)] = 0.0
+    pg[(x >= ub) & (g < 0)] = 0.0
+    return pg
+
+
+def brent_line_search(phi, f0, alpha0, max_expand=30, max_backtrack=40, xtol=1e-4):
+    """Minimize φ(α) over α > 0 with Brent; φ = inf (invalid simulation) backtracks.
+
+    Returns (α, φ(α)) or (0, f0) when no decrease is found.
+    """
+    a = alpha0
+    fa = phi(a)
+    nb = 0
+    while not (np.isfinite(fa) and fa < f0) and nb < max_backtrack:
+        a *= 0.25 if not np.isfinite(fa) else 0.5
+        fa = phi(a)
+        nb += 1
+    if not (np.isfinite(fa) and fa < f0):
+        return 0.0, f0
+    # expand until φ rises (or becomes invalid): bracket [lo, hi] around a minimum
+    lo, hi = 0.0, None
+    for _ in range(max_expand):
+        b = a * 2.618
+        fb = phi(b)
+        if not np.isfinite(fb) or fb >= fa:
+            hi = b
+            break
+        lo, a, fa = a, b, fb
+    if hi is None:
+        return a, fa
+    big = f0 + 1e3 * (abs(f0) + 1.0)
+
+    def safe(s):
+        v = phi(s)
+        return v if np.isfinite(v) else big
+
+    r = minimize_scalar(safe, bounds=(lo, hi), method="bounded",
+                        options={"xatol": xtol * a, "maxiter": 60})
+    if np.isfinite(r.fun) and r.fun < fa and r.fun < big:
+        return float(r.x), float(r.fun)
+    return a, fa
+
+
+@dataclass
+class _LineSearchMethod:
+    max_iter: int = 500
+    gtol: float = 1e-9
+    ftol: float = 1e-13
+    name = "line-search"
+
+    def direction(self, g, g_prev, d_prev, it):
+        raise NotImplementedError
+
+    def minimize(self, fun, fun_grad, x0, bounds=None, callback=None, **_):
+        t0 = time.perf_counter()
+        tr = _Tracker(fun, fun_grad, callback)
+        lb, ub = (None, None) if bounds is None else bounds
+        x = _project(np.asarray(x0, float), lb, ub)
+        f, g = tr.fg(x)
+        if g is None:
+            return OptimizeResult(x, np.inf, np.zeros_like(x), 0, tr.nfev, tr.ngev,
+                                  Status.INVALID_START, Status.INVALID_START.message)
+        tr.iterate(f, g)
+        g_prev = d = None
+        alpha = 1e-2 / max(np.linalg.norm(g), 1e-300)
+        status = Status.MAX_ITER
+        it = 0
+        for it in range(1, self.max_iter + 1):
+            pg = _proj_grad(x, g, lb, ub)
+            if np.linalg.norm(pg, np.inf) <= self.gtol:
+                status = Status.CONVERGED
+                it -= 1
+                break
+            d = self.direction(pg, g_prev, d, it)
+            if d @ pg >= 0:  # not a descent direction: restart
+                d = -pg
+            def phi(a, x=x, d=d):
+                return tr.f(_project(x + a * d, lb, ub))
+            a, fa = brent_line_search(phi, f, alpha)
+            if a == 0.0:
+                if d @ pg != -(pg @ pg):  # retry along steepest descent once
+                    d = -pg
+                    a, fa = brent_line_search(
+                        lambda s, x=x, d=d: tr.f(_project(x + s * d, lb, ub)), f, alpha)
+                if a == 0.0:
+                    status = Status.LINE_SEARCH_FAILED
+                    break
+            x_new = _project(x + a * d, lb, ub)
+            f_new, g_new = tr.fg(x_new)
+            if g_new is None:  # cannot happen for a finite φ, but never accept it
+                status = Status.LINE_SEARCH_FAILED
+                break
+            alpha = a * 1.5
+            df = f - f_new
+            g_prev, x, f, g = pg, x_new, f_new, g_new
+            tr.iterate(f, g)
+            if df <= self.ftol * max(abs(f), 1e-300):
+                status = Status.CONVERGED
+                break
+        return OptimizeResult(x, f, g, it, tr.nfev, tr.ngev, status, status.message,
+                              tr.costs, tr.gnorms, time.perf_counter() - t0)
+
+
+@dataclass
+class SteepestDescent(_LineSearchMethod):
+    """d = -∇J, scaled by a Brent line minimization (the paper's basic scheme)."""
+
+    name = "steepest"
+
+    def direction(self, g, g_prev, d_prev, it):
+        return -g
+
+
+@dataclass
+class NonlinearCG(_LineSearchMethod):
+    """Polak-Ribière+ conjugate gradient, restarted every ``restart`` iterations or
+    whenever β < 0 / the direction is not a descent direction; Brent line search."""
+
+    restart: int = 0  # 0: restart every n iterations
+    name = "cg"
+
+    def direction(self, g, g_prev, d_prev, it):
+        n = g.size
+        r = self.restart or n
+        if g_prev is None or d_prev is None or (it - 1) % r == 0:
+            return -g
+        beta = max(0.0, float(g @ (g - g_prev)) / max(float(g_prev @ g_prev), 1e-300))
+        return -g + beta * d_prev
+
+
+@dataclass
+class LBFGSB:
+    """SciPy L-BFGS-B with bounds on the adjoint gradient; invalid points are returned
+    to SciPy as a large finite cost (its line search then backtracks)."""
+
+    max_iter: int = 500
+    gtol: float = 1e-9
+    ftol: float = 1e-13
+    maxcor: int = 20
+    restarts: int = 20
+    name = "lbfgsb"
+
+    def minimize(self, fun, fun_grad, x0, bounds=None, callback=None, **_):
+        t0 = time.perf_counter()
+        tr = _Tracker(fun, fun_grad, callback)
+        x0 = np.asarray(x0, float)
+        f0, g0 = tr.fg(x0)
+        if g0 is None:
+            return OptimizeResult(x0, np.inf, np.zeros_like(x0), 0, tr.nfev, tr.ngev,
+                                  Status.INVALID_START, Status.INVALID_START.message)
+        tr.iterate(f0, g0)
+        big = f0 * 1e6 + 1e6
+
+        def fg(x):
+            v, g = tr.fg(x)
+            if g is None:
+                return big, -tr.best_g  # "too far": the line search backtracks
+            return v, g
+
+        def cb(xk):
+            if tr.best_x is not None:
+                tr.iterate(tr.best_f, tr.best_g)
+
+        sb = None if bounds is None else list(zip(*bounds, strict=True))
+        sb = None if sb is None else [(None if not np.isfinite(a) else a,
+                                       None if not np.isfinite(b) else b) for a, b in sb]
+        lb, ub = (None, None) if bounds is None else bounds
+        x_start, nit, msg = x0, 0, ""
+        for _ in range(self.restarts + 1):
+            left = self.max_iter - nit
+            if left <= 0:
+                break
+            r = minimize(fg, x_start, jac=True, method="L-BFGS-B", bounds=sb, callback=cb,
+                         options={"maxiter": left, "gtol": self.gtol, "ftol": self.ftol,
+                                  "maxcor": self.maxcor, "maxfun": 20 * left + 100})
+            nit += int(r.nit)
+            msg = str(r.message)
+            if r.status != 2:  # converged or out of iterations
+                break
+            # abnormal line search (typically: steps into the invalid region right after
+            # a (re)start): one Brent step along -g from the best point, then restart
+            xb, fb, gb = tr.best_x, tr.best_f, tr.best_g
+            d = -_proj_grad(xb, gb, lb, ub)
+            a, fa = brent_line_search(lambda s, xb=xb, d=d: tr.f(_project(xb + s * d, lb, ub)),
+                                      fb, 1e-3 / max(np.linalg.norm(d), 1e-300))
+            if a == 0.0 or fb - fa <= self.ftol * abs(fb):
+                break
+            x_start = _project(xb + a * d, lb, ub)
+            tr.fg(x_start)
+        # return the best finite point seen (never an invalid one)
+        x, f, g = tr.best_x, tr.best_f, tr.best_g
+        if r.status == 0:
+            status = Status.CONVERGED
+        elif r.status == 1 or nit >= self.max_iter:
+            status = Status.MAX_ITER
+        elif "ABNORMAL" in msg.upper():
+            status = Status.LINE_SEARCH_FAILED
+        else:
+            status = Status.FAILED
+        return OptimizeResult(x, f, g, nit, tr.nfev, tr.ngev, status,
+                              f"{status.message} (scipy: {msg})", tr.costs, tr.gnorms,
+                              time.perf_counter() - t0)
+
+
+@dataclass
+class GaussNewton:
+    """Levenberg-Marquardt on the weighted residuals with their exact Jacobian.
+
+    Needs ``residuals(z) -> (r, Jr)`` (see :meth:`IdentificationProblem` fitting); each
+    step solves (JᵀJ + μ diag(JᵀJ)) δ = -Jᵀr, accepted only if the cost is finite and
+    decreases.  Bounds are enforced by projection.
+    """
+
+    max_iter: int = 100
+    gtol: float = 1e-9
+    ftol: float = 1e-13
+    name = "gauss-newton"
+
+    def minimize(self, fun, fun_grad, x0, bounds=None, callback=None, residuals=None, **_):
+        if residuals is None:
+            raise ValueError("GaussNewton needs `residuals`")
+        t0 = time.perf_counter()
+        tr = _Tracker(fun, fun_grad, callback)
+        lb, ub = (None, None) if bounds is None else bounds
+        x = _project(np.asarray(x0, float), lb, ub)
+        f, g = tr.fg(x)
+        if g is None:
+            return OptimizeResult(x, np.inf, np.zeros_like(x), 0, tr.nfev, tr.ngev,
+                                  Status.INVALID_START, Status.INVALID_START.message)
+        tr.iterate(f, g)
+        mu = 1e-3
+        status = Status.MAX_ITER
+        it = 0
+        for it in range(1, self.max_iter + 1):
+            if np.linalg.norm(_proj_grad(x, g, lb, ub), np.inf) <= self.gtol:
+                status = Status.CONVERGED
+                it -= 1
+                break
+            r, Jr = residuals(x)
+            H = Jr.T @ Jr
+            gr = Jr.T @ r
+            dH = np.maximum(np.diag(H), 1e-12 * np.max(np.diag(H)))
+            accepted = False
+            for _ in range(20):
+                try:
+                    step = -np.linalg.solve(H + mu * np.diag(dH), gr)
+                except np.linalg.LinAlgError:
+                    mu *= 10
+                    continue
+                xn = _project(x + step, lb, ub)
+                fn = tr.f(xn)
+                if np.isfinite(fn) and fn < f:
+                    accepted = True
+                    mu = max(mu / 5, 1e-12)
+                    break
+                mu *= 10
+            if not accepted:
+                status = Status.LINE_SEARCH_FAILED
+                break
+            fn, gn = tr.fg(xn)
+            df = f - fn
+            x, f, g = xn, fn, gn
+            tr.iterate(f, g)
+            if df <= self.ftol * max(abs(f), 1e-300):
+                status = Status.CONVERGED
+                break
+        return OptimizeResult(x, f, g, it, tr.nfev, tr.ngev, status, status.message,
+                              tr.costs, tr.gnorms, time.perf_counter() - t0)
+
+
+OPTIMIZER_CLASSES = {"steepest": SteepestDescent, "cg": NonlinearCG, "lbfgsb": LBFGSB,
+                     "gauss-newton": GaussNewton}
+
+
+def make_optimizer(name: str, **kw):
+    from shiftlab.errors import ConfigError
+
+    if name not in OPTIMIZER_CLASSES:
+        raise ConfigError(f"unknown optimizer `{name}`; choose one of "
+                          f"{', '.join(OPTIMIZER_CLASSES)}")
+    return OPTIMIZER_CLASSES[name](**kw)

@@ -1,0 +1,76 @@
+"""Run options of an identification, one field per key of a TOML ``[identify]`` section."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from shiftlab.errors import ConfigError
+
+OPTIMIZERS = ("lbfgsb", "cg", "steepest", "gauss-newton")
+MODEL_NAMES = ("torque-converter", "combined")
+
+
+@dataclass
+class IdentifyOptions:
+    """Options of :func:`shiftlab.identify.identify` / ``shiftlab identify``.
+
+    model: ``torque-converter`` or ``combined``.  measured: measured state names (default:
+    every state that is a data channel).  weights: Q per measured channel (name -> weight,
+    multiplied onto the automatic 1/variance weighting; ``weighting = "none"`` uses them
+    raw).  R0: initial-condition weight, Rbar: prior weight on (θ - θ̄)/|θ0| (θ̄ = θ0).
+    optimizer: gauss-newton (default, chosen by measurement), lbfgsb, cg (Polak-Ribière
+    + Brent), steepest.
+    init: ``equation-error`` (default) or ``nominal``.  fixed: parameter names held at their
+    start value.  bounds: name -> [lo, hi].  estimate_q0: unmeasured (default), all or none:
+    which states of each shift's q0 are estimated.
+    """
+
+    model: str = "torque-converter"
+    measured: list[str] | None = None
+    weights: dict = field(default_factory=dict)
+    weighting: str = "variance"
+    R0: float = 0.0
+    Rbar: float = 0.0
+    optimizer: str = "gauss-newton"
+    max_iter: int = 200
+    gtol: float = 1e-9
+    ftol: float = 1e-13
+    init: str = "equation-error"
+    fixed: list[str] = field(default_factory=list)
+    bounds: dict = field(default_factory=dict)
+    estimate_q0: str = "unmeasured"
+    substeps: int = 1
+    savgol_window: int = 11
+    speed_rpm: float = 5000.0
+    torque_Nm: float = 500.0
+    clutch_gain_Nm_per_bar: float = 45.0
+    covariance: bool = True
+
+    def __post_init__(self):
+        if self.model not in MODEL_NAMES:
+            raise ConfigError(f"`model` must be one of {', '.join(MODEL_NAMES)}, "
+                              f"got `{self.model}`")
+        if self.optimizer not in OPTIMIZERS:
+            raise ConfigError(f"`optimizer` must be one of {', '.join(OPTIMIZERS)}, "
+                              f"got `{self.optimizer}`")
+        if self.init not in ("equation-error", "nominal"):
+            raise ConfigError(f"`init` must be `equation-error` or `nominal`, got `{self.init}`")
+        if self.weighting not in ("variance", "none"):
+            raise ConfigError(f"`weighting` must be `variance` or `none`, got `{self.weighting}`")
+        if self.max_iter < 0:
+            raise ConfigError(f"`max_iter` must be >= 0, got {self.max_iter}")
+        for k in ("gtol", "ftol", "R0", "Rbar"):
+            if getattr(self, k) < 0:
+                raise ConfigError(f"`{k}` must be >= 0, got {getattr(self, k)}")
+        if self.substeps < 1:
+            raise ConfigError(f"`substeps` must be >= 1, got {self.substeps}")
+        if self.savgol_window < 5 or self.savgol_window % 2 == 0:
+            raise ConfigError(f"`savgol_window` must be odd and >= 5, got {self.savgol_window}")
+        for k, v in self.bounds.items():
+            if not (isinstance(v, (list, tuple)) and len(v) == 2):
+                raise ConfigError(f"`bounds.{k}` must be [lo, hi], got {v!r}")
+
+    def scales(self):
+        from shiftlab.data import Scales
+
+        return Scales(self.speed_rpm, self.torque_Nm, self.clutch_gain_Nm_per_bar)

@@ -1,0 +1,98 @@
+"""Figures like the paper's Fig. 2 and Fig. 3 (functions return matplotlib Figures)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shiftlab.data import Experiment
+
+_LABEL = {"engine_speed": "engine speed", "turbine_speed": "turbine speed",
+          "propshaft_speed": "propshaft speed", "propshaft_torque": "propshaft torque",
+          "engine_torque": "engine torque", "offgoing_clutch": "off-going clutch",
+          "oncoming_clutch": "on-coming clutch"}
+
+
+def _phys(name, x, scales):
+    return Experiment.denormalize(name, x, scales)
+
+
+def fig2(result, train_exp: Experiment, val_exp: Experiment, scales=None, train_index=0):
+    """Paper Fig. 2: inputs of one training (dotted) and the validation shift (solid);
+    model vs measurement for identification (4th panel) and validation (5th panel)."""
+    import matplotlib.pyplot as plt
+
+    from shiftlab.data import Scales
+
+    sc = scales or Scales(**result.scales)
+    inputs = ["engine_torque", "propshaft_torque", "propshaft_speed"]
+    fig, ax = plt.subplots(5, 1, figsize=(7.5, 10), sharex=True, constrained_layout=True)
+    for i, n in enumerate(inputs):
+        ax[i].plot(train_exp.time, _phys(n, train_exp.signal(n, sc), sc), ":", color="C7",
+                   label=f"training input ({train_exp.name})")
+        ax[i].plot(val_exp.time, _phys(n, val_exp.signal(n, sc), sc), "-", color="C0",
+                   label=f"validation input ({val_exp.name})")
+        unit = "N·m" if "torque" in n else "rpm"
+        ax[i].set_ylabel(f"{_LABEL[n]} [{unit}]")
+    ax[0].legend(fontsize=7, loc="best")
+    t = result.t
+    for k, (exp, states, title, split) in enumerate([
+            (train_exp, result.train_states[train_index], "identification", "train"),
+            (val_exp, result.validate_states[0], "validation", "validate")]):
+        a = ax[3 + k]
+        for c, n in enumerate(["engine_speed", "turbine_speed"]):
+            si = result.state_names.index(n)
+            a.plot(exp.time, _phys(n, exp.signal(n, sc), sc), ".", ms=2.5, color=f"C{c}",
+                   label=f"{_LABEL[n]} measured")
+            f = result.fit[split][exp.name][n]
+            a.plot(exp.time[: t.size], _phys(n, states[:, si], sc), "-", color=f"C{c}",
+                   label=f"model ({f:.1f} %)")
+        a.set_ylabel("speed [rpm]")
+        a.set_title(f"{title}: {exp.name}", fontsize=9)
+        a.legend(fontsize=7, ncol=2, loc="best")
+    ax[-1].set_xlabel("time from shift command [s]")
+    fig.suptitle(f"Torque-converter model, {len(result.theta)} parameters, "
+                 f"{len(result.train)} training shifts")
+    return fig
+
+
+def fig3(result, exp: Experiment, scales=None, index=0, split="train", states=None):
+    """Paper Fig. 3: measured (dots) vs model (lines) for every measured channel."""
+    import matplotlib.pyplot as plt
+
+    from shiftlab.data import Scales
+
+    sc = scales or Scales(**result.scales)
+    meas = result.measured
+    st = states if states is not None else (
+        result.train_states[index] if split == "train" else result.validate_states[index])
+    fig, ax = plt.subplots(len(meas), 1, figsize=(7.5, 2.2 * len(meas)), sharex=True,
+                           constrained_layout=True)
+    ax = np.atleast_1d(ax)
+    t = result.t
+    for a, n in zip(ax, meas, strict=True):
+        si = result.state_names.index(n)
+        a.plot(exp.time, _phys(n, exp.signal(n, sc), sc), ".", ms=2.5, color="C7",
+               label="measured")
+        f = result.fit.get(split, {}).get(exp.name, {}).get(n)
+        lab = "model" + (f" ({f:.1f} %)" if f is not None else "")
+        a.plot(exp.time[: t.size], _phys(n, st[:, si], sc), "-", color="C3", label=lab)
+        unit = "N·m" if "torque" in n else "rpm"
+        a.set_ylabel(f"{_LABEL[n]} [{unit}]")
+        a.legend(fontsize=7, loc="best")
+    ax[-1].set_xlabel("time from shift command [s]")
+    fig.suptitle(f"{result.model} model, {len(result.free)} parameters, {split}: {exp.name}")
+    return fig
+
+
+def convergence(result):
+    """Cost and gradient-norm histories (log scale)."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3), constrained_layout=True)
+    ax[0].semilogy(result.cost_history)
+    ax[0].set_title("cost J")
+    ax[1].semilogy(result.grad_norm_history)
+    ax[1].set_title("|dJ/dz|")
+    for a in ax:
+        a.set_xlabel("iteration")
+    return fig

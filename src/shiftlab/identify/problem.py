@@ -1,0 +1,299 @@
+"""The identification problem: a model, an ensemble of shifts, weights, masks and bounds.
+
+Channel roles: every model input is a data channel (``engine_torque``, clutch torques,
+and for eq. (3) the propshaft torque φ and the propshaft speed ψ, a disturbance); the
+measured outputs are the model states that are data channels; the others (Υp1, Υp2 of
+eq. 4) are unmeasured.  All shifts share one time grid (same sample count and step).
+
+Optimization variables are normalized: z = θ_free / s_θ (s_θ = |θ0|, floored at 5 % of
+the median |θ0|) followed by the free initial states (q0 - q0_start) / s_q.
+
+Initial states of a shift (the "first-sample rule", used for the start of training and
+for validation): measured states = the Savitzky-Golay smoothed first sample; unmeasured
+states = quasi-steady, i.e. solve ∂q_u/∂t = 0 for q_u at the first sample with the
+measured states and inputs held (one Newton step; exact for eq. 4, which is linear in
+Υp1, Υp2); if that system is singular or the result not finite, q_u = Υp.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.signal import savgol_filter
+
+from shiftlab.adjoint import OutputErrorCost
+from shiftlab.data import Experiment, Scales
+from shiftlab.data.experiment import SIGNAL_SOURCES
+from shiftlab.errors import ConfigError, DataError, suggest
+from shiftlab.integrate import forward_states, make_step
+
+#: model inputs that are exogenous disturbances (ψ) rather than controls (φ)
+DISTURBANCES = ("propshaft_speed",)
+
+
+def smooth(y, window: int = 11, polyorder: int = 3, deriv: int = 0, dt: float = 1.0):
+    """Savitzky-Golay smoothing (or derivative) along axis 0 of (K, ...) arrays."""
+    w = min(int(window), (y.shape[0] // 2) * 2 - 1)
+    return savgol_filter(y, w, min(polyorder, w - 1), deriv=deriv, delta=dt, axis=0,
+                         mode="interp")
+
+
+@dataclass
+class Roles:
+    """Which channel plays which part: controls φ, disturbances ψ, measured, unmeasured."""
+
+    controls: list[str]
+    disturbances: list[str]
+    measured: list[str]
+    unmeasured: list[str]
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+class IdentificationProblem:
+    """``model`` + ``experiments`` + weights, masks and bounds; build the cost once.
+
+    measured: measured states (default every state that is a data channel).
+    Q: "auto" (1/variance of each measured channel over the ensemble, divided by the
+    number of shifts and the horizon, so J ≈ ½·mean normalized squared error), a scalar,
+    a diagonal or a matrix; ``weights`` multiply the auto weights per channel.
+    R0: initial-condition weight on the measured states (y0 = smoothed first sample).
+    Rbar: prior weight; scalar r means R̄ = r·diag(1/s_θ²) (relative deviation).
+    theta_ref: θ̄ (default: the start θ0).  free / fixed: parameter names (or boolean
+    mask) estimated / held.  bounds: name -> (lo, hi) with None for no bound.
+    estimate_q0: "unmeasured" (default: measured states start at the smoothed first
+    sample - exactly the validation rule - and the unmeasured ones are estimated), "all"
+    / True (every state of every shift; with R0 = 0 this lets a model trade unstable
+    dynamics for initial conditions: on plant data it fit training shifts and diverged
+    on held-out ones), or "none" / False.
+    """
+
+    def __init__(self, model, experiments: Sequence[Experiment], *, measured=None,
+                 scales: Scales | None = None, Q="auto", weights: dict | None = None,
+                 R0=0.0, Rbar=0.0, theta_ref=None, free=None, fixed=None, bounds=None,
+                 estimate_q0="unmeasured", substeps: int = 1, adjoint=None,
+                 savgol_window: int = 11):
+        self.model = model
+        self.experiments = list(experiments)
+        if not self.experiments:
+            raise DataError("no experiments given; pass at least one training shift")
+        self.scales = scales or Scales()
+        self.substeps = int(substeps)
+        self.adjoint = adjoint
+        self.savgol_window = int(savgol_window)
+        states = list(model.state_names)
+        if measured is None:
+            measured = [s for s in states if s in SIGNAL_SOURCES]
+        measured = list(measured)
+        model.state_index(measured)  # names check
+        for m in measured:
+            if m not in SIGNAL_SOURCES:
+                ok = ", ".join(s for s in states if s in SIGNAL_SOURCES)
+                raise ConfigError(f"state `{m}` is not a data channel and cannot be measured; "
+                                  f"measurable: {ok}")
+        for i in model.input_names:
+            if i not in SIGNAL_SOURCES:
+                raise ConfigError(f"model input `{i}` is not a data channel")
+        self.measured = measured
+        self.meas_idx = model.state_index(measured)
+        self.unmeas_idx = [i for i in range(model.n_states) if i not in self.meas_idx]
+        self.roles = Roles(
+            controls=[i for i in model.input_names if i not in DISTURBANCES],
+            disturbances=[i for i in model.input_names if i in DISTURBANCES],
+            measured=measured, unmeasured=[states[i] for i in self.unmeas_idx])
+        self.t = self._common_grid()
+        K = self.t.size
+        self.u = np.stack([e.signals(model.input_names, self.scales)[:K]
+                           for e in self.experiments])
+        self.y = np.stack([e.signals(measured, self.scales)[:K] for e in self.experiments])
+        for name, a in (("inputs", self.u), ("measurements", self.y)):
+            if not np.all(np.isfinite(a)):
+                e, k, _ = np.argwhere(~np.isfinite(a))[0]
+                raise DataError(f"{self.experiments[e].name}: {name} not finite at sample "
+                                f"{k}; clean or drop those samples")
+        self.dt = float(np.median(np.diff(self.t)))
+        self.y_smooth = smooth(np.swapaxes(self.y, 0, 1), self.savgol_window)
+        self.y_smooth = np.swapaxes(self.y_smooth, 0, 1)
+        # weights
+        m = len(measured)
+        var = np.mean(np.var(self.y, axis=1), axis=0)  # (m,)
+        var = np.maximum(var, 1e-12 + 1e-6 * var.max())
+        wts = np.ones(m)
+        for k, v in (weights or {}).items():
+            if k not in measured:
+                raise ConfigError(f"weight for unknown channel `{k}`{suggest(k, measured)}; "
+                                  f"measured: {', '.join(measured)}")
+            wts[measured.index(k)] = float(v)
+        T = float(self.t[-1] - self.t[0])
+        if isinstance(Q, str):
+            if Q != "auto":
+                raise ConfigError(f"`Q` must be 'auto' or numbers, got {Q!r}")
+            self.Q = np.diag(wts / var / (len(self.experiments) * T))
+        else:
+            Qa = np.asarray(Q, dtype=float)
+            Qa = np.diag(np.broadcast_to(Qa, (m,))) if Qa.ndim < 2 else Qa
+            self.Q = Qa * np.sqrt(np.outer(wts, wts))
+        self.R0 = R0
+        self.Rbar = Rbar
+        self.theta_ref = None if theta_ref is None else np.asarray(theta_ref, float)
+        # free mask and bounds
+        p = model.n_params
+        names = list(model.param_names)
+        mask = np.ones(p, bool)
+        if free is not None:
+            if isinstance(free, np.ndarray) and free.dtype == bool:
+                mask = free.copy()
+            else:
+                mask[:] = False
+                mask[model.param_index(list(free))] = True
+        if fixed:
+            mask[model.param_index(list(fixed))] = False
+        if not mask.any():
+            raise ConfigError("every parameter is fixed; free at least one")
+        self.free = mask
+        lo, hi = np.full(p, -np.inf), np.full(p, np.inf)
+        for k, (a, b) in (bounds or {}).items():
+            i = model.param_index([k])[0]
+            lo[i] = -np.inf if a is None else float(a)
+            hi[i] = np.inf if b is None else float(b)
+            if lo[i] >= hi[i]:
+                raise ConfigError(f"bounds for `{k}`: lower {a} must be below upper {b}")
+        self.lower, self.upper = lo, hi
+        if estimate_q0 not in (True, False, "all", "unmeasured", "none"):
+            raise ConfigError("`estimate_q0` must be true, false, 'all', 'unmeasured' or "
+                              f"'none', got {estimate_q0!r}")
+        mode = {True: "all", False: "none"}.get(estimate_q0, estimate_q0)
+        self.estimate_q0 = mode
+        qm = np.zeros((len(self.experiments), model.n_states), bool)
+        if mode == "all":
+            qm[:] = True
+        elif mode == "unmeasured":
+            qm[:, self.unmeas_idx] = True
+        self.q0_mask = qm
+        self.param_names = names
+
+    # --- data -----------------------------------------------------------------------
+    def _common_grid(self) -> np.ndarray:
+        exps = self.experiments
+        K = min(e.time.size for e in exps)
+        t = exps[0].time[:K] - 0.0
+        for e in exps[1:]:
+            d0, d1 = np.diff(t), np.diff(e.time[:K])
+            if not np.allclose(d0, d1, rtol=1e-6, atol=1e-9):
+                raise DataError(
+                    f"{e.name}: its sample times differ from {exps[0].name}'s; all shifts "
+                    "must share one grid - resample them to one rate (e.g. `rate=100`)")
+        if K < 8:
+            raise DataError(f"shifts have only {K} samples in common; need at least 8")
+        return np.asarray(t, float)
+
+    @property
+    def names(self) -> list[str]:
+        return [e.name for e in self.experiments]
+
+    @property
+    def n_experiments(self) -> int:
+        return len(self.experiments)
+
+    # --- initial states -------------------------------------------------------------
+    def initial_states(self, theta, y_first=None, u_first=None) -> np.ndarray:
+        """q0 (E, n) by the first-sample rule (module docstring) at parameters ``theta``."""
+        y_first = self.y_smooth[:, 0, :] if y_first is None else np.atleast_2d(y_first)
+        u_first = self.u[:, 0, :] if u_first is None else np.atleast_2d(u_first)
+        return first_sample_states(self.model, theta, y_first, u_first, self.meas_idx,
+                                   self.unmeas_idx)
+
+    # --- costs ------------------------------------------------------------------------
+    def cost(self, theta_ref=None, Rbar=None) -> OutputErrorCost:
+        """The output-error cost J (θ, q0) of this problem (jit shared between calls)."""
+        p = self.model.n_params
+        th_ref = self.theta_ref if theta_ref is None else theta_ref
+        th_ref = np.zeros(p) if th_ref is None else th_ref
+        R0 = self.R0 * np.diag(np.diag(self.Q)) * (self.t[-1] - self.t[0]) if np.ndim(
+            self.R0) == 0 else self.R0
+        return OutputErrorCost(self.model, self.t, self.u, self.y, self.measured,
+                               Q=self.Q, R0=R0, Rbar=self.Rbar if Rbar is None else Rbar,
+                               theta_ref=th_ref, y0=self.y_smooth[:, 0, :],
+                               adjoint=self.adjoint, substeps=self.substeps)
+
+    def predict(self, theta, q0) -> np.ndarray:
+        """Model states (E, K, n) (NaN after leaving the valid region)."""
+        from shiftlab.integrate import simulate
+
+        return simulate(self.model, theta, q0, self.t, self.u, self.substeps).states
+
+
+def first_sample_states(model, theta, y_first, u_first, meas_idx, unmeas_idx):
+    """q0 (E, n): measured states from ``y_first``, unmeasured ones quasi-steady."""
+    E = y_first.shape[0]
+    q0 = np.zeros((E, model.n_states))
+    q0[:, meas_idx] = y_first
+    if not unmeas_idx:
+        return q0
+    th = jnp.asarray(theta, dtype=jnp.float64)
+    mi = {s: i for i, s in enumerate(model.state_names)}
+    for e in range(E):
+        q = q0[e].copy()
+        # fallback: Υp1, Υp2 = Υp (a state named like a measured one plus a suffix)
+        for i in unmeas_idx:
+            base = model.state_names[i].rsplit("_", 1)[0]
+            q[i] = q[mi[base]] if base in mi and mi[base] in meas_idx else 0.0
+        fb = q.copy()
+        try:
+            f = np.asarray(model.rhs(jnp.asarray(q), th, jnp.asarray(u_first[e])))[unmeas_idx]
+            A = np.asarray(jax.jacfwd(model.rhs)(jnp.asarray(q), th,
+                                                 jnp.asarray(u_first[e])))
+            A = A[np.ix_(unmeas_idx, unmeas_idx)]
+            if np.linalg.cond(A) < 1e8:
+                q[unmeas_idx] = q[unmeas_idx] - np.linalg.solve(A, f)
+            if not np.all(np.isfinite(q)) or np.max(np.abs(q[unmeas_idx])) > 50:
+                q = fb
+        except np.linalg.LinAlgError:
+            q = fb
+        q0[e] = q
+    return q0
+
+
+# --- predictions and their Jacobian (Gauss-Newton, covariance) -----------------------
+
+
+def _predict_fn(model, substeps, meas_idx):
+    step = make_step(model.rhs, substeps)
+
+    def f(theta, q0, u, h):
+        return forward_states(step, theta, q0, u, h)[..., list(meas_idx)]
+
+    return f
+
+
+_JAC_CACHE: dict = {}
+
+
+def output_jacobian(problem: IdentificationProblem, theta, q0, q0_free: bool = True):
+    """(ŷ (E,K,m), ∂ŷ/∂θ (E,K,m,p), ∂ŷ/∂q0 (E,K,m,n)) by forward-mode AD (jacfwd).
+
+    The q0 Jacobian is per shift (each shift's outputs depend only on its own q0).
+    """
+    key = (problem.model, problem.substeps, tuple(problem.meas_idx))
+    if key not in _JAC_CACHE:
+        f = _predict_fn(*key)
+
+        def single(theta, q0, u, h):  # one experiment
+            return f(theta, q0[None], u[None], h)[0]
+
+        def all_(theta, q0, u, h):
+            y = jax.vmap(single, in_axes=(None, 0, 0, None))(theta, q0, u, h)
+            jt = jax.vmap(jax.jacfwd(single, 0), in_axes=(None, 0, 0, None))(theta, q0, u, h)
+            jq = jax.vmap(jax.jacfwd(single, 1), in_axes=(None, 0, 0, None))(theta, q0, u, h)
+            return y, jt, jq
+
+        _JAC_CACHE[key] = jax.jit(all_)
+    fn = _JAC_CACHE[key]
+    y, jt, jq = fn(jnp.asarray(theta, jnp.float64), jnp.asarray(q0, jnp.float64),
+                   jnp.asarray(problem.u), jnp.asarray(np.diff(problem.t)))
+    return np.asarray(y), np.asarray(jt), np.asarray(jq)

@@ -1,0 +1,154 @@
+"""FitResult: everything an identification produced, saved as JSON + ``.npz`` arrays."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from shiftlab.errors import DataError
+
+#: arrays stored in the .npz next to result.json (not in the JSON)
+ARRAY_FIELDS = ("theta_array", "q0_array", "cost_history", "grad_norm_history",
+                "covariance", "correlation", "train_states", "validate_states", "t")
+
+
+def _clean(o):
+    """JSON-safe: numpy -> python, non-finite floats -> None."""
+    if isinstance(o, dict):
+        return {str(k): _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _clean(o.tolist())
+    if isinstance(o, (np.floating, float)):
+        v = float(o)
+        return v if math.isfinite(v) else None
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    return o
+
+
+@dataclass
+class FitResult:
+    """Result of :func:`shiftlab.identify.fit`.
+
+    theta: name -> value; q0: shift name -> {state: value}; fit: {"train"|"validate":
+    {shift: {channel: NRMSE %}}}; metrics: same nesting with fit, rmse (physical unit),
+    residual whiteness; ci: name -> [lo, hi] (95 %); std: name -> σ; poorly_identifiable:
+    names; timings: seconds; status / message: optimizer outcome.
+    """
+
+    model: str
+    param_names: list[str]
+    theta: dict[str, float]
+    free: list[str]
+    state_names: list[str]
+    measured: list[str]
+    q0: dict[str, dict[str, float]]
+    cost: float
+    cost_start: float
+    grad_norm: float
+    iterations: int
+    nfev: int
+    status: str
+    message: str
+    optimizer: str
+    scales: dict
+    fit: dict
+    metrics: dict
+    ci: dict = field(default_factory=dict)
+    std: dict = field(default_factory=dict)
+    poorly_identifiable: list[str] = field(default_factory=list)
+    noise_std: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    timings: dict = field(default_factory=dict)
+    init: dict = field(default_factory=dict)
+    roles: dict = field(default_factory=dict)
+    train: list[str] = field(default_factory=list)
+    validate: list[str] = field(default_factory=list)
+    options: dict = field(default_factory=dict)
+    # arrays (.npz)
+    theta_array: np.ndarray | None = None
+    q0_array: np.ndarray | None = None
+    cost_history: np.ndarray | None = None
+    grad_norm_history: np.ndarray | None = None
+    covariance: np.ndarray | None = None
+    correlation: np.ndarray | None = None
+    train_states: np.ndarray | None = None
+    validate_states: np.ndarray | None = None
+    t: np.ndarray | None = None
+
+    @property
+    def success(self) -> bool:
+        return self.status in ("converged", "line_search_failed")
+
+    def theta_vector(self) -> np.ndarray:
+        return np.array([self.theta[k] for k in self.param_names])
+
+    def to_dict(self) -> dict:
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k not in ARRAY_FIELDS}
+        d["cost_history"] = self.cost_history
+        d["grad_norm_history"] = self.grad_norm_history
+        return _clean(d)
+
+    def save(self, folder, name: str = "result") -> Path:
+        """Write ``folder/result.json`` and ``folder/result.npz``; returns the JSON path."""
+        from shiftlab.cli.common import write_json_atomic
+
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        arrays = {k: np.asarray(getattr(self, k), float) for k in ARRAY_FIELDS
+                  if getattr(self, k) is not None}
+        np.savez(folder / f"{name}.npz", **arrays)
+        return write_json_atomic(folder / f"{name}.json", self.to_dict())
+
+    @classmethod
+    def load(cls, path) -> FitResult:
+        """Load from ``result.json`` (or a folder holding it); arrays from the .npz."""
+        path = Path(path)
+        if path.is_dir():
+            path = path / "result.json"
+        try:
+            d = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise DataError(f"{path}: no fit result there; check the path") from None
+        except json.JSONDecodeError as e:
+            raise DataError(f"{path}: not valid JSON ({e})") from None
+        fields = set(cls.__dataclass_fields__)
+        kw = {k: v for k, v in d.items() if k in fields and k not in ARRAY_FIELDS}
+        missing = [k for k in ("model", "param_names", "theta") if k not in kw]
+        if missing:
+            raise DataError(f"{path}: not a fit result (missing `{missing[0]}`)")
+        defaults = dict(free=[], state_names=[], measured=[], q0={}, cost=float("nan"),
+                        cost_start=float("nan"), grad_norm=float("nan"), iterations=0,
+                        nfev=0, status="unknown", message="", optimizer="", scales={},
+                        fit={}, metrics={})
+        for k, v in defaults.items():
+            kw.setdefault(k, v)
+        for k in ("cost", "cost_start", "grad_norm"):
+            kw[k] = float("nan") if kw[k] is None else kw[k]
+        r = cls(**kw)
+        npz = path.with_suffix(".npz")
+        if npz.exists():
+            with np.load(npz) as z:
+                for k in z.files:
+                    setattr(r, k, z[k])
+        return r
+
+    def to_frame(self):
+        """Parameters as a pandas DataFrame (value, std, 95 % CI, free)."""
+        import pandas as pd
+
+        rows = []
+        for k in self.param_names:
+            lo, hi = self.ci.get(k, [None, None])
+            rows.append({"parameter": k, "value": self.theta[k], "std": self.std.get(k),
+                         "ci_low": lo, "ci_high": hi, "free": k in self.free,
+                         "poorly_identifiable": k in self.poorly_identifiable})
+        return pd.DataFrame(rows).set_index("parameter")
