@@ -47,19 +47,86 @@ def _runs(labels: np.ndarray) -> list[tuple[int, int, int]]:
     return runs
 
 
+#: on-coming pressure [bar] whose upward crossing marks the fill start (= the command)
+FILL_START_BAR = 1.0
+#: how far before a located event the fill start is searched [s]
+FILL_LOOKBACK_S = 1.5
+
+
+def refine_by_pressure(log: Experiment, times, threshold_bar: float = FILL_START_BAR,
+                       lookback_s: float = FILL_LOOKBACK_S, keep_within_s: float = 0.0):
+    """Move each event time back to the on-coming clutch's fill start, when logged.
+
+    A logged ``gear`` is often the *actual* gear, which changes at synchronisation, not at
+    the command; the ratio rule estimates the command from typical phase times.  The
+    last upward crossing of ``threshold_bar`` by the on-coming pressure command (else the
+    measured pressure, 10 Hz-smoothed) in ``[t - lookback_s, t]`` is the command.  An
+    event already within ``keep_within_s`` of that crossing is kept as it is (a gear
+    channel that reports the commanded gear is exact; smoothing would only blur it).
+    """
+    col = next((c for c in ("oncoming_pressure_cmd_bar", "oncoming_pressure_bar") if c in log),
+               None)
+    if col is None:
+        return np.asarray(times, dtype=float), False
+    t, p = log.time, np.asarray(log[col], dtype=float)
+    if col == "oncoming_pressure_bar" and t.size > 12:
+        from scipy.signal import butter, sosfiltfilt
+
+        fs = 1.0 / np.median(np.diff(t))
+        if fs > 25.0:
+            p = sosfiltfilt(butter(2, 10.0, fs=fs, output="sos"), p)
+    up = np.flatnonzero((p[:-1] < threshold_bar) & (p[1:] >= threshold_bar)) + 1
+    out, moved = [], False
+    for te in np.asarray(times, dtype=float):
+        cand = up[(t[up] <= te + 1e-9) & (t[up] >= te - lookback_s)]
+        if cand.size:
+            k = cand[-1]
+            # interpolate the crossing between samples k-1 and k
+            a, b = p[k - 1], p[k]
+            frac = (threshold_bar - a) / (b - a) if b != a else 0.0
+            tc = t[k - 1] + frac * (t[k] - t[k - 1])
+            if te - tc > keep_within_s:
+                out.append(tc)
+                moved = True
+            else:
+                out.append(te)
+        else:
+            out.append(te)
+    return np.asarray(out), moved
+
+
 def detect_upshifts(log: Experiment, from_gear: int = 1, to_gear: int = 2, *,
                     gear_ratios=GEAR_RATIOS, ratio_tol: float = 0.03,
                     min_dwell_s: float = 0.1, min_propshaft_rpm: float = 100.0,
                     ratio_delay_s: float = RATIO_DELAY_S,
-                    use_gear: bool | None = None) -> tuple[np.ndarray, str]:
-    """Command times [s] of the ``from_gear`` -> ``to_gear`` shifts and the method used."""
+                    use_gear: bool | None = None,
+                    use_pressure: bool = True) -> tuple[np.ndarray, str]:
+    """Command times [s] of the ``from_gear`` -> ``to_gear`` shifts and the method used.
+
+    Events are located from the gear channel or the speed ratio, then refined to the
+    on-coming fill start when a pressure is logged (:func:`refine_by_pressure`).
+    """
+    times, how = _locate_upshifts(log, from_gear, to_gear, gear_ratios=gear_ratios,
+                                  ratio_tol=ratio_tol, min_dwell_s=min_dwell_s,
+                                  min_propshaft_rpm=min_propshaft_rpm,
+                                  ratio_delay_s=ratio_delay_s, use_gear=use_gear)
+    if use_pressure and times.size:
+        keep = 0.05 if how == "gear" else 0.0
+        times, moved = refine_by_pressure(log, times, keep_within_s=keep)
+        if moved:
+            how += "+pressure"
+    return times, how
+
+
+def _locate_upshifts(log, from_gear, to_gear, *, gear_ratios, ratio_tol, min_dwell_s,
+                     min_propshaft_rpm, ratio_delay_s, use_gear):
     t = log.time
     if use_gear is None:
         use_gear = "gear" in log
     if use_gear:
         g = np.rint(log["gear"])
         hit = np.flatnonzero((g[:-1] == from_gear) & (g[1:] == to_gear)) + 1
-        return t[hit], "gear"
+        return t[hit].astype(float), "gear"
     log.require(("turbine_speed_rpm", "propshaft_speed_rpm"))
     for gear in (from_gear, to_gear):
         if not 1 <= gear <= len(gear_ratios):
