@@ -1,0 +1,213 @@
+"""Distributed ensemble cost (issue 8): Dask shards vs the single-process cost.
+
+A LocalCluster with 2 worker processes (1 thread each) reads Parquet shift files of the
+truth plant; its gradient must equal the single-process OutputErrorCost to 1e-12
+relative, an identification on it must reach the same θ, and a worker killed while an
+iteration is in flight must not change the result.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import numpy as np
+import pytest
+
+import shiftlab  # noqa: F401
+from shiftlab.data import read_experiments, write_experiment
+from shiftlab.distributed import (
+    DaskBackend,
+    IncompleteReduction,
+    LocalBackend,
+    LocalExecutor,
+    make_backend,
+    parse_scheduler,
+)
+from shiftlab.distributed import shard as _shard
+from shiftlab.errors import ConfigError, DataError
+from shiftlab.identify import IdentificationProblem
+from shiftlab.models import TorqueConverter
+
+E = 8  # 4 shards of 2 on 2 workers: one shape, one compile per worker
+
+
+def rel(a, b):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300))
+
+
+@pytest.fixture(scope="module")
+def shift_dir(tmp_path_factory):
+    from shiftlab.plant import ensemble
+
+    d = tmp_path_factory.mktemp("fleet")
+    for e in ensemble(E, seed=3, rate=100):
+        write_experiment(e, d / f"{e.name}.parquet")
+    return d
+
+
+@pytest.fixture(scope="module")
+def problem(shift_dir):
+    return IdentificationProblem(TorqueConverter(), read_experiments(shift_dir), Rbar=1e-2)
+
+
+@pytest.fixture(scope="module")
+def point(problem):
+    th = problem.model.nominal_theta() * 1.03
+    return th, problem.initial_states(th)
+
+
+@pytest.fixture(scope="module")
+def reference(problem, point):
+    cost = problem.cost(theta_ref=problem.model.nominal_theta())
+    return cost, cost.value_and_grad(*point)
+
+
+@pytest.fixture(scope="module")
+def backend():
+    with DaskBackend("local:2") as b:
+        yield b
+
+
+def build_like(backend, problem, sources):
+    """The distributed cost with exactly the problem's weights and prior."""
+    return backend.build(problem.model, sources, measured=problem.measured, t=problem.t,
+                         Q=problem.Q, R0=0.0, Rbar=problem.Rbar,
+                         theta_ref=problem.model.nominal_theta(),
+                         y0=problem.y_smooth[:, 0, :])
+
+
+# --- no cluster ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("bad", ["", "local", "local:", "local:0", "local:-2", "local:x",
+                                 "local:2.5", "host", "tcp://host", "host:99999",
+                                 "tcp://a b:8786", "nope.json"])
+def test_malformed_scheduler_is_a_config_error(bad):
+    with pytest.raises(ConfigError, match="scheduler"):
+        make_backend(bad)
+
+
+def test_scheduler_values_parse():
+    assert parse_scheduler("local:3") == ("local", 3)
+    assert parse_scheduler("10.0.0.5:8786") == ("address", "tcp://10.0.0.5:8786")
+    assert parse_scheduler("tls://sched.example:8786")[1] == "tls://sched.example:8786"
+    assert isinstance(make_backend(None), LocalBackend)
+    b = make_backend("local:2")  # nothing starts before the first build
+    assert isinstance(b, DaskBackend) and b._client is None
+
+
+def test_local_backend_equals_output_error_cost(problem, point, reference, shift_dir):
+    _, (J, gt, gq) = reference
+    for src in (problem.experiments, shift_dir):  # in memory, or read from the files
+        c = build_like(LocalBackend(), problem, src)
+        J2, gt2, gq2 = c.value_and_grad(*point)
+        assert abs(J2 - J) <= 1e-13 * abs(J) and rel(gt2, gt) < 1e-13 and rel(gq2, gq) < 1e-13
+        assert c.value(*point) == pytest.approx(J, rel=1e-13)
+
+
+def test_auto_weights_from_files_match_the_problem(problem, shift_dir):
+    c = LocalBackend().build(problem.model, str(shift_dir / "*.parquet"))
+    assert c.n_experiments == E and c.names == problem.names
+    assert rel(c.data.Q, problem.Q) < 1e-14
+    assert rel(c.data.y0, problem.y_smooth[:, 0, :]) < 1e-14
+    th = problem.model.nominal_theta()
+    assert rel(c.initial_states(th), problem.initial_states(th)) < 1e-14
+
+
+def test_a_missing_shard_is_never_summed(problem, point):
+    c = build_like(LocalBackend(), problem, problem.experiments)
+
+    class Lossy(LocalExecutor):
+        def map(self, fn, theta, per_shard, star=False):
+            r = super().map(fn, theta, per_shard, star)
+            r[0].n -= 1  # a shard that silently dropped an experiment
+            return r
+
+    lossy = Lossy()
+    lossy.shards = c._ex.shards
+    c._ex = lossy
+    with pytest.raises(IncompleteReduction, match="expected"):
+        c.value_and_grad(*point)
+
+
+def test_bad_grid_names_the_shift(problem, tmp_path):
+    from shiftlab.data import resample
+
+    exps = list(problem.experiments)
+    exps[2] = resample(exps[2], 50)
+    with pytest.raises(DataError, match=exps[2].name):
+        LocalBackend().build(problem.model, exps)
+
+
+# --- LocalCluster with 2 workers -------------------------------------------------------
+
+
+def test_dask_gradient_equals_single_process(backend, problem, point, reference, shift_dir):
+    _, (J, gt, gq) = reference
+    c = build_like(backend, problem, shift_dir)  # workers read their shards' files
+    assert c.n_shards == 4 and sum(c.counts) == E and c.names == problem.names
+    J2, gt2, gq2 = c.value_and_grad(*point)
+    assert abs(J2 - J) <= 1e-12 * abs(J)
+    assert rel(gt2, gt) < 1e-12 and rel(gq2, gq) < 1e-12
+    assert c.value(*point) == pytest.approx(J, rel=1e-12)
+    t = c.last_timing
+    assert t["shards"] == 4 and t["wall_s"] >= t["compute_max_s"]
+    # a second build with another prior reuses the shards on the workers
+    c2 = backend.build(problem.model, shift_dir, measured=problem.measured, t=problem.t,
+                       Q=problem.Q, R0=0.0, Rbar=0.0, y0=problem.y_smooth[:, 0, :])
+    assert c2._ex is c._ex
+
+
+def test_identification_reaches_the_same_theta(backend, problem, shift_dir):
+    from shiftlab.identify.fit import Variables
+    from shiftlab.identify.optimizers import LBFGSB
+
+    th0 = problem.model.nominal_theta()
+    q0s = problem.initial_states(th0)
+    out = []
+    for cost in (problem.cost(theta_ref=th0), build_like(backend, problem, shift_dir)):
+        v = Variables(problem, th0, q0s, cost)
+        r = LBFGSB(max_iter=6).minimize(v.fun, v.fun_grad, v.pack(th0, q0s),
+                                        bounds=v.bounds())
+        out.append((v.unpack(r.x)[0], r.fun, r.nit))
+    (th_a, f_a, n_a), (th_b, f_b, n_b) = out
+    assert n_a == n_b and n_a >= 3
+    assert f_a < problem.cost(theta_ref=th0).value(th0, q0s)
+    assert rel(th_b, th_a) < 1e-9 and f_b == pytest.approx(f_a, rel=1e-10)
+
+
+def _kill_one_worker_mid_iteration(client):
+    """The next iteration task on one worker calls os._exit: it dies holding shards."""
+    w = sorted(client.scheduler_info()["workers"])[0]
+    client.run(_shard.set_fault, functools.partial(os._exit, 1), workers=[w])
+    return w
+
+
+def test_worker_killed_mid_iteration_still_exact(backend, problem, point, reference,
+                                                 shift_dir):
+    _, (J, gt, gq) = reference
+    c = build_like(backend, problem, shift_dir)
+    c.value_and_grad(*point)
+    dead = _kill_one_worker_mid_iteration(backend.client)
+    J2, gt2, gq2 = c.value_and_grad(*point)  # lost shards recomputed from their files
+    assert dead not in backend.client.scheduler_info()["workers"]
+    assert abs(J2 - J) <= 1e-12 * abs(J) and rel(gt2, gt) < 1e-12 and rel(gq2, gq) < 1e-12
+
+
+@pytest.mark.slow
+def test_killed_worker_error_triggers_resubmission(problem, point, reference, shift_dir):
+    """With allowed-failures=0 the scheduler gives up on the task (KilledWorker): the
+    backend resubmits the lost shards from their file lists and redoes the iteration."""
+    import dask
+
+    _, (J, gt, gq) = reference
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}), \
+            DaskBackend("local:2") as b:
+        c = build_like(b, problem, shift_dir)
+        c.value_and_grad(*point)
+        _kill_one_worker_mid_iteration(b.client)
+        J2, gt2, gq2 = c.value_and_grad(*point)
+        assert c.recoveries >= 1 and c.last_timing["recoveries"] >= 1
+    assert abs(J2 - J) <= 1e-12 * abs(J) and rel(gt2, gt) < 1e-12 and rel(gq2, gq) < 1e-12
