@@ -109,7 +109,7 @@ def main(quick=False):
     from shiftlab.identify import start_point
     th0, _ = start_point(prob)
     w_sp, J_sp, x_sp, nf = scipy_fit(prob, th0, prob.initial_states(th0),
-                                     40 if quick else 400)
+                                     3 if quick else 20)
     rows.append(("2. Fig. 2 TC (10 plant shifts)", w_ours, r.cost, float("nan"), w_sp, J_sp,
                  float("nan"), nf))
     print(f"{'case':34s} {'shiftlab s':>10s} {'J':>10s} {'max rel err':>11s} | "
