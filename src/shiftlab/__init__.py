@@ -15,7 +15,6 @@ from shiftlab.adjoint import (  # noqa: E402
     check_gradient,
 )
 from shiftlab.data import Experiment, Scales  # noqa: E402
-from shiftlab.integrate import SimulationResult, simulate  # noqa: E402
 from shiftlab.errors import (  # noqa: E402
     ConfigError,
     DataError,
@@ -23,6 +22,7 @@ from shiftlab.errors import (  # noqa: E402
     ShiftlabError,
     SimulationError,
 )
+from shiftlab.integrate import SimulationResult, simulate  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -47,6 +47,10 @@ __all__ = [
 _LAZY = {
     "IdentificationProblem": "shiftlab.identify",
     "FitResult": "shiftlab.identify",
+    "IdentifyOptions": "shiftlab.identify",
+    "fit": "shiftlab.identify",
+    "ControlOptions": "shiftlab.control.problem",
+    "optimize_control": "shiftlab.control.optimize",
     "ShiftControlProblem": "shiftlab.control.problem",
     "ControlResult": "shiftlab.control.optimize",
 }

@@ -25,7 +25,7 @@ def _register():
     from shiftlab.cli import plant_cmd
 
     app.command("plant")(plant_cmd.plant)
-    for mod in ("identify_cmd", "control_cmd", "product_cmd"):
+    for mod in ("import_cmd", "identify_cmd", "control_cmd", "product_cmd"):
         try:
             m = __import__(f"shiftlab.cli.{mod}", fromlist=["register"])
         except ModuleNotFoundError as e:

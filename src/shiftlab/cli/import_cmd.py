@@ -1,0 +1,65 @@
+"""``shiftlab import``: user logs (CSV, Parquet, MDF4) -> canonical shift files.
+
+Channel names are mapped and units converted (``[data]`` section of the config, plus
+built-in aliases), channels are resampled onto one grid with anti-alias filtering, and
+long drive logs are cut into 1-2 upshift events (``--segment``) with a window before and
+after each shift command.  The canonical files are what ``identify`` and ``optimize`` read.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from shiftlab.cli.common import emit, handle_errors, prepare_out
+
+
+@handle_errors
+def import_logs(
+    files: list[Path] = typer.Argument(..., help="log files, folders or glob patterns"),
+    out: Path = typer.Option(..., "--out", help="output folder for canonical shift files"),
+    config: Path = typer.Option(None, "--config", help="TOML config ([data] section)"),
+    segment: bool = typer.Option(None, "--segment/--no-segment",
+                                 help="cut 1-2 upshifts out of long logs"),
+    before: float = typer.Option(None, "--before", help="window before the command [s]"),
+    after: float = typer.Option(None, "--after", help="window after the command [s]"),
+    rate: float = typer.Option(None, "--rate", help="resampling rate [Hz]"),
+    format: str = typer.Option("csv", "--format", help="csv or parquet"),
+    force: bool = typer.Option(False, "--force", help="overwrite existing files"),
+    json_out: bool = typer.Option(False, "--json", help="print a JSON summary"),
+):
+    """Convert logs to canonical shift files (one shift per file + JSON sidecar)."""
+    import dataclasses
+
+    from shiftlab.config import load_config
+    from shiftlab.data import load_shift_files, segment_upshifts, write_experiment
+    from shiftlab.errors import ConfigError, DataError
+
+    if format not in ("csv", "parquet"):
+        raise ConfigError(f"--format must be `csv` or `parquet`, got `{format}`")
+    opts = load_config(config).data
+    over = {k: v for k, v in (("segment", segment), ("before_s", before), ("after_s", after),
+                              ("rate_hz", rate)) if v is not None}
+    opts = dataclasses.replace(opts, **over)
+    logs = load_shift_files([str(f) for f in files], opts.channel_map_object(), opts.rate_hz)
+    shifts = []
+    for log in logs:
+        if opts.segment:
+            found = segment_upshifts(log, before=opts.before_s, after=opts.after_s)
+            if not found:
+                raise DataError(f"{log.metadata.get('source', log.name)}: no 1-2 upshift "
+                                "found (no gear 1->2 change, no ratio change from 2.39 to "
+                                "1.45); check the channel map or pass --no-segment")
+            shifts += found
+        else:
+            shifts.append(log)
+    out = prepare_out(out, force)
+    written = [str(write_experiment(s, out / f"{s.name}.{format}", overwrite=force))
+               for s in shifts]
+    emit({"files": written, "shifts": len(written)}, json_out,
+         lambda: typer.echo(f"wrote {len(written)} shift file(s) to {out}"))
+
+
+def register(app: typer.Typer) -> None:
+    app.command("import")(import_logs)
