@@ -19,7 +19,10 @@ console = Console(stderr=True)
 
 def fail(message: str, code: int = 1):
     """Exit non-zero with one line naming what is wrong and the fix."""
-    console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    from rich.markup import escape
+
+    # escape: messages name TOML sections like `[identify]`, which rich would eat as markup
+    console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
 
@@ -79,6 +82,16 @@ def prepare_out(out: Path, force: bool, names=()) -> Path:
                 raise ShiftlabError(f"{out / n} already exists; pass --force to overwrite "
                                     "or choose another --out")
     return out
+
+
+def refuse_existing(paths, force: bool) -> None:
+    """Raise before writing anything if one of ``paths`` exists and ``force`` is off."""
+    if force:
+        return
+    for p in paths:
+        if Path(p).exists():
+            raise ShiftlabError(f"{p} already exists; pass --force to overwrite or choose "
+                                "another --out")
 
 
 def write_json_atomic(path: Path, payload: dict) -> Path:

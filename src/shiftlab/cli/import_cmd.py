@@ -12,7 +12,7 @@ from pathlib import Path
 
 import typer
 
-from shiftlab.cli.common import emit, handle_errors, prepare_out
+from shiftlab.cli.common import emit, handle_errors, prepare_out, refuse_existing
 
 
 @handle_errors
@@ -55,6 +55,7 @@ def import_logs(
         else:
             shifts.append(log)
     out = prepare_out(out, force)
+    refuse_existing([out / f"{s.name}.{format}" for s in shifts], force)
     written = [str(write_experiment(s, out / f"{s.name}.{format}", overwrite=force))
                for s in shifts]
     emit({"files": written, "shifts": len(written)}, json_out,

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from shiftlab.cli.common import emit, handle_errors, prepare_out
+from shiftlab.cli.common import emit, handle_errors, prepare_out, refuse_existing
 from shiftlab.errors import ConfigError
 
 
@@ -34,6 +34,7 @@ def plant(
         raise ConfigError(f"--rate must be positive [Hz], got {rate}")
     out = prepare_out(out, force)
     exps = ensemble(shifts, seed=seed, rate=rate)
+    refuse_existing([out / f"{e.name}.{format}" for e in exps], force)
     paths = []
     for exp in track(exps, description="writing shifts", disable=json_out, transient=True):
         paths.append(write_experiment(exp, out / f"{exp.name}.{format}", overwrite=force))

@@ -1,0 +1,94 @@
+"""End to end through the CLI on small data: plant -> import -> identify -> optimize ->
+evaluate -> report, plus config; every command's --json output parses."""
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from shiftlab.cli import app, expand_multi_value
+
+
+def run(*args, ok=True):
+    res = CliRunner().invoke(app, expand_multi_value([str(a) for a in args]))
+    if ok:
+        assert res.exit_code == 0, res.output
+    return res
+
+
+def test_expand_multi_value():
+    assert expand_multi_value(["identify", "--train", "a", "b", "--out", "o"]) == [
+        "identify", "--train", "a", "--train", "b", "--out", "o"]
+
+
+@pytest.mark.slow
+def test_whole_pipeline_through_the_cli(tmp_path):
+    data = tmp_path / "data"
+    r = run("plant", "--shifts", 3, "--seed", 4, "--out", data, "--json")
+    files = json.loads(r.stdout)["files"]
+    assert len(files) == 3
+
+    # a vendor-style MDF4 log of these shifts, imported and segmented
+    from shiftlab.data import read_experiment, write_mdf
+
+    e = read_experiment(files[0])
+    sig = {"EngSpeed": (e.time, e["engine_speed_rpm"], "rpm"),
+           "TransInputShaftSpeed": (e.time, e["turbine_speed_rpm"] * 0.10471975511965977,
+                                    "rad/s"),
+           "OutputShaftSpeed": (e.time, e["propshaft_speed_rpm"], "rpm"),
+           "PropShaftTorque": (e.time, e["propshaft_torque_Nm"], "Nm"),
+           "EngTorque": (e.time, e["engine_torque_Nm"], "Nm"),
+           "ClutchPressure_Offgoing": (e.time, e["offgoing_pressure_bar"] * 100, "kPa"),
+           "ClutchPressure_Oncoming": (e.time, e["oncoming_pressure_bar"] * 100, "kPa")}
+    log = write_mdf(sig, tmp_path / "log.mf4")
+    r = run("import", log, "--out", tmp_path / "imported", "--json")
+    assert json.loads(r.stdout)["shifts"] == 1
+    imp = read_experiment(json.loads(r.stdout)["files"][0])
+    assert abs(imp["turbine_speed_rpm"][5] - e["turbine_speed_rpm"][5]) < 1.0  # rad/s -> rpm
+
+    fit = tmp_path / "fit"
+    r = run("identify", "--model", "combined", "--train", files[0], "--validate", files[1],
+            "--out", fit, "--max-iter", 3, "--json")
+    res = json.loads((fit / "result.json").read_text())
+    for key in ("model", "theta", "fit", "cost", "iterations", "status", "scales"):
+        assert key in res
+    assert len(res["theta"]) == 38 and set(res["fit"]) >= {"train", "validate"}
+
+    cfg = tmp_path / "run.toml"
+    cfg.write_text("[control]\nmax_iter = 3\n")
+    ctrl = tmp_path / "ctrl"
+    run("optimize", "--fit", fit / "result.json", "--shift", files[0], "--out", ctrl,
+        "--config", cfg, "--json")
+    c = json.loads((ctrl / "control.json").read_text())
+    for key in ("cost_initial", "cost_final", "iterations", "status", "profiles"):
+        assert key in c
+
+    ev = tmp_path / "eval"
+    run("evaluate", "--control", ctrl / "control.json", "--shifts", 2, "--seed", 1, "--out", ev,
+        "--json")
+    e = json.loads((ev / "evaluation.json").read_text())
+    assert len(e["baseline"]["per_shift"]) == 2
+    for m in ("torque_dip_Nm", "peak_jerk_m_s3", "rms_jerk_m_s3", "vdv_m_s175",
+              "shift_time_s", "clutch_energy_J"):
+        assert m in e["baseline"]["mean"] and m in e["optimized"]["mean"]
+
+    r = run("report", tmp_path, "--json")
+    html = (tmp_path / "report.html").read_text()
+    assert "Identification" in html and "Evaluation on the plant" in html
+
+    # outputs are not overwritten without --force
+    r = run("plant", "--shifts", 1, "--out", data, ok=False)
+    assert r.exit_code != 0 and "--force" in r.output and "Traceback" not in r.output
+
+
+def test_config_example_validates_and_bad_config_is_one_line(tmp_path):
+    r = run("config", "--example")
+    f = tmp_path / "ex.toml"
+    f.write_text(r.stdout)
+    run("config", "--check", f)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[identify]\noptimiser = 'cg'\n")
+    r = run("config", "--check", bad, ok=False)
+    assert r.exit_code == 1
+    assert "unknown key `optimiser`" in r.output and "did you mean `optimizer`" in r.output
+    assert "Traceback" not in r.output
