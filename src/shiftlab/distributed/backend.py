@@ -108,10 +108,15 @@ class DaskExecutor:
         return self.client.submit(fn, *args, pure=False, **kw)
 
     def load(self, specs):
+        import warnings
+
         self.specs = list(specs)
         ws = self._workers()
-        self.raw = [self._submit(_shard.load_raw, s, worker=ws[i % len(ws)] if ws else None)
-                    for i, s in enumerate(self.specs)]
+        with warnings.catch_warnings():  # in-memory shards travel in the graph, on purpose:
+            warnings.filterwarnings("ignore", message=".*[Ll]arge graph")  # recomputable
+            self.raw = [self._submit(_shard.load_raw, s,
+                                     worker=ws[i % len(ws)] if ws else None)
+                        for i, s in enumerate(self.specs)]
 
     def raw_map(self, fn, *args):
         return self._gather([self._submit(fn, r, *args) for r in self.raw])

@@ -30,9 +30,10 @@ class EnsembleCost:
 
     Attributes: ``names`` (experiment order = row order of q0), ``counts`` (experiments
     per shard), ``t``, ``measured``, ``data`` (w, Q, R0, Rbar, theta_ref, y0 as in
-    OutputErrorCost.data, NumPy), ``last_timing`` of the latest evaluation (wall, worker
-    compute sum/max, overhead = wall − slowest shard), ``recoveries`` (iterations redone
-    after a lost worker).
+    OutputErrorCost.data, NumPy), ``last_timing`` of the latest evaluation (wall; worker
+    compute sum, slowest shard, critical path = the busiest worker's shards in sequence;
+    overhead = wall − critical path), ``recoveries`` (iterations redone after a lost
+    worker).
     """
 
     def __init__(self, executor, model, t, measured, names, counts, *, Q, R0, y0,
@@ -137,10 +138,14 @@ class EnsembleCost:
         wall = time.perf_counter() - t0
         self._check(res, fn is _shard.shard_value_and_grad)
         cs = [r.compute_s for r in res]
+        per_worker: dict = {}
+        for r in res:
+            per_worker[r.worker] = per_worker.get(r.worker, 0.0) + r.compute_s
+        crit = max(per_worker.values())
         self.last_timing = {"wall_s": wall, "compute_sum_s": float(sum(cs)),
-                            "compute_max_s": float(max(cs)),
-                            "overhead_s": max(wall - max(cs), 0.0), "shards": len(res),
-                            "recoveries": self.recoveries}
+                            "compute_max_s": float(max(cs)), "compute_critical_s": crit,
+                            "overhead_s": max(wall - crit, 0.0), "shards": len(res),
+                            "workers": len(per_worker), "recoveries": self.recoveries}
         return res
 
     def _check(self, res, grads: bool):

@@ -14,6 +14,7 @@ that the reduction saw every experiment exactly once.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -174,6 +175,7 @@ class ShardResult:
     g_theta: np.ndarray | None
     g_q0: np.ndarray | None
     compute_s: float
+    worker: int = 0  # process id: shards on one worker run one after another
 
 
 def shard_value_and_grad(shard: Shard, theta, q0) -> ShardResult:
@@ -183,7 +185,7 @@ def shard_value_and_grad(shard: Shard, theta, q0) -> ShardResult:
     t0 = time.perf_counter()
     J, gt, gq = shard.cost.value_and_grad(np.asarray(theta, float), np.asarray(q0, float))
     return ShardResult(shard.index, shard.n, float(J), np.asarray(gt), np.asarray(gq),
-                       time.perf_counter() - t0)
+                       time.perf_counter() - t0, os.getpid())
 
 
 def shard_value(shard: Shard, theta, q0) -> ShardResult:
@@ -192,7 +194,8 @@ def shard_value(shard: Shard, theta, q0) -> ShardResult:
         _fault()
     t0 = time.perf_counter()
     J = shard.cost.value(np.asarray(theta, float), np.asarray(q0, float))
-    return ShardResult(shard.index, shard.n, float(J), None, None, time.perf_counter() - t0)
+    return ShardResult(shard.index, shard.n, float(J), None, None, time.perf_counter() - t0,
+                       os.getpid())
 
 
 def shard_initial_states(shard: Shard, theta, meas_idx, unmeas_idx, u_first=None):
