@@ -86,7 +86,9 @@ def test_recovery_noise_free_tight(tc_clean):
             covariance=False)
     rel = np.abs(r.theta_vector() - th) / np.abs(th)
     assert rel.max() < 1e-4, dict(zip(m.param_names, rel, strict=True))
-    assert np.abs(r.q0_array - q0).max() < 1e-6
+    # states and the default per-shift engine-torque gain (truth: 1) are recovered
+    assert np.abs(r.q0_array[:, :2] - q0).max() < 1e-6
+    assert np.abs(r.q0_array[:, 2] - 1.0).max() < 1e-6
 
 
 def test_recovery_noisy_ci_coverage():
@@ -115,7 +117,7 @@ def test_optimizer_reduces_cost_and_returns_valid_point(tc_clean, opt):
     assert np.isfinite(r.cost) and r.cost < r.cost_start
     assert np.all(np.isfinite(r.theta_vector())) and np.all(np.isfinite(r.q0_array))
     # the returned point is a valid one and its cost is what is reported
-    assert prob.cost().value(r.theta_vector(), r.q0_array) == pytest.approx(r.cost, rel=1e-9)
+    assert prob.objective(r.theta_vector(), r.q0_array) == pytest.approx(r.cost, rel=1e-9)
     assert np.all(np.diff(r.cost_history) <= 1e-12 * r.cost_start)
 
 

@@ -28,8 +28,13 @@ def build_model(name: str):
 
 
 def identify_experiments(train, validate=(), options: IdentifyOptions | None = None,
-                         callback=None, theta0=None) -> FitResult:
-    """Fit ``options.model`` on Experiments ``train``, validate on ``validate``."""
+                         callback=None, theta0=None, checkpoint=None,
+                         resume=None) -> FitResult:
+    """Fit ``options.model`` on Experiments ``train``, validate on ``validate``.
+
+    checkpoint: a :class:`shiftlab.checkpoint.Checkpoint` written after every iteration;
+    resume: a state from ``Checkpoint.load()`` to continue from (same inputs/options).
+    """
     o = options or IdentifyOptions()
     model = build_model(o.model)
     bounds = {k: tuple(v) for k, v in o.bounds.items()}
@@ -37,16 +42,27 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
         model, train, measured=o.measured, scales=o.scales(),
         Q="auto" if o.weighting == "variance" else 1.0, weights=o.weights, R0=o.R0,
         Rbar=o.Rbar, fixed=o.fixed or None, bounds=bounds, estimate_q0=o.estimate_q0,
-        substeps=o.substeps, savgol_window=o.savgol_window)
+        substeps=o.substeps, savgol_window=o.savgol_window, nuisance=o.nuisance,
+        nuisance_weight=o.nuisance_weight, input_delay_s=o.input_delay_s or None)
+    from shiftlab.data.validate import check_excitation
+
+    for e, exp in enumerate(prob.experiments):  # a stuck channel: nothing to identify
+        check_excitation(prob.y[e], prob.measured, exp.metadata.get("source", exp.name))
     opt = make_optimizer(o.optimizer, max_iter=o.max_iter, gtol=o.gtol, ftol=o.ftol)
+    opt.checkpoint, opt.resume = checkpoint, resume
     return fit(prob, theta0=theta0, optimizer=opt, init=o.init, validate=list(validate),
                callback=callback, covariance=o.covariance,
                options=dataclasses.asdict(o))
 
 
 def identify_files(train, validate=(), out=None, options: IdentifyOptions | None = None,
-                   callback=None, force: bool = False) -> FitResult:
+                   callback=None, force: bool = False, checkpoint: bool = True,
+                   resume=None) -> FitResult:
     """Load shift files, fit, validate; write ``out/result.json`` (+ .npz) if ``out``.
+
+    With ``out`` and ``checkpoint``, ``out/checkpoint.{npz,json}`` is written atomically
+    after every iteration; ``resume`` (a folder holding one) continues that run - the
+    training files and options (except ``max_iter``) must be the same.
 
     ``fit`` in the result is keyed by file name: {"train": {file: {channel: NRMSE %}}}.
     """
@@ -66,7 +82,18 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
     names = [e.name for e in tr + va]
     if len(set(names)) != len(names):
         raise ConfigError("two input files share a file name; rename one of them")
-    res = identify_experiments(tr, va, options, callback)
+    ck, state = None, None
+    if out is not None and checkpoint or resume is not None:
+        from shiftlab.checkpoint import Checkpoint, fingerprint
+
+        o = dataclasses.asdict(options or IdentifyOptions())
+        o.pop("max_iter")  # resuming with a higher limit is fine
+        fp = fingerprint("identify", train, o)
+        if resume is not None:
+            state = Checkpoint(resume, fp).load()
+        if out is not None and checkpoint:
+            ck = Checkpoint(out, fp)
+    res = identify_experiments(tr, va, options, callback, checkpoint=ck, resume=state)
     res.train = [str(p) for p in train]
     res.validate = [str(p) for p in validate]
     if out is not None:

@@ -31,6 +31,25 @@ class Variables:
         self.s_theta = np.maximum(a, floor)
         self.qmask = problem.q0_mask.copy()
         self.nq = int(self.qmask.sum())
+        # per-shift gains (nuisance): log-prior on their q0 entries (if estimated)
+        gm = np.zeros_like(self.qmask)
+        gm[:, problem.gain_idx] = True
+        self.gmask = gm & self.qmask
+        self._gpos = np.flatnonzero(self.gmask[self.qmask])  # positions in zq
+        self._gc = (problem.nuisance_weight / problem.n_experiments
+                    / problem.nuisance_sigma ** 2)
+
+    def prior(self, q0):
+        """(½·c·Σ (log g)², d/d zq) of the gain prior (zeros without nuisance)."""
+        gz = np.zeros(self.nq)
+        if not self._gpos.size:
+            return 0.0, gz
+        g = np.asarray(q0, float)[self.gmask]
+        if np.any(g <= 0):
+            return np.inf, gz
+        lg = np.log(g)
+        gz[self._gpos] = self._gc * lg / g * Q0_SCALE
+        return 0.5 * self._gc * float(lg @ lg), gz
 
     @property
     def size(self) -> int:
@@ -58,13 +77,15 @@ class Variables:
         return lb, ub
 
     def fun(self, z):
-        return self.cost.value(*self.unpack(z))
+        th, q0 = self.unpack(z)
+        return self.cost.value(th, q0) + self.prior(q0)[0]
 
     def fun_grad(self, z):
         th, q0 = self.unpack(z)
         J, gt, gq = self.cost.value_and_grad(th, q0)
-        return J, np.concatenate([gt[self.fi] * self.s_theta[self.fi],
-                                  (gq * Q0_SCALE)[self.qmask]])
+        Jp, gp = self.prior(q0)
+        return J + Jp, np.concatenate([gt[self.fi] * self.s_theta[self.fi],
+                                       (gq * Q0_SCALE)[self.qmask] + gp])
 
     def residuals(self, z):
         """Weighted residual vector r (½‖r‖² = J) and its Jacobian wrt z."""
@@ -84,6 +105,14 @@ class Variables:
             Jq[e * K * m:(e + 1) * K * m, e * n:(e + 1) * n] = jqs[e].reshape(K * m, n)
         Jr = np.hstack([Jt, Jq[:, self.qmask.reshape(-1)]])
         rows_r, rows_J = [r], [Jr]
+        if self._gpos.size:
+            g = q0[self.gmask]
+            lg = np.log(np.maximum(g, 1e-300))
+            sc = np.sqrt(self._gc)
+            rows_r.append(sc * lg)
+            Jg = np.zeros((g.size, Jr.shape[1]))
+            Jg[np.arange(g.size), self.fi.size + self._gpos] = sc / g * Q0_SCALE
+            rows_J.append(Jg)
         Rbar = np.asarray(self.cost.data.Rbar)
         if np.any(Rbar):
             L = np.linalg.cholesky(Rbar + 1e-300 * np.eye(Rbar.shape[0]))
@@ -113,7 +142,8 @@ def start_point(problem: IdentificationProblem, init: str = "equation-error", th
     base = problem.model.nominal_theta() if theta0 is None else np.asarray(theta0, float)
     if init == "nominal" or theta0 is not None and init != "equation-error":
         return np.asarray(base, float), {"method": "given" if theta0 is not None else "nominal"}
-    th, info = equation_error(problem, theta_base=base)
+    th, info = equation_error(problem.without_nuisance() if problem.nuisance else problem,
+                              theta_base=base)
     info["method"] = "equation-error"
     cost = problem.cost()
     J = cost.value(th, problem.initial_states(th))
@@ -190,11 +220,13 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
                                                      problem.scales)
     vstates = None
     vnames = []
+    vq0 = None
     if validate:
-        vres = evaluate(model, theta, validate, problem.measured, problem.scales,
-                        problem.substeps, problem.savgol_window)
+        vres = validation(problem, theta, list(validate))
         metrics["validate"] = vres["metrics"]
-        vstates = vres["states"]
+        if "metrics_plain" in vres:
+            metrics["validate_plain"] = vres["metrics_plain"]
+        vstates, vq0 = vres["states"], vres["q0"]
         vnames = [e.name for e in validate]
     timings["validate_s"] = time.perf_counter() - t0
     # --- uncertainty
@@ -226,6 +258,7 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
         state_names=list(model.state_names), measured=list(problem.measured),
         q0={exp.name: dict(zip(model.state_names, map(float, q0[e]), strict=True))
             for e, exp in enumerate(problem.experiments)},
+        nuisance=_nuisance_info(problem, q0, vq0, vnames),
         cost=float(res.fun), cost_start=float(J0), grad_norm=float(np.linalg.norm(res.jac)),
         iterations=int(res.nit), nfev=int(res.nfev), status=res.status.value,
         message=res.message, optimizer=getattr(optimizer, "name", type(optimizer).__name__),
@@ -238,8 +271,63 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
         t=problem.t)
 
 
+def _nuisance_info(problem, q0, vq0, vnames) -> dict:
+    if not problem.nuisance:
+        return {}
+    gi = problem.gain_idx
+
+    def d(q, names):
+        return {n: dict(zip(problem.nuisance, map(float, q[i, gi]), strict=True))
+                for i, n in enumerate(names)}
+
+    from shiftlab.identify.nuisance import PROTOCOL
+
+    out = {"inputs": list(problem.nuisance), "weight": problem.nuisance_weight,
+           "sigma": problem.nuisance_sigma, "protocol": PROTOCOL,
+           "train": d(q0, problem.names)}
+    if vq0 is not None:
+        out["validate"] = d(vq0, vnames)
+    return out
+
+
 def _jsonable_info(info):
     return {k: (float(v) if isinstance(v, (np.floating, float)) else v) for k, v in info.items()}
+
+
+def validation(problem: IdentificationProblem, theta, experiments,
+               calibrate: bool = True) -> dict:
+    """Simulate held-out ``experiments`` with θ under ``problem``'s settings and score them.
+
+    Protocol: q0 by the first-sample rule; with nuisance gains, each shift's gain is
+    calibrated on its pre-command window only (t < 0,
+    :func:`shiftlab.identify.nuisance.calibrate_pre_window`), then the whole shift is
+    simulated.  Returns {"metrics", "states", "q0", "gains"} and, with nuisance,
+    "metrics_plain" / "states_plain" (gain = 1: the plain first-sample validation).
+    """
+    from shiftlab.identify.nuisance import calibrate_pre_window
+
+    vp = problem.with_experiments(experiments)
+    q0 = vp.initial_states(theta)
+
+    def score(q):
+        st = vp.predict(theta, q)
+        yh = st[..., vp.meas_idx]
+        return st, {e.name: channel_metrics(vp.y[i], yh[i], vp.measured, vp.scales)
+                    for i, e in enumerate(vp.experiments)}
+
+    st, met = score(q0)
+    out = {"metrics": met, "states": st, "q0": q0, "problem": vp}
+    if vp.gain_idx and calibrate:
+        gains, info = calibrate_pre_window(
+            vp.model, theta, q0, vp.t, vp.u, vp.y, np.diag(problem.Q),
+            weight=problem.nuisance_weight, sigma=problem.nuisance_sigma,
+            n_train=problem.n_experiments, substeps=vp.substeps, meas_idx=vp.meas_idx)
+        q1 = q0.copy()
+        q1[:, vp.gain_idx] = gains
+        st1, met1 = score(q1)
+        out.update(metrics=met1, states=st1, q0=q1, metrics_plain=met, states_plain=st,
+                   gains=gains, calibration=info)
+    return out
 
 
 def evaluate(model, theta, experiments, measured=None, scales=None, substeps: int = 1,

@@ -61,6 +61,8 @@ def equation_error(problem: IdentificationProblem, theta_base=None, lam: float |
     here (default the model's nominal θ).  ``refine``: polish the torque path by an
     output-error fit of eq. (4) alone (its inputs are all measured; stage C below).
     """
+    if getattr(problem, "nuisance", ()):  # gains = 1: the fit runs on the base model
+        problem = problem.without_nuisance()
     model = problem.model
     p, n = model.n_params, model.n_states
     base = np.asarray(model.nominal_theta() if theta_base is None else theta_base, float)

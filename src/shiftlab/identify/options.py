@@ -23,6 +23,11 @@ class IdentifyOptions:
     init: ``equation-error`` (default) or ``nominal``.  fixed: parameter names held at their
     start value.  bounds: name -> [lo, hi].  estimate_q0: unmeasured (default), all or none:
     which states of each shift's q0 are estimated.
+    nuisance: inputs with a per-shift gain ("auto": engine_torque when >= 2 training
+    shifts; [] for none), estimated in training under a log-prior of weight
+    nuisance_weight and, for validation shifts, on their pre-command window only (see
+    :mod:`shiftlab.identify.nuisance`).  input_delay_s: engine-torque measurement delay
+    [s] compensated by advancing that input (0: none).
     """
 
     model: str = "torque-converter"
@@ -45,6 +50,9 @@ class IdentifyOptions:
     torque_Nm: float = 500.0
     clutch_gain_Nm_per_bar: float = 45.0
     covariance: bool = True
+    nuisance: list[str] | str = "auto"
+    nuisance_weight: float = 1e-3
+    input_delay_s: float = 0.0
 
     def __post_init__(self):
         if self.model not in MODEL_NAMES:
@@ -66,6 +74,9 @@ class IdentifyOptions:
             raise ConfigError(f"`substeps` must be >= 1, got {self.substeps}")
         if self.savgol_window < 5 or self.savgol_window % 2 == 0:
             raise ConfigError(f"`savgol_window` must be odd and >= 5, got {self.savgol_window}")
+        for k, v in self.weights.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
+                raise ConfigError(f"`weights.{k}` must be a number >= 0, got {v!r}")
         for k, v in self.bounds.items():
             if not (isinstance(v, (list, tuple)) and len(v) == 2):
                 raise ConfigError(f"`bounds.{k}` must be [lo, hi], got {v!r}")

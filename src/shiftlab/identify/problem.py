@@ -29,6 +29,13 @@ from shiftlab.adjoint import OutputErrorCost
 from shiftlab.data import Experiment, Scales
 from shiftlab.data.experiment import SIGNAL_SOURCES
 from shiftlab.errors import ConfigError, DataError, suggest
+from shiftlab.identify.nuisance import (
+    DEFAULT_NUISANCE,
+    NUISANCE_SIGMA,
+    InputGainModel,
+    base_model,
+    gain_prior,
+)
 from shiftlab.integrate import forward_states, make_step
 
 #: model inputs that are exogenous disturbances (ψ) rather than controls (φ)
@@ -71,13 +78,44 @@ class IdentificationProblem:
     / True (every state of every shift; with R0 = 0 this lets a model trade unstable
     dynamics for initial conditions: on plant data it fit training shifts and diverged
     on held-out ones), or "none" / False.
+    nuisance: inputs that get a per-shift gain (:mod:`shiftlab.identify.nuisance`);
+    "auto" (default): ``("engine_torque",)`` - the ECU torque-estimate bias - when
+    there are at least 2 shifts (on one shift a gain is pure θ scale), estimated with q0
+    under the prior ½·nuisance_weight/E·Σ (log g / nuisance_sigma)², which also fixes
+    Σ log g = 0 (the gain's mean is confounded with θ).  None / () for none.
+    input_delay_s: input name -> delay [s] of its measurement (a float means
+    ``engine_torque``); the input is advanced by it (u(t) := u_meas(t + d), last value
+    held), e.g. the ECU's 10 ms engine-torque delay.
     """
 
     def __init__(self, model, experiments: Sequence[Experiment], *, measured=None,
                  scales: Scales | None = None, Q="auto", weights: dict | None = None,
                  R0=0.0, Rbar=0.0, theta_ref=None, free=None, fixed=None, bounds=None,
                  estimate_q0="unmeasured", substeps: int = 1, adjoint=None,
-                 savgol_window: int = 11):
+                 savgol_window: int = 11, nuisance="auto", nuisance_weight: float = 1e-3,
+                 nuisance_sigma: float = NUISANCE_SIGMA, input_delay_s=None):
+        self._kw = dict(measured=measured, scales=scales, Q=Q, weights=weights, R0=R0,
+                        Rbar=Rbar, theta_ref=theta_ref, free=free, fixed=fixed,
+                        bounds=bounds, estimate_q0=estimate_q0, substeps=substeps,
+                        adjoint=adjoint, savgol_window=savgol_window,
+                        input_delay_s=input_delay_s)
+        model = base_model(model)
+        self.base_model = model
+        if isinstance(nuisance, str) and nuisance == "auto":
+            nuisance = (DEFAULT_NUISANCE if len(experiments) >= 2
+                        and set(DEFAULT_NUISANCE) <= set(model.input_names) else ())
+        elif isinstance(nuisance, str):
+            nuisance = (nuisance,)
+        self.nuisance = tuple(nuisance or ())
+        self.nuisance_weight = float(nuisance_weight)
+        self.nuisance_sigma = float(nuisance_sigma)
+        if self.nuisance:
+            for i in self.nuisance:
+                if i not in model.input_names:
+                    raise ConfigError(f"nuisance gain on unknown input `{i}`"
+                                      f"{suggest(i, model.input_names)}; inputs: "
+                                      f"{', '.join(model.input_names)}")
+            model = InputGainModel(model, self.nuisance)
         self.model = model
         self.experiments = list(experiments)
         if not self.experiments:
@@ -110,6 +148,14 @@ class IdentificationProblem:
         K = self.t.size
         self.u = np.stack([e.signals(model.input_names, self.scales)[:K]
                            for e in self.experiments])
+        if input_delay_s is not None and not isinstance(input_delay_s, dict):
+            input_delay_s = {"engine_torque": float(input_delay_s)}
+        self.input_delay_s = {k: float(v) for k, v in (input_delay_s or {}).items()}
+        for k, d in self.input_delay_s.items():
+            j = model.input_index([k])[0]
+            if d:
+                for e in range(len(self.experiments)):
+                    self.u[e, :, j] = np.interp(self.t + d, self.t, self.u[e, :, j])
         self.y = np.stack([e.signals(measured, self.scales)[:K] for e in self.experiments])
         for name, a in (("inputs", self.u), ("measurements", self.y)):
             if not np.all(np.isfinite(a)):
@@ -169,11 +215,14 @@ class IdentificationProblem:
                               f"'none', got {estimate_q0!r}")
         mode = {True: "all", False: "none"}.get(estimate_q0, estimate_q0)
         self.estimate_q0 = mode
+        self.gain_idx = model.gain_state_idx if self.nuisance else []
         qm = np.zeros((len(self.experiments), model.n_states), bool)
         if mode == "all":
             qm[:] = True
         elif mode == "unmeasured":
             qm[:, self.unmeas_idx] = True
+        else:
+            qm[:, self.gain_idx] = bool(self.nuisance)
         self.q0_mask = qm
         self.param_names = names
 
@@ -205,8 +254,23 @@ class IdentificationProblem:
         """q0 (E, n) by the first-sample rule (module docstring) at parameters ``theta``."""
         y_first = self.y_smooth[:, 0, :] if y_first is None else np.atleast_2d(y_first)
         u_first = self.u[:, 0, :] if u_first is None else np.atleast_2d(u_first)
-        return first_sample_states(self.model, theta, y_first, u_first, self.meas_idx,
-                                   self.unmeas_idx)
+        base = self.base_model
+        bi = [i for i in self.unmeas_idx if i not in self.gain_idx]
+        q = first_sample_states(base, theta, y_first, u_first, self.meas_idx, bi)
+        if not self.gain_idx:
+            return q
+        return np.hstack([q, np.ones((q.shape[0], len(self.gain_idx)))])
+
+    def without_nuisance(self) -> IdentificationProblem:
+        """The same problem (data, weights, delays) on the base model, no gains."""
+        return IdentificationProblem(self.base_model, self.experiments, nuisance=(),
+                                     **self._kw)
+
+    def with_experiments(self, experiments) -> IdentificationProblem:
+        """Same settings (model, nuisance, delays, weights rule) on other shifts."""
+        return IdentificationProblem(self.model, experiments, nuisance=self.nuisance,
+                                     nuisance_weight=self.nuisance_weight,
+                                     nuisance_sigma=self.nuisance_sigma, **self._kw)
 
     # --- costs ------------------------------------------------------------------------
     def cost(self, theta_ref=None, Rbar=None) -> OutputErrorCost:
@@ -220,6 +284,20 @@ class IdentificationProblem:
                                Q=self.Q, R0=R0, Rbar=self.Rbar if Rbar is None else Rbar,
                                theta_ref=th_ref, y0=self.y_smooth[:, 0, :],
                                adjoint=self.adjoint, substeps=self.substeps)
+
+    def nuisance_prior(self, q0) -> float:
+        """½·w/E·Σ (log g / σ)² of the shifts' gains in ``q0`` (0 without nuisance)."""
+        if not self.gain_idx or not self.q0_mask[:, self.gain_idx].any():
+            return 0.0
+        g = np.asarray(q0, float)[:, self.gain_idx]
+        if np.any(g <= 0):
+            return np.inf
+        return gain_prior(np.log(g), self.nuisance_weight, self.nuisance_sigma,
+                          self.n_experiments)[0]
+
+    def objective(self, theta, q0, **cost_kw) -> float:
+        """What :func:`fit` minimizes and reports as ``cost``: J + the gain prior."""
+        return float(self.cost(**cost_kw).value(theta, q0)) + self.nuisance_prior(q0)
 
     def predict(self, theta, q0) -> np.ndarray:
         """Model states (E, K, n) (NaN after leaving the valid region)."""

@@ -40,7 +40,8 @@ class FitResult:
 
     theta: name -> value; q0: shift name -> {state: value}; fit: {"train"|"validate":
     {shift: {channel: NRMSE %}}}; metrics: same nesting with fit, rmse (physical unit),
-    residual whiteness; ci: name -> [lo, hi] (95 %); std: name -> σ; poorly_identifiable:
+    residual whiteness (with nuisance gains also "validate_plain": the gain-1 first-sample
+    validation next to the pre-window-calibrated one in "validate"); ci: name -> [lo, hi] (95 %); std: name -> σ; poorly_identifiable:
     names; timings: seconds; status / message: optimizer outcome.
     """
 
@@ -73,6 +74,9 @@ class FitResult:
     train: list[str] = field(default_factory=list)
     validate: list[str] = field(default_factory=list)
     options: dict = field(default_factory=dict)
+    #: per-shift nuisance gains: {"inputs": [...], "protocol": str, "train": {shift:
+    #: {input: gain}}, "validate": {shift: {input: gain}}} (empty without nuisance)
+    nuisance: dict = field(default_factory=dict)
     # arrays (.npz)
     theta_array: np.ndarray | None = None
     q0_array: np.ndarray | None = None
