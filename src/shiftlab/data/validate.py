@@ -13,6 +13,8 @@ import pandas as pd
 from shiftlab.data.experiment import REQUIRED_COLUMNS, Experiment
 from shiftlab.errors import DataError, suggest
 
+#: a speed channel whose peak stays below this [rpm] is a dead sensor / wrong channel
+NEAR_ZERO_RPM = 50.0
 #: pressures below this [bar] are more than sensor noise (gauge pressure is >= 0)
 NEGATIVE_PRESSURE_TOL_BAR = 0.5
 
@@ -114,6 +116,59 @@ def check_time(t: np.ndarray, source: str, csv: bool = False) -> None:
         )
 
 
+#: a time step this many times the median step is a gap (a few lost samples are not)
+GAP_FACTOR = 3.0
+#: steps deviating from the median by more than this fraction count as another rate ...
+RATE_DEVIATION = 0.3
+#: ... and more than this share of such steps means mixed sampling rates (not jitter)
+MIXED_SHARE = 0.05
+
+
+def sampling_problem(t: np.ndarray, csv: bool = False) -> str | None:
+    """A gap or mixed sampling rates in a strictly increasing time axis (or None).
+
+    Identification and segmentation assume one sample rate; interpolating over a gap
+    would invent data, so both are reported (by :func:`plausibility`) with the row and
+    the fix.
+    """
+    d = np.diff(np.asarray(t, float))
+    if d.size < 2:
+        return None
+    med = float(np.median(d))
+    off = np.abs(d - med) > RATE_DEVIATION * med
+    if off.mean() > MIXED_SHARE:
+        r = int(np.argmax(off)) + 1
+        lo, hi = float(d.min()), float(d.max())
+        return (
+            f"`time_s` mixes sampling rates (steps from {lo:.6g} s to {hi:.6g} s, "
+            f"first off-rate step at {where(r, csv)}); resample the file to one rate "
+            "(shiftlab.data.resample) before loading"
+        )
+    big = d > GAP_FACTOR * med
+    if big.any():
+        r = int(np.argmax(big)) + 1
+        return (
+            f"`time_s` has a gap of {d[r - 1]:.6g} s before {where(r, csv)} "
+            f"(the step is {med:.6g} s elsewhere); cut the file at the gap or log the "
+            "missing samples"
+        )
+    return None
+
+
+def check_excitation(values: np.ndarray, names, source: str) -> None:
+    """DataError if a channel of ``values`` (K, m) never changes: nothing to identify."""
+    v = np.asarray(values, float)
+    ptp = np.ptp(v, axis=0)
+    flat = ptp <= 1e-12 * (np.abs(v).max(axis=0) + 1.0)
+    if np.any(flat):
+        bad = [n for n, f in zip(names, flat, strict=True) if f]
+        raise DataError(
+            f"{source}: {', '.join(f'`{b}`' for b in bad)} constant throughout, so there "
+            "is nothing to identify; train on shift files in which the measured channels "
+            "change (a recorded gear shift)"
+        )
+
+
 def check_table(df: pd.DataFrame, source: str, csv: bool = False, required=None) -> pd.DataFrame:
     """Structural checks of a canonical table; returns it as float64 columns."""
     check_rows(len(df), source)
@@ -141,13 +196,27 @@ def plausibility(exp: Experiment, csv: bool = False) -> list[str]:
     Flags: speeds declared rpm that look like rad/s or rev/s (engine peak below 600 rpm;
     turbine peak below engine peak / 5; propshaft peak below turbine peak / 4), speeds
     above 15000 rpm, pressures below -0.5 bar (more than sensor noise) or above 60 bar
-    (probably kPa or psi), torques above 20000 N*m, and a time step above 0.5 s
+    (probably kPa or psi), torques above 20000 N*m, a speed that stays near zero (dead
+    sensor), gaps and mixed sampling rates in ``time_s``, and a time step above 0.5 s
     (probably ms).
     """
     probs: list[str] = []
     peak = {c: float(np.max(np.abs(exp[c]))) for c in SPEED_COLUMNS if c in exp}
+    flagged = set()
+    # a speed that stays near zero through a shift is a dead / unplugged sensor (or the
+    # wrong channel), never a unit problem: say so first
+    for c in SPEED_COLUMNS:
+        p = peak.get(c)
+        if p is not None and p < NEAR_ZERO_RPM:
+            flagged.add(c)
+            probs.append(
+                f"`{c}` stays near zero (peak {p:.4g} rpm) through the whole file; the "
+                "sensor is dead, unplugged or mapped to the wrong channel: fix the channel "
+                "mapping or drop the file"
+            )
     eng = peak.get("engine_speed_rpm")
-    if eng is not None and 0.0 < eng < 600.0:
+    if eng is not None and "engine_speed_rpm" not in flagged and 0.0 < eng < 600.0:
+        flagged.add("engine_speed_rpm")
         probs.append(
             f"`engine_speed_rpm` never exceeds {eng:.4g} rpm, below idle; the values look "
             f"like {_probable_speed_unit(eng)}: declare the unit in a ChannelMap or convert"
@@ -157,10 +226,10 @@ def plausibility(exp: Experiment, csv: bool = False) -> list[str]:
     # in any forward gear (rad/s would give >= 6.5)
     refs = (("turbine_speed_rpm", "engine_speed_rpm", 5.0),
             ("propshaft_speed_rpm", "turbine_speed_rpm", 4.0))
-    flagged = set(c for c in ("engine_speed_rpm",) if probs)
     for c, ref, lim in refs:
         p, q = peak.get(c), peak.get(ref)
-        if p is None or q is None or ref in flagged or q < 600.0 or not 0.0 < p < 600.0:
+        if (p is None or q is None or c in flagged or ref in flagged or q < 600.0
+                or not 0.0 < p < 600.0):
             continue
         if q / p > lim:
             flagged.add(c)
@@ -193,6 +262,9 @@ def plausibility(exp: Experiment, csv: bool = False) -> list[str]:
     for c in TORQUE_COLUMNS:
         if c in exp and float(np.max(np.abs(exp[c]))) > 20000.0:
             probs.append(f"`{c}` exceeds 20000 N*m; check its unit (N*m expected)")
+    samp = sampling_problem(exp.time, csv)
+    if samp:
+        probs.append(samp)
     if exp.time.size > 1 and exp.dt > 0.5:
         probs.append(
             f"`time_s` steps by {exp.dt:.4g} s; a shift log is sampled at 10 Hz or faster, "

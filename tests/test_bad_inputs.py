@@ -1,0 +1,372 @@
+"""Bad inputs get one clear line, never a traceback, never a (partial) result.
+
+Every case builds one broken input (data file, config, fit/control JSON, run folder)
+from a good plant shift, then runs it twice:
+
+* through the CLI (``typer`` CliRunner, in process): exit code != 0, exactly one line on
+  stderr starting with ``error:``, naming the file / channel / row / key and a fix,
+  no ``Traceback``, nothing written into ``--out``;
+* through the API (``identify_files``, ``load_config``, ``optimize_files``, ...): a
+  :class:`~shiftlab.errors.ShiftlabError` whose message carries the same words.
+
+One subprocess case at the end checks the real console script (stderr, exit code).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from shiftlab.cli import app
+from shiftlab.errors import ShiftlabError
+
+
+@pytest.fixture(scope="module")
+def good(tmp_path_factory) -> Path:
+    """One canonical plant shift (CSV, 100 Hz) without sidecar."""
+    from shiftlab.data import write_experiment
+    from shiftlab.plant import ensemble
+
+    d = tmp_path_factory.mktemp("good")
+    exp = ensemble(1, seed=0)[0]
+    p = write_experiment(exp, d / "shift.csv")
+    Path(str(p) + ".json").unlink()
+    return p
+
+
+def _frame(good: Path) -> pd.DataFrame:
+    return pd.read_csv(good, float_precision="round_trip")
+
+
+@dataclass
+class Case:
+    name: str
+    kind: str  # identify | config | optimize | evaluate | report
+    build: object  # (tmp, good) -> path of the bad input
+    needles: tuple  # every one must appear in the message (case-insensitive)
+    extra: list = field(default_factory=list)  # extra CLI args
+
+
+def csv_case(name, edit, needles, fname="bad.csv"):
+    """A CSV built by ``edit(df) -> df | str`` (a str is written verbatim)."""
+
+    def build(tmp, good):
+        p = tmp / fname
+        r = edit(_frame(good))
+        if isinstance(r, str):
+            p.write_text(r)
+        else:
+            r.to_csv(p, index=False, float_format="%.17g")
+        return p
+
+    return Case(name, "identify", build, needles)
+
+
+def _set(col, rows, value):
+    def edit(df):
+        df[col] = df[col].astype(object) if isinstance(value, str) else df[col].astype(float)
+        df.loc[rows, col] = value
+        return df
+    return edit
+
+
+def _time_edit(fn):
+    def edit(df):
+        t = df["time_s"].to_numpy().copy()
+        df["time_s"] = fn(t)
+        return df
+    return edit
+
+
+def _dup(t):
+    t[40] = t[39]
+    return t
+
+
+def _backwards(t):
+    t[50], t[51] = t[51], t[50]
+    return t
+
+
+def _gap(t):
+    t[60:] += 0.5
+    return t
+
+
+def _mixed(t):
+    # first half at 100 Hz, second half at 1 kHz
+    k = t.size // 2
+    t[k:] = t[k - 1] + 0.001 * np.arange(1, t.size - k + 1)
+    return t
+
+
+def _drop(col):
+    return lambda df: df.drop(columns=[col])
+
+
+def _rename(a, b):
+    return lambda df: df.rename(columns={a: b})
+
+
+def _constant(df):
+    for c in df.columns:
+        if c != "time_s":
+            df[c] = float(df[c].iloc[0])
+    return df
+
+
+def _radps(df):
+    for c in ("engine_speed_rpm", "turbine_speed_rpm", "propshaft_speed_rpm"):
+        df[c] = df[c] * 2 * np.pi / 60
+    return df
+
+
+def _truncated(fmt):
+    def build(tmp, good):
+        from shiftlab.data import read_experiment, write_experiment
+        from shiftlab.data.mdf import write_mdf
+
+        exp = read_experiment(good)
+        if fmt == "parquet":
+            p = write_experiment(exp, tmp / "full.parquet")
+        else:
+            p = write_mdf(exp, tmp / "full.mf4")
+        data = Path(p).read_bytes()
+        q = tmp / f"bad.{'parquet' if fmt == 'parquet' else 'mf4'}"
+        q.write_bytes(data[: len(data) // 2])
+        return q
+
+    return Case(f"truncated {fmt}", "identify", build, ("bad.", "truncated|corrupt"))
+
+
+def toml_case(name, text, needles, kind="config"):
+    def build(tmp, good):
+        p = tmp / "bad.toml"
+        p.write_text(text)
+        return p
+
+    return Case(name, kind, build, needles)
+
+
+def _fit_json(text):
+    def build(tmp, good):
+        p = tmp / "result.json"
+        p.write_text(text)
+        return p
+    return build
+
+
+def _control_json(text):
+    def build(tmp, good):
+        p = tmp / "control.json"
+        p.write_text(text)
+        return p
+    return build
+
+
+CASES = [
+    csv_case("empty file", lambda df: "", ("bad.csv", "empty")),
+    csv_case("header only", lambda df: ",".join(df.columns) + "\n", ("bad.csv", "no data rows")),
+    csv_case("one sample", lambda df: df.iloc[:1], ("bad.csv", "only 1 sample")),
+    csv_case("missing required channel", _drop("turbine_speed_rpm"),
+             ("bad.csv", "turbine_speed_rpm", "required")),
+    csv_case("misspelled channel", _rename("turbine_speed_rpm", "turbine_sped_rpm"),
+             ("bad.csv", "turbine_speed_rpm", "did you mean", "turbine_sped_rpm")),
+    csv_case("NaN run", _set("engine_speed_rpm", slice(30, 35), np.nan),
+             ("bad.csv", "engine_speed_rpm", "rows 30-35", "nan")),
+    csv_case("inf run", _set("engine_torque_Nm", slice(70, 71), np.inf),
+             ("bad.csv", "engine_torque_Nm", "rows 70-71", "infinite")),
+    csv_case("non-monotonic time", _time_edit(_backwards),
+             ("bad.csv", "time_s", "row 51", "sort")),
+    csv_case("duplicated timestamp", _time_edit(_dup),
+             ("bad.csv", "time_s", "row 40", "repeats", "duplicated")),
+    csv_case("gap in time", _time_edit(_gap), ("bad.csv", "time_s", "gap", "row 60")),
+    csv_case("mixed sampling rates", _time_edit(_mixed),
+             ("bad.csv", "time_s", "sampling", "resample")),
+    csv_case("rad/s declared as rpm", _radps, ("bad.csv", "engine_speed_rpm", "rad/s")),
+    csv_case("turbine speed zero", _set("turbine_speed_rpm", slice(None), 0.0),
+             ("bad.csv", "turbine_speed_rpm", "zero", "sensor")),
+    csv_case("turbine speed near zero", _set("turbine_speed_rpm", slice(None), 3.0),
+             ("bad.csv", "turbine_speed_rpm", "zero", "sensor")),
+    csv_case("negative pressure", _set("oncoming_pressure_bar", slice(20, 25), -3.0),
+             ("bad.csv", "oncoming_pressure_bar", "row 20", "negative")),
+    csv_case("constant signals", _constant, ("bad.csv", "constant", "nothing to identify")),
+    csv_case("text in a numeric column", _set("propshaft_torque_Nm", 17, "12,5"),
+             ("bad.csv", "propshaft_torque_Nm", "row 17", "'12,5'", "number")),
+    csv_case("gigantic value", _set("engine_speed_rpm", 44, 1e300),
+             ("bad.csv", "engine_speed_rpm", "unit")),
+    csv_case("gigantic torque", _set("engine_torque_Nm", 44, 3e12),
+             ("bad.csv", "engine_torque_Nm", "unit")),
+    csv_case("time in ms", _time_edit(lambda t: t * 1000), ("bad.csv", "time_s", "ms")),
+    csv_case("not a shift file suffix", lambda df: df, ("bad.txt", "unsupported"),
+             fname="bad.txt"),
+    _truncated("parquet"),
+    _truncated("mdf4"),
+    toml_case("config unknown key", "[identify]\nmax_iters = 5\n",
+              ("bad.toml", "[identify]", "max_iters", "did you mean", "max_iter")),
+    toml_case("config unknown section", "[identfy]\nmax_iter = 5\n",
+              ("bad.toml", "identfy", "identify")),
+    toml_case("config wrong type", "[identify]\nmax_iter = \"ten\"\n",
+              ("bad.toml", "max_iter", "int", "'ten'")),
+    toml_case("config out-of-range control weight", "[control]\nQ = [1.0, -0.3, 3.0, 0, 0]\n",
+              ("bad.toml", "[control]", "Q", "non-negative")),
+    toml_case("config negative identify weight",
+              "[identify]\nweights = { engine_speed = -1.0 }\n",
+              ("bad.toml", "weights.engine_speed", ">= 0")),
+    toml_case("config invalid TOML", "[identify\nmax_iter = 5\n", ("bad.toml", "invalid toml")),
+    toml_case("config unknown optimizer", "[identify]\noptimizer = \"newton\"\n",
+              ("bad.toml", "optimizer", "gauss-newton")),
+    toml_case("unknown parameter (fixed)", "[identify]\nfixed = [\"theta99\"]\n",
+              ("theta99", "theta"), kind="identify-config"),
+    toml_case("unknown parameter (bounds)", "[identify]\nbounds = { thetaa1 = [0, 1] }\n",
+              ("thetaa1", "theta1"), kind="identify-config"),
+    toml_case("weight for an unknown channel", "[identify]\nweights = { engine_sped = 2.0 }\n",
+              ("engine_sped", "engine_speed"), kind="identify-config"),
+    Case("unknown model", "identify-model", lambda tmp, good: good,
+         ("torque-convertr", "torque-converter")),
+    Case("fit result missing", "optimize", lambda tmp, good: tmp / "nope" / "result.json",
+         ("result.json", "not found")),
+    Case("fit result truncated JSON", "optimize", _fit_json('{"theta": [1, 2'),
+         ("result.json", "not valid json")),
+    Case("fit result of the wrong model", "optimize",
+         _fit_json(json.dumps({"model": "torque-converter", "theta": [1.0] * 18})),
+         ("result.json", "torque-converter", "combined")),
+    Case("control result truncated", "evaluate", _control_json('{"time": [0, 0.1'),
+         ("control.json", "not valid json")),
+    Case("control result missing key", "evaluate", _control_json('{"time": [0, 0.1]}'),
+         ("control", "missing key")),
+    Case("report of a missing run folder", "report", lambda tmp, good: tmp / "no-such-run",
+         ("no-such-run", "--out")),
+]
+
+
+def _cli_args(case: Case, bad: Path, out: Path, good: Path) -> list[str]:
+    k = case.kind
+    if k == "identify":
+        return ["identify", "--model", "torque-converter", "--train", str(bad), "--out",
+                str(out), "--max-iter", "1"]
+    if k == "identify-config":
+        return ["identify", "--train", str(good), "--config", str(bad), "--out", str(out),
+                "--max-iter", "1"]
+    if k == "identify-model":
+        return ["identify", "--model", "torque-convertr", "--train", str(good), "--out",
+                str(out)]
+    if k == "config":
+        return ["config", "--check", str(bad)]
+    if k == "optimize":
+        return ["optimize", "--fit", str(bad), "--shift", str(good), "--out", str(out)]
+    if k == "evaluate":
+        return ["evaluate", "--control", str(bad), "--out", str(out), "--shifts", "1"]
+    if k == "report":
+        return ["report", str(bad)]
+    raise AssertionError(k)
+
+
+def _api(case: Case, bad: Path, out: Path, good: Path):
+    from shiftlab.config import load_config, load_section
+    from shiftlab.identify.api import identify_files
+    from shiftlab.identify.options import IdentifyOptions
+
+    k = case.kind
+    if k == "identify":
+        return identify_files([bad], out=out, options=IdentifyOptions(max_iter=1))
+    if k == "identify-config":
+        opts = load_section(bad, "identify", IdentifyOptions)
+        opts.max_iter = 1
+        return identify_files([good], out=out, options=opts)
+    if k == "identify-model":
+        return identify_files([good], out=out,
+                              options=IdentifyOptions(model="torque-convertr"))
+    if k == "config":
+        return load_config(bad)
+    if k == "optimize":
+        from shiftlab.control.api import optimize_files
+
+        return optimize_files(bad, good, out)
+    if k == "evaluate":
+        from shiftlab.control.api import evaluate_file
+
+        return evaluate_file(bad, 1, 0)
+    if k == "report":
+        from shiftlab.report.html import write_report
+
+        return write_report(bad)
+    raise AssertionError(k)
+
+
+def _has(msg: str, needle: str) -> bool:
+    m = msg.lower()
+    return any(n.lower() in m for n in needle.split("|"))
+
+
+def _digest(folder: Path) -> dict:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_bad_input_cli_and_api(case, good, tmp_path):
+    inputs = tmp_path / "in"
+    inputs.mkdir()
+    bad = case.build(inputs, good)
+    before = _digest(inputs)
+    good_hash = hashlib.sha256(good.read_bytes()).hexdigest()
+    out = tmp_path / "out"
+
+    r = CliRunner().invoke(app, _cli_args(case, bad, out, good) + case.extra)
+    err = r.stderr
+    assert r.exit_code not in (0, None), f"exit 0 on {case.name}: {r.stdout!r}"
+    assert r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)
+    assert "Traceback" not in err + r.stdout
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, f"{case.name}: stderr has {len(lines)} lines: {err!r}"
+    line = lines[0]
+    assert line.startswith("error:"), line
+    assert "internal error" not in line, line
+    for n in case.needles:
+        assert _has(line, n), f"{case.name}: {n!r} not in {line!r}"
+    # nothing written into --out (the folder may exist, empty)
+    if out.exists():
+        assert not any(out.iterdir()), f"{case.name}: wrote {list(out.iterdir())}"
+
+    with pytest.raises(ShiftlabError) as ei:
+        _api(case, bad, out, good)
+    msg = str(ei.value)
+    for n in case.needles:
+        assert _has(msg, n), f"{case.name} (API): {n!r} not in {msg!r}"
+    if out.exists():
+        assert not any(out.iterdir())
+    # inputs are never modified
+    assert _digest(inputs) == before
+    assert hashlib.sha256(good.read_bytes()).hexdigest() == good_hash
+
+
+def test_case_count():
+    assert len(CASES) >= 25
+
+
+def test_console_script_one_line(good, tmp_path):
+    """The installed entry point: real stderr, exit 1, no traceback, nothing written."""
+    bad = tmp_path / "bad.csv"
+    df = _frame(good)
+    df["turbine_sped_rpm"] = df.pop("turbine_speed_rpm")
+    df.to_csv(bad, index=False)
+    out = tmp_path / "out"
+    p = subprocess.run([sys.executable, "-c", "from shiftlab.cli import main; main()",
+                        "identify", "--model", "torque-converter", "--train", str(bad),
+                        "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:"), p.stderr
+    assert "bad.csv" in lines[0] and "did you mean `turbine_sped_rpm`" in lines[0], lines[0]
+    assert "Traceback" not in p.stderr
+    assert not out.exists() or not any(out.iterdir())
