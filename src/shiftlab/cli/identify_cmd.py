@@ -15,12 +15,16 @@ def identify(
                               help="torque-converter (eq. 3, 18 θ) or combined (eqs. 3&4, 38 θ)"),
     train: list[Path] = typer.Option(..., "--train", help="training shift files"),
     validate: list[Path] = typer.Option([], "--validate", help="held-out shift files"),
-    out: Path = typer.Option(..., "--out", help="output folder (result.json, result.npz)"),
+    out: Path = typer.Option(None, "--out", help="output folder (result.json, result.npz, "
+                             "checkpoint.*); default: the --resume folder"),
     config: Path = typer.Option(None, "--config", help="TOML file with an [identify] section"),
     optimizer: str = typer.Option(None, "--optimizer",
                                   help="lbfgsb, cg, steepest or gauss-newton"),
     max_iter: int = typer.Option(None, "--max-iter", help="iteration limit"),
     force: bool = typer.Option(False, "--force", help="overwrite an existing result"),
+    resume: Path = typer.Option(None, "--resume",
+                                help="continue the interrupted run whose --out was DIR "
+                                     "(same --train files and options)"),
     json_out: bool = typer.Option(False, "--json", help="print the result JSON on stdout"),
 ):
     """Identify MODEL's parameters from TRAIN shifts; report fit on VALIDATE shifts."""
@@ -42,6 +46,16 @@ def identify(
     if max_iter is not None:
         over["max_iter"] = max_iter
     opts = IdentifyOptions(**{**dataclasses.asdict(opts), **over})
+    if out is None and resume is None:
+        from shiftlab.errors import ConfigError
+
+        raise ConfigError("pass --out DIR (or --resume DIR to continue a run there)")
+    out = resume if out is None else out
+    if resume is not None and not (Path(resume) / "checkpoint.json").is_file():
+        from shiftlab.errors import ConfigError
+
+        raise ConfigError(f"{resume}: no checkpoint.json there; pass the --out folder of "
+                          "an interrupted run to --resume")
     prepare_out(out, force, ("result.json",))
     with Progress(TextColumn("[bold]identify[/] {task.description}"), BarColumn(),
                   TextColumn("it {task.completed:.0f}/{task.total:.0f}  J={task.fields[J]}"),
@@ -56,7 +70,8 @@ def identify(
 
         with warnings.catch_warnings():  # the summary prints the warnings itself
             warnings.simplefilter("ignore")
-            res = identify_files(train, validate, out, opts, callback=cb, force=True)
+            res = identify_files(train, validate, out, opts, callback=cb, force=True,
+                                 resume=resume)
     payload = res.to_dict()
     emit(payload, json_out, lambda: _print_summary(res, out))
 

@@ -92,11 +92,47 @@ class _Tracker:
             self.best_x, self.best_f, self.best_g = np.array(x, float), v, g
         return v, g
 
+    def state(self) -> dict:
+        """Counters and histories, for a checkpoint."""
+        return {"nfev": self.nfev, "ngev": self.ngev, "costs": list(self.costs),
+                "gnorms": list(self.gnorms)}
+
+    def restore(self, st: dict) -> None:
+        self.nfev, self.ngev = int(st.get("nfev", 0)), int(st.get("ngev", 0))
+        self.costs = [float(c) for c in st.get("costs", [])]
+        self.gnorms = [float(c) for c in st.get("gnorms", [])]
+
     def iterate(self, f, g):
         self.costs.append(float(f))
         self.gnorms.append(float(np.linalg.norm(g)))
         if self.callback is not None:
             self.callback(len(self.costs) - 1, float(f), float(np.linalg.norm(g)))
+
+
+class _Checkpointing:
+    """Mixin: ``checkpoint`` (an object with ``save(it, x, state)``, e.g.
+    :class:`shiftlab.checkpoint.Checkpoint`) is written after every iteration;
+    ``resume`` (a dict ``{"iteration", "x", "state"}`` from ``Checkpoint.load()``)
+    continues a run from its last checkpoint with the full optimizer state, so an
+    interrupted + resumed run takes the same steps as an uninterrupted one."""
+
+    def _save(self, it, x, tr, **state):
+        if getattr(self, "checkpoint", None) is not None:
+            self.checkpoint.save(it, x, {**tr.state(), "optimizer": self.name, **state})
+
+    def _resumed(self, tr):
+        """(iteration, x, state) of ``self.resume`` with the tracker restored, or None."""
+        r = getattr(self, "resume", None)
+        if not r:
+            return None
+        st = dict(r["state"])
+        if st.get("optimizer", self.name) != self.name:
+            from shiftlab.errors import ConfigError
+
+            raise ConfigError(f"the checkpoint was written by optimizer `{st['optimizer']}`, "
+                              f"not `{self.name}`; resume with --optimizer {st['optimizer']}")
+        tr.restore(st)
+        return int(r["iteration"]), np.asarray(r["x"], float), st
 
 
 def _project(x, lb, ub):
@@ -152,10 +188,12 @@ def brent_line_search(phi, f0, alpha0, max_expand=30, max_backtrack=40, xtol=1e-
 
 
 @dataclass
-class _LineSearchMethod:
+class _LineSearchMethod(_Checkpointing):
     max_iter: int = 500
     gtol: float = 1e-9
     ftol: float = 1e-13
+    checkpoint: object = field(default=None, repr=False, compare=False)
+    resume: dict | None = field(default=None, repr=False, compare=False)
     name = "line-search"
 
     def direction(self, g, g_prev, d_prev, it):
@@ -166,16 +204,26 @@ class _LineSearchMethod:
         tr = _Tracker(fun, fun_grad, callback)
         lb, ub = (None, None) if bounds is None else bounds
         x = _project(np.asarray(x0, float), lb, ub)
+        res = self._resumed(tr)
+        if res is not None:
+            it0, x, st = res
         f, g = tr.fg(x)
         if g is None:
             return OptimizeResult(x, np.inf, np.zeros_like(x), 0, tr.nfev, tr.ngev,
                                   Status.INVALID_START, Status.INVALID_START.message)
-        tr.iterate(f, g)
         g_prev = d = None
-        alpha = 1e-2 / max(np.linalg.norm(g), 1e-300)
+        if res is None:
+            it0 = 0
+            tr.iterate(f, g)
+            alpha = 1e-2 / max(np.linalg.norm(g), 1e-300)
+            self._save(0, x, tr, alpha=alpha)
+        else:  # the exact state after iteration it0
+            tr.restore(st)
+            alpha = float(st["alpha"])
+            g_prev, d = st.get("g_prev"), st.get("d")
         status = Status.MAX_ITER
-        it = 0
-        for it in range(1, self.max_iter + 1):
+        it = it0
+        for it in range(it0 + 1, self.max_iter + 1):
             pg = _proj_grad(x, g, lb, ub)
             if np.linalg.norm(pg, np.inf) <= self.gtol:
                 status = Status.CONVERGED
@@ -204,6 +252,7 @@ class _LineSearchMethod:
             df = f - f_new
             g_prev, x, f, g = pg, x_new, f_new, g_new
             tr.iterate(f, g)
+            self._save(it, x, tr, alpha=alpha, g_prev=g_prev, d=d)
             if df <= self.ftol * max(abs(f), 1e-300):
                 status = Status.CONVERGED
                 break
@@ -239,7 +288,7 @@ class NonlinearCG(_LineSearchMethod):
 
 
 @dataclass
-class LBFGSB:
+class LBFGSB(_Checkpointing):
     """SciPy L-BFGS-B with bounds on the adjoint gradient; invalid points are returned
     to SciPy as a large finite cost (its line search then backtracks)."""
 
@@ -248,18 +297,32 @@ class LBFGSB:
     ftol: float = 1e-13
     maxcor: int = 20
     restarts: int = 20
+    checkpoint: object = field(default=None, repr=False, compare=False)
+    resume: dict | None = field(default=None, repr=False, compare=False)
     name = "lbfgsb"
 
     def minimize(self, fun, fun_grad, x0, bounds=None, callback=None, **_):
         t0 = time.perf_counter()
         tr = _Tracker(fun, fun_grad, callback)
         x0 = np.asarray(x0, float)
+        # resuming restarts SciPy from the checkpointed iterate: its L-BFGS memory is not
+        # accessible, so it is rebuilt (the steps differ slightly from an uninterrupted run)
+        res = self._resumed(tr)
+        nit0 = 0
+        if res is not None:
+            nit0, x0, st = res
         f0, g0 = tr.fg(x0)
         if g0 is None:
             return OptimizeResult(x0, np.inf, np.zeros_like(x0), 0, tr.nfev, tr.ngev,
                                   Status.INVALID_START, Status.INVALID_START.message)
-        tr.iterate(f0, g0)
+        if res is None:
+            tr.iterate(f0, g0)
+            self._save(0, x0, tr)
+        else:
+            tr.restore(st)
+            f0 = float(st.get("f0", f0))
         big = f0 * 1e6 + 1e6
+        count = [nit0]
 
         def fg(x):
             v, g = tr.fg(x)
@@ -268,14 +331,16 @@ class LBFGSB:
             return v, g
 
         def cb(xk):
+            count[0] += 1
             if tr.best_x is not None:
                 tr.iterate(tr.best_f, tr.best_g)
+                self._save(count[0], tr.best_x, tr, f0=f0)
 
         sb = None if bounds is None else list(zip(*bounds, strict=True))
         sb = None if sb is None else [(None if not np.isfinite(a) else a,
                                        None if not np.isfinite(b) else b) for a, b in sb]
         lb, ub = (None, None) if bounds is None else bounds
-        x_start, nit, msg = x0, 0, ""
+        x_start, nit, msg, r = x0, nit0, "no iterations left", None
         for _ in range(self.restarts + 1):
             left = self.max_iter - nit
             if left <= 0:
@@ -299,7 +364,9 @@ class LBFGSB:
             tr.fg(x_start)
         # return the best finite point seen (never an invalid one)
         x, f, g = tr.best_x, tr.best_f, tr.best_g
-        if r.status == 0:
+        if r is None:  # max_iter = 0, or resumed at the limit
+            status = Status.MAX_ITER
+        elif r.status == 0:
             status = Status.CONVERGED
         elif r.status == 1 or nit >= self.max_iter:
             status = Status.MAX_ITER
@@ -313,7 +380,7 @@ class LBFGSB:
 
 
 @dataclass
-class GaussNewton:
+class GaussNewton(_Checkpointing):
     """Levenberg-Marquardt on the weighted residuals with their exact Jacobian.
 
     Needs ``residuals(z) -> (r, Jr)`` (see :meth:`IdentificationProblem` fitting); each
@@ -324,6 +391,8 @@ class GaussNewton:
     max_iter: int = 100
     gtol: float = 1e-9
     ftol: float = 1e-13
+    checkpoint: object = field(default=None, repr=False, compare=False)
+    resume: dict | None = field(default=None, repr=False, compare=False)
     name = "gauss-newton"
 
     def minimize(self, fun, fun_grad, x0, bounds=None, callback=None, residuals=None, **_):
@@ -333,15 +402,23 @@ class GaussNewton:
         tr = _Tracker(fun, fun_grad, callback)
         lb, ub = (None, None) if bounds is None else bounds
         x = _project(np.asarray(x0, float), lb, ub)
+        res = self._resumed(tr)
+        if res is not None:
+            it0, x, st = res
         f, g = tr.fg(x)
         if g is None:
             return OptimizeResult(x, np.inf, np.zeros_like(x), 0, tr.nfev, tr.ngev,
                                   Status.INVALID_START, Status.INVALID_START.message)
-        tr.iterate(f, g)
-        mu = 1e-3
+        if res is None:
+            it0, mu = 0, 1e-3
+            tr.iterate(f, g)
+            self._save(0, x, tr, mu=mu)
+        else:  # the damping too: the resumed run takes the same steps
+            tr.restore(st)
+            mu = float(st["mu"])
         status = Status.MAX_ITER
-        it = 0
-        for it in range(1, self.max_iter + 1):
+        it = it0
+        for it in range(it0 + 1, self.max_iter + 1):
             if np.linalg.norm(_proj_grad(x, g, lb, ub), np.inf) <= self.gtol:
                 status = Status.CONVERGED
                 it -= 1
@@ -371,6 +448,7 @@ class GaussNewton:
             df = f - fn
             x, f, g = xn, fn, gn
             tr.iterate(f, g)
+            self._save(it, x, tr, mu=mu)
             if df <= self.ftol * max(abs(f), 1e-300):
                 status = Status.CONVERGED
                 break
