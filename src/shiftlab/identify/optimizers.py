@@ -67,7 +67,7 @@ class _Tracker:
 
     def __init__(self, fun, fun_grad, callback):
         self._f, self._fg, self.callback = fun, fun_grad, callback
-        self.nfev = self.ngev = 0
+        self.nfev = self.ngev = self.ninvalid = 0
         self.best_x, self.best_f, self.best_g = None, np.inf, None
         self.costs, self.gnorms = [], []
 
@@ -75,6 +75,7 @@ class _Tracker:
         self.nfev += 1
         v = float(self._f(x))
         if not np.isfinite(v):
+            self.ninvalid += 1
             return np.inf
         if v < self.best_f and self.best_g is None:
             pass
@@ -87,6 +88,7 @@ class _Tracker:
         v = float(v)
         g = np.asarray(g, float)
         if not np.isfinite(v) or not np.all(np.isfinite(g)):
+            self.ninvalid += 1
             return np.inf, None
         if v <= self.best_f:
             self.best_x, self.best_f, self.best_g = np.array(x, float), v, g
@@ -101,6 +103,13 @@ class _Tracker:
         self.nfev, self.ngev = int(st.get("nfev", 0)), int(st.get("ngev", 0))
         self.costs = [float(c) for c in st.get("costs", [])]
         self.gnorms = [float(c) for c in st.get("gnorms", [])]
+
+    def note(self) -> str:
+        """Honest status detail: how many trial points were rejected as invalid."""
+        if not self.ninvalid:
+            return ""
+        return (f"; {self.ninvalid} trial point(s) simulated outside the valid region and "
+                "were rejected (the best valid point is returned)")
 
     def iterate(self, f, g):
         self.costs.append(float(f))
@@ -256,8 +265,9 @@ class _LineSearchMethod(_Checkpointing):
             if df <= self.ftol * max(abs(f), 1e-300):
                 status = Status.CONVERGED
                 break
-        return OptimizeResult(x, f, g, it, tr.nfev, tr.ngev, status, status.message,
-                              tr.costs, tr.gnorms, time.perf_counter() - t0)
+        return OptimizeResult(x, f, g, it, tr.nfev, tr.ngev, status,
+                              status.message + tr.note(), tr.costs, tr.gnorms,
+                              time.perf_counter() - t0)
 
 
 @dataclass
@@ -375,7 +385,7 @@ class LBFGSB(_Checkpointing):
         else:
             status = Status.FAILED
         return OptimizeResult(x, f, g, nit, tr.nfev, tr.ngev, status,
-                              f"{status.message} (scipy: {msg})", tr.costs, tr.gnorms,
+                              f"{status.message} (scipy: {msg}){tr.note()}", tr.costs, tr.gnorms,
                               time.perf_counter() - t0)
 
 
@@ -452,8 +462,9 @@ class GaussNewton(_Checkpointing):
             if df <= self.ftol * max(abs(f), 1e-300):
                 status = Status.CONVERGED
                 break
-        return OptimizeResult(x, f, g, it, tr.nfev, tr.ngev, status, status.message,
-                              tr.costs, tr.gnorms, time.perf_counter() - t0)
+        return OptimizeResult(x, f, g, it, tr.nfev, tr.ngev, status,
+                              status.message + tr.note(), tr.costs, tr.gnorms,
+                              time.perf_counter() - t0)
 
 
 OPTIMIZER_CLASSES = {"steepest": SteepestDescent, "cg": NonlinearCG, "lbfgsb": LBFGSB,

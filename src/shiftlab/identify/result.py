@@ -109,7 +109,7 @@ class FitResult:
         folder.mkdir(parents=True, exist_ok=True)
         arrays = {k: np.asarray(getattr(self, k), float) for k in ARRAY_FIELDS
                   if getattr(self, k) is not None}
-        np.savez(folder / f"{name}.npz", **arrays)
+        _savez_atomic(folder / f"{name}.npz", arrays)  # never half-written
         return write_json_atomic(folder / f"{name}.json", self.to_dict())
 
     @classmethod
@@ -156,3 +156,17 @@ class FitResult:
                          "ci_low": lo, "ci_high": hi, "free": k in self.free,
                          "poorly_identifiable": k in self.poorly_identifiable})
         return pd.DataFrame(rows).set_index("parameter")
+
+
+def _savez_atomic(path: Path, arrays: dict) -> None:
+    import os
+    import tempfile
+
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
