@@ -119,5 +119,65 @@ def main(quick=False):
               f"{nf:5d} | {ws / wo:6.1f}x")
 
 
+def experiments(out="docs", max_iter=100):
+    """Issue-4 experiments 2-4 on plant shifts (seed 0) and the figures in ``out``.
+
+    Validation protocol: q0 from the first samples; the per-shift engine-torque gain of a
+    held-out shift calibrated on its pre-command window (t < 0) only; the plain gain-1
+    number is printed next to it.  Shifts 11-20 are extra held-out shifts.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from shiftlab import plant
+    from shiftlab.identify import plots, validation
+    from shiftlab.models import Combined
+
+    ex = plant.ensemble(21, seed=0)
+    tr, va, extra = ex[:10], ex[10], ex[11:]
+    warnings.simplefilter("ignore")
+
+    def show(tag, r, prob):
+        trf = np.array([list(d.values()) for d in r.fit["train"].values()])
+        print(f"{tag}: status {r.status}, {r.iterations} it, {r.timings['total_s']:.0f} s; "
+              f"train fit min/mean {np.round(trf.min(0), 1)} / {np.round(trf.mean(0), 1)} "
+              f"({', '.join(r.measured)})")
+        for split in ("validate", "validate_plain"):
+            if split in r.fit:
+                print(f"  {split} {va.name}:",
+                      {k: round(v, 1) for k, v in r.fit[split][va.name].items()})
+        if r.nuisance:
+            print("  gain train", {k: round(v["engine_torque"], 3)
+                                   for k, v in r.nuisance["train"].items()})
+            print("  gain validate", r.nuisance.get("validate"), "truth 1/(1+bias)",
+                  round(1 / (1 + va.metadata["engine_torque_bias"]), 3))
+        v = validation(prob, r.theta_vector(), extra)
+        for key in ("metrics", "metrics_plain"):
+            if key in v:
+                f = np.array([[m["fit"] for m in d.values()] for d in v[key].values()])
+                print(f"  extra held-out shifts 11-20 ({key}): median "
+                      f"{np.round(np.median(f, 0), 1)}, min {np.round(f.min(0), 1)}")
+
+    # 2. Fig. 2
+    prob = IdentificationProblem(TorqueConverter(), tr)
+    r2 = fit(prob, validate=[va], optimizer=GaussNewton(max_iter=max_iter), covariance=False)
+    show("2. Fig. 2 TC 10/1", r2, prob)
+    plots.fig2(r2, tr[0], va).savefig(f"{out}/fig2_torque_converter.png", dpi=110)
+    # 3. Fig. 3
+    p3 = IdentificationProblem(Combined(), tr[:1])
+    r3 = fit(p3, validate=[va], optimizer=GaussNewton(max_iter=max_iter), covariance=False)
+    show("3. Fig. 3 Combined 1 shift", r3, p3)
+    plots.fig3(r3, tr[0]).savefig(f"{out}/fig3_combined_single.png", dpi=110)
+    # 4. Combined 10/1
+    p4 = IdentificationProblem(Combined(), tr)
+    r4 = fit(p4, validate=[va], optimizer=GaussNewton(max_iter=max_iter), covariance=False)
+    show("4. Combined 10/1", r4, p4)
+    plots.fig3(r4, va, split="validate").savefig(f"{out}/identify_combined_validation.png",
+                                                 dpi=110)
+
+
 if __name__ == "__main__":
-    main("--quick" in sys.argv)
+    if "--experiments" in sys.argv:
+        experiments()
+    else:
+        main("--quick" in sys.argv)

@@ -231,3 +231,64 @@ def test_options_from_toml(tmp_path):
     p.write_text('[identify]\noptimiser = "cg"\n')
     with pytest.raises(ConfigError, match="optimizer"):
         load_section(p, "identify", IdentifyOptions)
+
+
+# --- per-shift nuisance gains (ECU engine-torque bias) -------------------------------
+
+
+def gain_experiments(model, theta, gains, seed=0, t0=-0.5):
+    """Shifts whose *recorded* engine torque is the applied one divided by ``gains``."""
+    from shiftlab.identify import InputGainModel
+
+    E = len(gains)
+    t = np.arange(K) * DT + t0
+    u = shift_inputs(model, t - t0, E, seed)
+    q0 = np.hstack([initial_states(model, E, seed), np.asarray(gains, float)[:, None]])
+    st = shiftlab.simulate(InputGainModel(model), theta, q0, t, u).raise_if_invalid().states
+    exps = []
+    for e in range(E):
+        ch = {SIGNAL_SOURCES[n][0]: Experiment.denormalize(n, u[e, :, j], SC)
+              for j, n in enumerate(model.input_names)}
+        for j, n in enumerate(model.state_names):
+            ch[SIGNAL_SOURCES[n][0]] = Experiment.denormalize(n, st[e, :, j], SC)
+        exps.append(Experiment(t, ch, name=f"gain_{e}"))
+    return exps
+
+
+def test_nuisance_default_and_pre_window_calibration_uses_no_future():
+    from shiftlab.identify import validation
+
+    m = TorqueConverter()
+    th = m.nominal_theta()
+    exps = gain_experiments(m, th, [1.0, 1.0, 1.08])
+    prob = IdentificationProblem(m, exps[:2])
+    assert prob.nuisance == ("engine_torque",) and prob.model.state_names[-1] == \
+        "engine_torque_gain"
+    assert IdentificationProblem(m, exps[:1]).nuisance == ()  # one shift: pure θ scale
+    v = validation(prob, th, exps[2:])
+    g = v["gains"][0, 0]
+    assert 1.05 < g < 1.09, g  # from t < 0 only, at the true θ (prior shrinks it a bit)
+    assert v["metrics"]["gain_2"]["engine_speed"]["fit"] > \
+        v["metrics_plain"]["gain_2"]["engine_speed"]["fit"]
+    # corrupt everything at t >= 0: the calibrated gain must not move
+    e = exps[2]
+    ch = {k: np.where(e.time >= 0, 0.5 * x, x) for k, x in e.channels.items()}
+    v2 = validation(prob, th, [Experiment(e.time, ch, name="gain_2")])
+    assert v2["gains"][0, 0] == pytest.approx(g, rel=1e-9)
+
+
+@pytest.mark.slow
+def test_nuisance_training_gains_normalized_and_tracked():
+    m = TorqueConverter()
+    th = m.nominal_theta()
+    gains = np.array([1.06, 0.95, 1.0, 0.99])
+    exps = gain_experiments(m, th, gains, seed=2)
+    prob = IdentificationProblem(m, exps, nuisance_weight=1e-6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = fit(prob, theta0=th, optimizer=GaussNewton(max_iter=40), covariance=False)
+    g = r.q0_array[:, 2]
+    assert abs(np.sum(np.log(g))) < 1e-4  # Σ log g = 0 (the prior's symmetric point)
+    ratio = gains / np.exp(np.mean(np.log(gains)))  # truth, normalized the same way
+    np.testing.assert_allclose(g, ratio, rtol=2e-3)
+    assert set(r.nuisance["train"]) == {e.name for e in exps}

@@ -5,9 +5,17 @@
 >>> res.theta, res.fit["validate"], res.ci
 """
 
-from shiftlab.identify.fit import Variables, evaluate, fit, gauss_newton_covariance, start_point
+from shiftlab.identify.fit import (
+    Variables,
+    evaluate,
+    fit,
+    gauss_newton_covariance,
+    start_point,
+    validation,
+)
 from shiftlab.identify.initial import equation_error
 from shiftlab.identify.metrics import autocorrelation, channel_metrics, nrmse_fit, rmse_physical
+from shiftlab.identify.nuisance import InputGainModel, calibrate_pre_window
 from shiftlab.identify.optimizers import (
     LBFGSB,
     GaussNewton,
@@ -27,5 +35,5 @@ __all__ = [
     "NonlinearCG", "OptimizeResult", "Roles", "Status", "SteepestDescent", "Variables",
     "autocorrelation", "brent_line_search", "channel_metrics", "equation_error", "evaluate",
     "first_sample_states", "fit", "gauss_newton_covariance", "make_optimizer", "nrmse_fit",
-    "rmse_physical", "start_point",
+    "rmse_physical", "start_point", "validation", "InputGainModel", "calibrate_pre_window",
 ]

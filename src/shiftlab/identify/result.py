@@ -41,8 +41,9 @@ class FitResult:
     theta: name -> value; q0: shift name -> {state: value}; fit: {"train"|"validate":
     {shift: {channel: NRMSE %}}}; metrics: same nesting with fit, rmse (physical unit),
     residual whiteness (with nuisance gains also "validate_plain": the gain-1 first-sample
-    validation next to the pre-window-calibrated one in "validate"); ci: name -> [lo, hi] (95 %); std: name -> σ; poorly_identifiable:
-    names; timings: seconds; status / message: optimizer outcome.
+    validation next to the pre-window-calibrated one in "validate"); ci: name -> [lo, hi]
+    (95 %); std: name -> σ; poorly_identifiable: names; timings: seconds; status /
+    message: optimizer outcome.
     """
 
     model: str
