@@ -1,8 +1,16 @@
 """Control optimization end to end: numbers of issue 5 and the docs figures.
 
-python benchmarks/bench_control.py [--shifts 20] [--out docs]
-Prints gradient-check errors, J reduction (L-BFGS-B and line minimization), the plant
-comparison over held-out variations (single model and robust mean over 4 fits).
+python benchmarks/bench_control.py [--shifts 20] [--out docs] [--plant-evals 60]
+
+Prints gradient-check errors, the J reduction on the identified model (L-BFGS-B and
+line minimization), and the baseline-vs-optimized table on ``--shifts`` held-out plant
+variations (seed 99; training variations use seed 7 / the fits seed 11) for
+
+* ``model``: the single-model eq. (12) optimum mapped to plant commands (paper's path),
+* ``robust-model``: the mean cost over 4 identified models, same mapping,
+* ``plant-robust``: the default (``ControlOptions.plant_robust``): the phase-structured
+  feedforward tuned on the mean cost over 6 plant variations from the better of the
+  model-derived and the pre-tuned start.
 """
 
 from __future__ import annotations
@@ -17,21 +25,48 @@ from shiftlab import plant
 from shiftlab.adjoint import central_difference, rel_error
 from shiftlab.control import ControlOptions, ShiftControlProblem, plots
 from shiftlab.control.fitting import quick_fit
-from shiftlab.control.optimize import optimize_control
-from shiftlab.control.plant_eval import EVAL_METRICS, evaluate_result
+from shiftlab.control.optimize import ControlResult, optimize_control, robust_plant_refine
+from shiftlab.control.plant_eval import EVAL_METRICS, change_pct, evaluate_commands, to_commands
 from shiftlab.control.problem import RobustControlProblem
+
+
+def _eval(res, n, model_mapping, keep=False):
+    from shiftlab.plant import Commands
+
+    if model_mapping:
+        try:
+            opt = to_commands(res, model_mapping=True)
+        except Exception as e:  # noqa: BLE001 - report and go on
+            print(f"  cannot map to plant commands: {e}")
+            return None
+    else:
+        def opt(p):
+            return to_commands(res, throttle_pct=p.throttle_pct)
+    ev = evaluate_commands({"baseline": Commands.nominal(), "optimized": opt}, n, 99, keep)
+    ev["change_pct"] = change_pct(ev["baseline"]["mean"], ev["optimized"]["mean"])
+    return ev
+
+
+def _table(lab, ev, n):
+    print(f"\n{lab}: plant over {n} held-out variations (seed 99), "
+          f"{ev['optimized']['n_ok']}/{n} ran")
+    print(f"  {'metric':16s} {'baseline':>9s} {'optimized':>9s}  change")
+    for k in EVAL_METRICS:
+        b, o = ev["baseline"]["mean"][k], ev["optimized"]["mean"][k]
+        print(f"  {k:16s} {b:9.4g} {o:9.4g}  {ev['change_pct'][k]:+7.1f} %")
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--shifts", type=int, default=20)
     ap.add_argument("--out", default="docs")
+    ap.add_argument("--plant-evals", type=int, default=60)
     a = ap.parse_args()
     exps = plant.ensemble(4, seed=11)
     t0 = time.time()
     fits = [quick_fit(e, max_iter=300) for e in exps]
     print(f"4 quick fits: {time.time() - t0:.1f} s, costs {[round(f.cost, 5) for f in fits]}")
-    opt = ControlOptions(clutch_window_start_s=0.15)
+    opt = ControlOptions(clutch_window_start_s=0.15, plant_robust=False)
     P = ShiftControlProblem(fits[0], exps[0], opt)
     x = P.x_from_profiles(*P.initial_profiles())
     J, g = P.value_and_grad(x)
@@ -47,23 +82,28 @@ def main():
         out[name] = r
         print(f"{name}: J {r.cost_initial:.4g} -> {r.cost_final:.4g} "
               f"(ratio {r.cost_final / r.cost_initial:.3f}) in {r.iterations} it, {r.status}, "
-              f"{time.time() - t0:.1f} s; breakdown {r.breakdown}")
+              f"{time.time() - t0:.1f} s")
     single = out["lbfgsb"]
     rob = optimize_control(RobustControlProblem(
         [ShiftControlProblem(f, e, opt) for f, e in zip(fits, exps, strict=True)]))
     print(f"robust (4 models): J {rob.cost_initial:.4g} -> {rob.cost_final:.4g}")
+    t0 = time.time()
+    tuned = ControlResult.from_dict(single.to_dict())
+    robust_plant_refine(tuned, ControlOptions(plant_max_evals=a.plant_evals))
+    print(f"plant-robust tuning: {time.time() - t0:.1f} s, {json.dumps(tuned.plant_tune)}")
+    print(f"  feedforward {json.dumps({k: round(v, 4) for k, v in tuned.feedforward.items()})}")
     res = {}
-    for lab, r in (("single", single), ("robust", rob)):
-        ev = evaluate_result(r, n_shifts=a.shifts, seed=99, keep_trajectories=(lab == "single"))
+    for lab, r, mm in (("model", single, True), ("robust-model", rob, True),
+                       ("plant-robust", tuned, False)):
+        ev = _eval(r, a.shifts, mm, keep=(lab == "plant-robust"))
+        if ev is None:
+            continue
         res[lab] = ev
-        print(f"\n{lab}: plant over {a.shifts} held-out variations (seed 99)")
-        for k in EVAL_METRICS:
-            b, o = ev["baseline"]["mean"][k], ev["optimized"]["mean"][k]
-            print(f"  {k:16s} baseline {b:9.4g}  optimized {o:9.4g}  {ev['change_pct'][k]:+7.1f} %")
+        _table(lab, ev, a.shifts)
     mo = P.measured_output_mean
     plots.plot_inputs(single).savefig(f"{a.out}/fig4_control_inputs.png", dpi=110)
     plots.plot_outputs(single, mo).savefig(f"{a.out}/fig5_control_outputs.png", dpi=110)
-    ev = res["single"]
+    ev = res["plant-robust"]
     plots.plot_plant_comparison(ev["baseline"]["trajectories"][:8],
                                 ev["optimized"]["trajectories"][:8]).savefig(
         f"{a.out}/control_plant_comparison.png", dpi=110)

@@ -27,7 +27,7 @@ def shift():
 
 @pytest.fixture(scope="module")
 def problem(shift):
-    opts = ControlOptions(knot_spacing_s=0.05, max_iter=40)
+    opts = ControlOptions(knot_spacing_s=0.05, max_iter=40, plant_robust=False)
     return ShiftControlProblem(Combined().nominal_theta(), shift, opts)
 
 
@@ -155,7 +155,8 @@ def test_cli_optimize_evaluate(tmp_path, shift):
                                           "clutch_gain_Nm_per_bar": 45.0}}))
     sf = write_experiment(shift, tmp_path / "shift.csv")
     cfg = tmp_path / "c.toml"
-    cfg.write_text("[control]\nmax_iter = 5\nknot_spacing_s = 0.05\n")
+    cfg.write_text("[control]\nmax_iter = 5\nknot_spacing_s = 0.05\nplant_shifts = 2\n"
+                   "plant_max_evals = 0\n")
     app, run = _app(), CliRunner()
     r = run.invoke(app, ["optimize", "--fit", str(fit), "--shift", str(sf), "--out",
                          str(tmp_path / "opt"), "--config", str(cfg), "--json"])
@@ -196,3 +197,70 @@ def test_bad_config_key(tmp_path, shift):
     p.write_text("[control]\nmax_itr = 3\n")
     with pytest.raises(ConfigError, match="max_iter"):
         load_section(p, "control", ControlOptions)
+
+
+def test_rate_penalty_gradient(problem):
+    """The engine-torque smoothness term's gradient (non-zero rate profile) vs FD."""
+    rate, clutch = problem.initial_profiles()
+    x = problem.x_from_profiles(rate + 0.3 * np.sin(8 * problem.tau), clutch)
+    _, g = problem.value_and_grad(x)
+    idx = [2, problem.n_knots[0] // 2]
+    fd = central_difference(lambda v: problem.value(x + np.eye(x.size)[idx].T @ v),
+                            np.zeros(len(idx)), rel_step=1e-4)
+    assert rel_error(g[idx], fd) <= 1e-6
+
+
+def test_invalid_model_trajectory_is_reported(result):
+    """NaN model states are never passed on as NaN commands: a clear DataError."""
+    from shiftlab.errors import DataError
+
+    bad = ControlResult.from_dict(result.to_dict())
+    bad.profiles["model_engine_speed"] = bad.profiles["model_engine_speed"].copy()
+    bad.profiles["model_engine_speed"][50:] = np.nan
+    with pytest.raises(DataError, match="not finite"):
+        to_commands(bad)
+
+
+def test_no_dip_setpoint(problem):
+    """Default setpoints: propshaft torque at its pre-shift level through the torque phase."""
+    s = problem.setpoints[:, 0]
+    pre = s[problem.tau < 0].mean()
+    tp = (problem.tau > problem.fill_end) & (problem.tau < problem.fill_end + 0.1)
+    assert np.allclose(s[tp], pre)
+
+
+def test_plant_feedforward_commands_and_robust_start(result):
+    """The plant-tuned path: commands valid, request <= full load, fill = baseline."""
+    from shiftlab.control import plant_tune as pt
+    from shiftlab.plant import Commands
+    from shiftlab.plant.tables import engine_torque
+
+    ff = pt.FeedforwardParams(**pt.PRETUNED)
+    c = pt.commands(ff, 30.0)
+    base = Commands.nominal()
+    tf = np.linspace(0, 0.14, 30)
+    assert np.allclose(c.at(tf)["oncoming_pressure_cmd_bar"],
+                       base.at(tf)["oncoming_pressure_cmd_bar"])
+    assert np.all(c.engine_torque_request_Nm <= engine_torque(4800, 100) + 1e-9)
+    r = ControlResult.from_dict(result.to_dict())
+    r.feedforward = ff.to_dict()
+    c2 = to_commands(r)
+    assert np.allclose(c2.engine_torque_request_Nm, c.engine_torque_request_Nm)
+    m = pt.from_model_result(result)
+    lo, hi = pt.bounds()
+    assert np.all((m.vector() >= lo - 1e-12) & (m.vector() <= hi + 1e-12))
+
+
+@pytest.mark.slow
+def test_robust_feedforward_beats_baseline_on_held_out_plant(result):
+    """Issue 5 goal on 20 held-out variations (seed 99): dip and peak jerk >= 25 % lower,
+    shift time <= 10 % longer, with the shipped pre-tuned feedforward."""
+    r = ControlResult.from_dict(result.to_dict())
+    from shiftlab.control import plant_tune as pt
+
+    r.feedforward = pt.FeedforwardParams(**pt.PRETUNED).to_dict()
+    ev = evaluate_result(r, n_shifts=20, seed=99)
+    ch = ev["change_pct"]
+    assert ev["optimized"]["n_ok"] == 20
+    assert ch["torque_dip_Nm"] <= -25 and ch["peak_jerk_m_s3"] <= -25
+    assert ch["shift_time_s"] <= 10

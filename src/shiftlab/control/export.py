@@ -3,8 +3,10 @@
 Two formats, both on the axis "time since shift command" [s] (τ ≥ 0 only):
 
 **CSV** (``calibration.csv``): columns ``time_since_shift_command_s``,
-``engine_torque_Nm``, ``engine_torque_reduction`` (fraction 0..1 of the map torque, the
-plant mapping of :mod:`shiftlab.control.plant_eval`), ``oncoming_pressure_cmd_bar``,
+``engine_torque_Nm`` (the engine torque request at 30 % driver demand for a plant-tuned
+feedforward, else the model's engine-torque target), ``engine_torque_reduction``
+(fraction 0..1 of the map torque, the plant mapping of :mod:`shiftlab.control.plant_eval`),
+``oncoming_pressure_cmd_bar``,
 ``offgoing_pressure_cmd_bar``.
 
 **DCM-style text** (``calibration.dcm``), an ASAM CDF/DCM 2.0-like subset::
@@ -53,7 +55,10 @@ def calibration_table(result, mapping=None):
     tau = c.time[c.time >= 0]
     at = c.at(tau)
     T = float(result.scales.get("torque_Nm", 500.0))
-    eng = np.interp(tau, result.time, result.profiles["engine_torque"]) * T
+    if c.engine_torque_request_Nm is not None:  # plant-tuned feedforward: the request
+        eng = at["engine_torque_request_Nm"]
+    else:
+        eng = np.interp(tau, result.time, result.profiles["engine_torque"]) * T
     return pd.DataFrame({
         "time_since_shift_command_s": tau, "engine_torque_Nm": eng,
         "engine_torque_reduction": at["torque_reduction"],

@@ -167,6 +167,10 @@ class ControlResult:
     fit_source: str = ""
     shift_source: str = ""
     output_names: tuple = OUTPUT_NAMES
+    #: plant-tuned phase feedforward (:class:`plant_tune.FeedforwardParams` dict) of the
+    #: robust option; when present, :func:`plant_eval.to_commands` uses it
+    feedforward: dict = field(default_factory=dict)
+    plant_tune: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         d = {
@@ -182,6 +186,7 @@ class ControlResult:
             "knots": {k: np.asarray(v).tolist() for k, v in self.knots.items()},
             "breakdown": self.breakdown, "fit_source": self.fit_source,
             "shift_source": self.shift_source,
+            "feedforward": dict(self.feedforward), "plant_tune": dict(self.plant_tune),
         }
         return d
 
@@ -206,7 +211,9 @@ class ControlResult:
                    knots={k: np.asarray(v) for k, v in d.get("knots", {}).items()},
                    breakdown=dict(d.get("breakdown", {})), fit_source=d.get("fit_source", ""),
                    shift_source=d.get("shift_source", ""),
-                   output_names=tuple(d.get("output_names", OUTPUT_NAMES)))
+                   output_names=tuple(d.get("output_names", OUTPUT_NAMES)),
+                   feedforward=dict(d.get("feedforward") or {}),
+                   plant_tune=dict(d.get("plant_tune") or {}))
 
     def save(self, folder) -> tuple[Path, Path]:
         """Write ``control.json`` and ``control.csv`` into ``folder``."""
@@ -270,14 +277,48 @@ def optimize_control(problem: ShiftControlProblem, x0=None, optimizer: str | Non
         status = "max_iter"
     else:
         status = "converged" if r["success"] else "failed"
-    return result_from_x(problem, r["x"], x0, J0, Jf, r["history"], r["nit"], status,
-                         r["message"], optimizer)
+    res = result_from_x(problem, r["x"], x0, J0, Jf, r["history"], r["nit"], status,
+                        r["message"], optimizer)
+    if getattr(opt, "plant_robust", False):
+        robust_plant_refine(res, opt)
+    return res
+
+
+def robust_plant_refine(res: ControlResult, opt) -> ControlResult:
+    """The robust option over plant variations (:mod:`plant_tune`), in place on ``res``.
+
+    Start: the better (mean training cost) of the phase parameters derived from the model
+    optimum (:func:`plant_tune.from_model_result`) and :data:`plant_tune.PRETUNED`; then
+    ``opt.plant_max_evals`` Nelder-Mead evaluations on ``opt.plant_shifts`` variations.
+    """
+    from . import plant_tune as pt
+
+    starts = {"pretuned": pt.FeedforwardParams(**pt.PRETUNED)}
+    try:
+        starts["model"] = pt.from_model_result(res)
+    except DataError as e:  # invalid model trajectory: keep the pre-tuned start
+        res.message += f"; model start not usable for the plant: {e}"
+    t = pt.tune(n_train=opt.plant_shifts, seed=opt.plant_seed, starts=starts,
+                max_evals=opt.plant_max_evals)
+    res.feedforward = t.params.to_dict()
+    res.plant_tune = {
+        "start": t.start_label, "cost_initial": t.cost_initial, "cost_final": t.cost_final,
+        "evaluations": t.nfev, "status": t.status, "shifts": opt.plant_shifts,
+        "seed": opt.plant_seed, "metrics": ["torque_dip_Nm", "peak_jerk_m_s3", "shift_time_s"],
+        "baseline_mean": t.baseline_mean.tolist(), "tuned_mean": t.tuned_mean.tolist()}
+    return res
 
 
 def result_from_x(problem, x, x0, J0, Jf, history, nit, status, message, optimizer):
     rate, clutch = problem.profiles(x)
     rate0, clutch0 = problem.profiles(x0)
     q, h = problem.simulate(profiles=(rate, clutch))
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(h))):
+        bad = int(np.argmax(~np.all(np.isfinite(q[0]), axis=-1)))
+        status = "invalid_model_trajectory"
+        message = (f"{message}; the model trajectory of the optimized controls is not finite "
+                   f"from t = {problem.tau[bad]:.3f} s (the identified model left its valid "
+                   "region); these profiles cannot be mapped to plant commands")
     _, h0 = problem.simulate(profiles=(rate0, clutch0))
     mi = problem.measured_inputs[0]
     prof = {

@@ -19,6 +19,17 @@ Mapping (documented, nominal-plant values; see :class:`CommandMapping`):
   the model's engine speed and lead = ``reduction_lead_s`` (25 ms).  The request stays the
   engine map (as in the baseline), so the driver's torque is never exceeded.
 * **Off-going pressure**: exogenous in eq. (11) — the baseline command, unchanged.
+* **Invalid model trajectory**: a result whose model states are not finite (status
+  ``invalid_model_trajectory``, e.g. an identified model that diverges under the
+  optimized controls) cannot be mapped: :func:`to_commands` raises a DataError naming it
+  instead of passing NaN on.
+
+**Robust plant-tuned feedforward** (the default, ``ControlOptions.plant_robust``): a
+result with a ``feedforward`` dict maps through :func:`plant_tune.commands` instead
+(fill kept from the baseline; engine torque *request* = driver-map × (1 + boost) up to
+the full-load curve, the fast reduction path for the inertia phase; see that module).
+The map row follows the variation's driver throttle (``throttle_pct``; the pedal is known
+to the ECU), so :func:`evaluate_result` builds the commands per plant variation.
 """
 
 from __future__ import annotations
@@ -56,12 +67,26 @@ class CommandMapping:
                    speed_scale_rpm=float(scales.get("speed_rpm", 5000.0)), **kw)
 
 
-def to_commands(result, mapping: CommandMapping | None = None, baseline=None):
-    """Plant :class:`~shiftlab.plant.Commands` for a :class:`ControlResult` (mapping above)."""
+def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
+                throttle_pct: float | None = None, model_mapping: bool = False):
+    """Plant :class:`~shiftlab.plant.Commands` for a :class:`ControlResult` (mapping above).
+
+    ``throttle_pct``: driver throttle of the map row of a plant-tuned feedforward (None:
+    ``mapping.throttle_pct``, 30 %).  ``model_mapping``: map the model profiles even when a
+    plant-tuned feedforward is present.
+    """
     from shiftlab.plant import Commands
     from shiftlab.plant.tables import engine_torque
 
     m = mapping or CommandMapping.from_scales(result.scales)
+    ff = getattr(result, "feedforward", None)
+    if ff and not model_mapping:
+        from .plant_tune import FeedforwardParams, commands
+
+        thr = m.throttle_pct if throttle_pct is None else throttle_pct
+        return commands(FeedforwardParams.from_dict(ff), thr)
+    if result.status == "invalid_model_trajectory":
+        raise DataError(f"to_commands: {result.message.split('; ', 1)[-1]}")
     base = baseline or Commands.nominal()
     p = result.profiles
     t = np.asarray(result.time, float)
@@ -82,7 +107,17 @@ def to_commands(result, mapping: CommandMapping | None = None, baseline=None):
     yf_pre = float(np.mean(yf[pre])) if pre.any() else float(yf[0])
     nf = p.get("model_engine_speed")
     if nf is None:
-        nf = np.full_like(t, np.nan)
+        raise DataError("to_commands: the control result has no `model_engine_speed` "
+                        "profile (needed for the map ratio of the torque reduction)")
+    for name, v in (("model_engine_speed", nf), ("engine_torque", yf),
+                    ("oncoming_clutch", p["oncoming_clutch"])):
+        v = np.asarray(v, float)
+        if not np.all(np.isfinite(v)):
+            bad = int(np.argmax(~np.isfinite(v)))
+            raise DataError(
+                f"to_commands: profile `{name}` is not finite from t = {t[bad]:.3f} s "
+                "(invalid model trajectory: the identified model diverged under these "
+                "controls); re-run `shiftlab optimize` with another fit or the robust option")
     rpm = np.asarray(nf) * m.speed_scale_rpm
     rpm_pre = float(np.mean(rpm[pre])) if pre.any() else float(rpm[0])
     mr = engine_torque(rpm, m.throttle_pct) / engine_torque(rpm_pre, m.throttle_pct)
@@ -102,6 +137,8 @@ def evaluate_commands(commands_by_label: dict, n_shifts: int = 20, seed: int = 0
                       keep_trajectories: bool = False, sim_kw: dict | None = None) -> dict:
     """Run each command set on the same ``n_shifts`` plant variations (draw_params).
 
+    A value of ``commands_by_label`` is a Commands or a callable ``params -> Commands``.
+
     Returns {label: {"per_shift": [metrics...], "mean": {metric: value}, "std": {...}}}
     (+ "trajectories" when ``keep_trajectories``).  A shift that fails to simulate gets
     ``{"error": message}`` and is left out of the means.
@@ -118,7 +155,7 @@ def evaluate_commands(commands_by_label: dict, n_shifts: int = 20, seed: int = 0
         per, qs, trajs = [], [], []
         for i, pp in enumerate(params):
             try:
-                tr = simulate_shift(pp, cmds, **kw)
+                tr = simulate_shift(pp, cmds(pp) if callable(cmds) else cmds, **kw)
                 q = _metrics(tr)
             except ShiftlabError as e:
                 per.append({"shift": i, "error": str(e).splitlines()[0]})
@@ -151,9 +188,13 @@ def evaluate_result(result, n_shifts: int = 20, seed: int = 0,
     """{"baseline": ..., "optimized": ..., "change_pct": {metric: %}} on the plant."""
     from shiftlab.plant import Commands
 
-    ev = evaluate_commands({"baseline": Commands.nominal(),
-                            "optimized": to_commands(result, mapping)}, n_shifts, seed,
-                           keep_trajectories)
+    if getattr(result, "feedforward", None):
+        def optimized(p):
+            return to_commands(result, mapping, throttle_pct=p.throttle_pct)
+    else:
+        optimized = to_commands(result, mapping)
+    ev = evaluate_commands({"baseline": Commands.nominal(), "optimized": optimized},
+                           n_shifts, seed, keep_trajectories)
     ev["change_pct"] = change_pct(ev["baseline"]["mean"], ev["optimized"]["mean"])
     return ev
 

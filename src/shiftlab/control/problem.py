@@ -183,13 +183,37 @@ class ControlOptions:
     initial_guess: "simple" (engine torque constant at its pre-shift level, on-coming clutch
     torque a straight ramp from fill end to its final measured value) or "measured".
     optimizer: "lbfgsb" or "linemin" (the paper's gradient + line minimization).
+
+    Defaults (issue 5 revision, reasons):
+
+    * ``setpoints = "no_dip"``: Ῡp held at its *pre-shift* level through the torque phase
+      (fill end + ``torque_phase_s``: no dip), then a smoothstep to the post-shift level by
+      the measured sync; N̄p/N̄f along the same smoothstep (speed-ratio progress, so the
+      shift completes on time); Ῡf at the driver's level.
+    * ``engine_torque_max_frac = 2.0``: the engine may be *raised* above the pre-shift level
+      (torque fill-in); the plant takes any request up to the full-load curve, which is
+      2.0-2.5× the 30 % map in 1900-2300 rpm (plant/dynamics.py: a given request replaces
+      the map, no cap).  ``engine_rate_weight``: ½ρ∫(dῩf/dt)² dt, an engine-torque
+      smoothness term (the request path lags 50 ms; a rough profile cannot be delivered).
+    * ``plant_robust = True``: the robust option over *plant variations*
+      (:mod:`shiftlab.control.plant_tune`): the model optimum only initializes a
+      phase-structured feedforward (fill-in boost, overlap, inertia pressure, reduction,
+      lock ramp) whose mean shift-quality cost over ``plant_shifts`` drawn plant
+      variations (seed ``plant_seed``, disjoint from evaluation seeds) is minimized
+      (Nelder-Mead, ``plant_max_evals`` evaluations) from the better of the model-derived
+      start and the shipped pre-tuned start :data:`plant_tune.PRETUNED`.  The single-model
+      optimum does not transfer (see docs), this does.  ``plant_max_evals = 0`` keeps the
+      better start without plant iterations; ``plant_robust = False`` is the paper's
+      model-only path (commands mapped by :func:`plant_eval.to_commands`).
     """
 
     Q: list[float] = field(default_factory=lambda: [1.0, 0.3, 3.0, 0.0, 0.0])
-    setpoints: str = "transition"
+    setpoints: str = "no_dip"
+    torque_phase_s: float = 0.12  # no-dip window after the fill end [s]
     clutch_tracking_weight: float = 0.3  # ½ρ∫(Ῡc1 − Ῡc1_measured)² dt: stay near the data
     engine_torque_min_frac: float = 0.3
-    engine_torque_max_frac: float = 1.0
+    engine_torque_max_frac: float = 2.0
+    engine_rate_weight: float = 1e-3  # ½ρ∫(dῩf/dt)² dt: engine-torque smoothness
     engine_map_throttle_pct: float = 30.0  # map row that scales the bounds with speed
     penalty_weight: float = 100.0
     clutch_max: float = 1.35  # 15 bar line pressure * 45 N*m/bar / 500 N*m
@@ -203,13 +227,17 @@ class ControlOptions:
     optimizer: str = "lbfgsb"
     max_iter: int = 200
     tol: float = 1e-10
+    plant_robust: bool = True
+    plant_shifts: int = 6
+    plant_seed: int = 7
+    plant_max_evals: int = 60
 
     def __post_init__(self):
         if len(self.Q) != 5 or any(q < 0 for q in self.Q):
             raise ConfigError("`Q` must be 5 non-negative weights for (Ῡp, Ῡf, N̄p/N̄f, "
                               f"Ῡf/Ῡp, η), got {self.Q}")
-        if self.setpoints not in ("transition", "constant"):
-            raise ConfigError(f"`setpoints` must be 'transition' or 'constant', got "
+        if self.setpoints not in ("no_dip", "transition", "constant"):
+            raise ConfigError(f"`setpoints` must be 'no_dip', 'transition' or 'constant', got "
                               f"{self.setpoints!r}")
         if self.initial_guess not in ("simple", "measured"):
             raise ConfigError(f"`initial_guess` must be 'simple' or 'measured', got "
@@ -223,6 +251,9 @@ class ControlOptions:
             raise ConfigError(f"`max_iter` must be >= 1, got {self.max_iter}")
         if self.knot_spacing_s < 0 or self.penalty_weight < 0 or self.clutch_max <= 0:
             raise ConfigError("knot_spacing_s and penalty_weight must be >= 0, clutch_max > 0")
+        if self.plant_shifts < 1 or self.plant_max_evals < 0 or self.engine_rate_weight < 0:
+            raise ConfigError("need plant_shifts >= 1, plant_max_evals >= 0, "
+                              "engine_rate_weight >= 0")
 
 
 def measured_fill_end(exp: Experiment, scales: Scales, threshold_bar: float = 0.9) -> float:
@@ -348,6 +379,12 @@ class ShiftControlProblem:
         x = np.clip((self.tau - a) / (b - a), 0, 1)
         w = x * x * (3 - 2 * x)
         s = s_pre[None] + (s_post - s_pre)[None] * w[:, None]
+        if self.options.setpoints == "no_dip":
+            # propshaft torque: the pre-shift level through the torque phase, then to the
+            # post-shift level by sync (no dip); the speed ratio keeps the smoothstep
+            a2 = self.fill_end + self.options.torque_phase_s
+            x2 = np.clip((self.tau - a2) / max(b - a2, 0.05), 0, 1)
+            s[:, 0] = s_pre[0] + (s_post[0] - s_pre[0]) * x2 * x2 * (3 - 2 * x2)
         s[:, 1] = s_pre[1]  # engine torque: no fluctuation around the driver's level
         return s
 
@@ -437,13 +474,22 @@ class ShiftControlProblem:
         d = clutch - self.measured_inputs[:, :, 1].mean(0)
         return float(0.5 * rho * np.sum(w * d * d)), rho * w * d
 
+    def _rate_penalty(self, rate):
+        rho = self.options.engine_rate_weight
+        if not rho:
+            return 0.0, np.zeros_like(rate)
+        from shiftlab.adjoint import trapezoid_weights
+
+        w = trapezoid_weights(self.tau)
+        return float(0.5 * rho * np.sum(w * rate * rate)), rho * w * rate
+
     def value(self, x, base=None) -> float:
         """J(x) (+inf when the model leaves its valid region)."""
         rate, clutch = self.profiles(x, base)
         u = self._inputs_from_profiles(rate, clutch)
         J = self.cost.value(self.theta, self.q0, u=u) / len(self.shifts)
         return (J + self._clutch_rate_penalty(np.asarray(x, float))[0]
-                + self._tracking_penalty(clutch)[0])
+                + self._tracking_penalty(clutch)[0] + self._rate_penalty(rate)[0])
 
     def value_and_grad(self, x, base=None):
         """(J, DJ/Dx) from one forward + one adjoint solve; DJ/Dx = Bᵀ DJ/Du."""
@@ -454,6 +500,9 @@ class ShiftControlProblem:
         gu = gu[:, :, :2].sum(0) / len(self.shifts)
         Pt, gt = self._tracking_penalty(clutch)
         gu[:, 1] += gt
+        Pr, gr = self._rate_penalty(rate)
+        gu[:, 0] += gr
+        Pt += Pr
         g = np.concatenate([self.B[0].T @ gu[:, 0], self.B[1].T @ gu[:, 1]])
         P, gP = self._clutch_rate_penalty(x)
         return J / len(self.shifts) + P + Pt, g + gP
@@ -463,6 +512,7 @@ class ShiftControlProblem:
         u = self._inputs_from_profiles(rate, clutch)
         gu = self.cost.grad_inputs(self.theta, self.q0, u=u).sum(0)[:, :2] / len(self.shifts)
         gu[:, 1] += self._tracking_penalty(clutch)[1]
+        gu[:, 0] += self._rate_penalty(rate)[1]
         return gu
 
     def simulate(self, x=None, profiles=None):

@@ -1,0 +1,287 @@
+"""Robust feedforward over plant variations: a phase-structured profile tuned on the plant.
+
+Why this exists.  The eq. (11)/(12) optimum on one identified model does not transfer to
+the truth plant (it exploits model errors: the identified model has almost no authority
+over the torque-phase dip, which the fixed off-going clutch sets).  The issue's robust
+option optimizes the *mean* cost over several plant variations; here that mean is taken
+on the plant itself (``shiftlab.plant.simulate_shift`` on ``n_train`` drawn variations,
+training seeds disjoint from the evaluation seeds), over a low-dimensional profile with
+the standard clutch-to-clutch structure (so the optimum is a calibration an engineer can
+read).  The plant is not differentiable (numba, hybrid stick/slip), so the optimizer is
+derivative-free (Nelder-Mead on the box-normalized parameters, bounds by clipping).
+
+Profile (:class:`FeedforwardParams`, times τ [s] since the shift command):
+
+* **Fill** kept from the baseline (fast fill 4.5 bar to 40 ms, 1.2 bar hold).
+* **Torque phase** ``torque_phase_start_s`` → ``torque_phase_end_s``: on-coming ramps to
+  ``oncoming_tp_end_bar`` while the off-going ramps out (the overlap).
+* **Torque fill-in**: engine torque request = driver-demand map torque × (1 + boost(τ)),
+  boost a trapezoid of height ``boost`` between ``boost_start_s`` and ``boost_end_s``
+  (25 ms edges), sent ``request_lead_s`` early for the 50 ms engine-torque lag.  The plant
+  takes any request (plant/dynamics.py: T_req replaces the map when given, no cap); the
+  profile caps it at the full-load (100 %) curve.  The map torque is evaluated along the
+  nominal plant's baseline engine-speed trace at the variation's driver throttle (the
+  pedal is known to the ECU; the delivered-torque gain error is not).
+* **Inertia phase**: on-coming at ``inertia_bar``, torque reduction ``reduction_depth``
+  from the torque-phase end to ``reduction_end_s`` (ramp-out ``reduction_ramp_out_s``).
+* **Lock**: on-coming ramps ``lock_start_s`` → ``lock_start_s + lock_ramp_s`` to the
+  lock pressure.
+
+Pressures above the return spring are scaled like :meth:`Commands.nominal` (nominal
+clutch gain), so a recalibrated plant keeps the same clutch torques.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from shiftlab.errors import ConfigError
+
+#: (name, default = baseline calibration, lower, upper)
+SPEC = (
+    ("boost", 0.0, 0.0, 1.2),
+    ("boost_start_s", 0.15, 0.08, 0.25),
+    ("boost_end_s", 0.30, 0.20, 0.45),
+    ("torque_phase_start_s", 0.15, 0.12, 0.22),
+    ("torque_phase_end_s", 0.27, 0.20, 0.36),
+    ("oncoming_tp_end_bar", 4.6, 2.5, 9.0),
+    ("inertia_bar", 4.6, 3.0, 8.0),
+    ("reduction_depth", 0.30, 0.0, 0.6),
+    ("reduction_end_s", 0.61, 0.40, 0.75),
+    ("reduction_ramp_out_s", 0.05, 0.02, 0.25),
+    ("lock_start_s", 0.60, 0.40, 0.75),
+    ("lock_ramp_s", 0.10, 0.03, 0.30),
+)
+NAMES = tuple(s[0] for s in SPEC)
+
+
+@dataclass(frozen=True)
+class FeedforwardParams:
+    """Phase-structured feedforward (see the module docstring); defaults = baseline."""
+
+    boost: float = 0.0
+    boost_start_s: float = 0.15
+    boost_end_s: float = 0.30
+    torque_phase_start_s: float = 0.15
+    torque_phase_end_s: float = 0.27
+    oncoming_tp_end_bar: float = 4.6
+    inertia_bar: float = 4.6
+    reduction_depth: float = 0.30
+    reduction_end_s: float = 0.61
+    reduction_ramp_out_s: float = 0.05
+    lock_start_s: float = 0.60
+    lock_ramp_s: float = 0.10
+    request_lead_s: float = 0.05
+    full_load_throttle_pct: float = 100.0
+
+    def vector(self) -> np.ndarray:
+        return np.array([getattr(self, n) for n in NAMES])
+
+    @classmethod
+    def from_vector(cls, x, **kw) -> FeedforwardParams:
+        lo, hi = bounds()
+        x = np.clip(np.asarray(x, float), lo, hi)
+        return cls(**dict(zip(NAMES, map(float, x), strict=True)), **kw)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d) -> FeedforwardParams:
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ConfigError(f"unknown feedforward parameter `{sorted(unknown)[0]}`")
+        return cls(**{k: float(v) for k, v in d.items()})
+
+
+def bounds() -> tuple[np.ndarray, np.ndarray]:
+    return np.array([s[2] for s in SPEC]), np.array([s[3] for s in SPEC])
+
+
+_NE_BASE = None
+
+
+def _baseline_engine_speed():
+    """(τ, engine speed [rpm]) of the nominal plant under the baseline calibration."""
+    global _NE_BASE
+    if _NE_BASE is None:
+        from shiftlab.plant import Commands, simulate_shift
+
+        tr = simulate_shift(None, Commands.nominal(), t_before=0.05, t_after=1.5, dt=5e-4)
+        _NE_BASE = (np.asarray(tr.time), np.asarray(tr["engine_speed_rpm"]))
+    return _NE_BASE
+
+
+def commands(ff: FeedforwardParams, throttle_pct: float = 30.0, end_s: float = 3.0):
+    """Plant :class:`~shiftlab.plant.Commands` of a feedforward (nominal-plant pressures)."""
+    from shiftlab.plant import Commands
+    from shiftlab.plant.tables import engine_torque
+
+    tp0 = ff.torque_phase_start_s
+    tp1 = max(ff.torque_phase_end_s, tp0 + 0.02)
+    ls = max(ff.lock_start_s, tp1 + 0.04)
+    r_end = max(ff.reduction_end_s, tp1 + 0.03)
+    c = Commands.nominal(
+        None, torque_phase_start_s=tp0, torque_phase_end_s=tp1,
+        oncoming_torque_phase_end_bar=ff.oncoming_tp_end_bar, inertia_bar=ff.inertia_bar,
+        lock_start_s=ls, lock_end_s=ls + ff.lock_ramp_s, reduction_depth=ff.reduction_depth,
+        reduction_start_s=tp1, reduction_end_s=r_end,
+        reduction_ramp_out_s=ff.reduction_ramp_out_s, end_s=end_s)
+    tau = np.unique(np.round(np.r_[c.time, np.arange(0.0, 1.5, 0.005)], 9))
+    b = c.at(tau)
+    tb, neb = _baseline_engine_speed()
+    ne = np.interp(tau, tb, neb)
+    b0, b1 = ff.boost_start_s, max(ff.boost_end_s, ff.boost_start_s + 0.03)
+    g = np.interp(tau + ff.request_lead_s, [-1.0, b0 - 0.025, b0, b1, b1 + 0.025, 99.0],
+                  [0.0, 0.0, ff.boost, ff.boost, 0.0, 0.0])
+    req = np.minimum(engine_torque(ne, throttle_pct) * (1.0 + g),
+                     engine_torque(ne, ff.full_load_throttle_pct))
+    return Commands.from_arrays(tau, b["offgoing_pressure_cmd_bar"],
+                                b["oncoming_pressure_cmd_bar"], req, b["torque_reduction"])
+
+
+def plant_metrics(ff_or_cmds, params_list, sim_kw=None):
+    """(n, 3) array of (torque dip [N*m], peak jerk [m/s^3], shift time [s]) per variation;
+    NaN rows where the plant run fails.  ``ff_or_cmds``: FeedforwardParams or Commands."""
+    from shiftlab.errors import ShiftlabError
+    from shiftlab.plant import simulate_shift
+
+    from .plant_eval import _metrics
+
+    kw = {"t_before": 0.3, "t_after": 1.2, "dt": 2e-4, **(sim_kw or {})}
+    out = np.full((len(params_list), 3), np.nan)
+    for i, p in enumerate(params_list):
+        cm = (commands(ff_or_cmds, p.throttle_pct)
+              if isinstance(ff_or_cmds, FeedforwardParams) else ff_or_cmds)
+        try:
+            q = _metrics(simulate_shift(p, cm, **kw))
+        except ShiftlabError:
+            continue
+        out[i] = q.torque_dip_Nm, q.peak_jerk_m_s3, q.shift_time_s
+    return out
+
+
+#: pre-tuned start: :func:`tune` (n_train 6, seed 7, 500 evaluations, from the baseline)
+#: run offline; training cost 2.03 -> 0.634.  Reads as: fill-in boost +102 % of the
+#: driver-map torque (capped at full load) 0.21-0.27 s, a shorter overlap (torque phase
+#: 0.15-0.243 s) to 6.5 bar, inertia phase at 6.0 bar with 42 % reduction that ends at
+#: 0.40 s, and a long (0.21 s) lock ramp from 0.43 s.
+PRETUNED: dict = {
+    "boost": 1.0193,
+    "boost_start_s": 0.2079,
+    "boost_end_s": 0.2683,
+    "torque_phase_start_s": 0.15,
+    "torque_phase_end_s": 0.2433,
+    "oncoming_tp_end_bar": 6.4777,
+    "inertia_bar": 5.9807,
+    "reduction_depth": 0.4244,
+    "reduction_end_s": 0.4,
+    "reduction_ramp_out_s": 0.0202,
+    "lock_start_s": 0.427,
+    "lock_ramp_s": 0.2134,
+}
+
+
+def from_model_result(res) -> FeedforwardParams:
+    """Phase parameters read off a model optimum (:class:`ControlResult`).
+
+    boost = max(Ῡf/Ῡf_pre) − 1 in the torque phase (fill end .. fill end + 0.15 s),
+    reduction = 1 − median(Ῡf/Ῡf_pre) in the inertia phase, on-coming pressures from the
+    model clutch torque (torque_Nm / clutch gain + nominal return spring), clipped to the
+    bounds.  Raises DataError on a non-finite model trajectory.
+    """
+    from shiftlab.errors import DataError
+
+    p, t = res.profiles, np.asarray(res.time, float)
+    yf, c1 = np.asarray(p["engine_torque"], float), np.asarray(p["oncoming_clutch"], float)
+    if not (np.all(np.isfinite(yf)) and np.all(np.isfinite(c1))
+            and np.all(np.isfinite(np.asarray(p.get("model_engine_speed", yf))))):
+        raise DataError("the model optimum has non-finite profiles/trajectory")
+    pre = t < 0
+    r = yf / (np.mean(yf[pre]) if pre.any() else yf[0])
+    fe = float(res.knots["oncoming_clutch"][0]) if res.knots else 0.15
+    tp = (t >= fe) & (t <= fe + 0.15)
+    ip = (t > fe + 0.15) & (t <= fe + 0.40)
+    T = float(res.scales.get("torque_Nm", 500.0))
+    k = float(res.scales.get("clutch_gain_Nm_per_bar", 45.0))
+    bar = lambda c: 1.0 + c * T / k  # noqa: E731
+    d = FeedforwardParams().to_dict()
+    if tp.any():
+        d["boost"] = max(float(r[tp].max()) - 1.0, 0.0)
+        d["oncoming_tp_end_bar"] = bar(float(c1[tp][-1]))
+    if ip.any():
+        d["reduction_depth"] = 1.0 - float(np.median(r[ip]))
+        d["inertia_bar"] = bar(float(np.median(c1[ip])))
+    return FeedforwardParams.from_vector([d[n] for n in NAMES])
+
+
+@dataclass
+class TuneResult:
+    params: FeedforwardParams
+    cost_initial: float
+    cost_final: float
+    history: list
+    nfev: int
+    baseline_mean: np.ndarray  # (dip, jerk, shift time) on the training variations
+    tuned_mean: np.ndarray
+    status: str
+    start_label: str = "default"
+
+
+def tune(n_train: int = 6, seed: int = 7, start: FeedforwardParams | None = None,
+         max_evals: int = 400, time_weight: float = 50.0, time_slack: float = 1.05,
+         sim_kw=None, starts: dict | None = None) -> TuneResult:
+    """Minimize the mean over ``n_train`` plant variations (seed ``seed``) of
+
+        dip/dip_base + jerk/jerk_base + time_weight·max(0, T/T_base − time_slack)²
+
+    (per variation, baseline = the baseline calibration on the same variation; failed
+    runs cost 10).  Nelder-Mead on box-normalized parameters.
+    """
+    from scipy.optimize import minimize
+
+    from shiftlab.plant import Commands, draw_params
+
+    params = [draw_params(np.random.default_rng([int(seed), i, 0])) for i in range(n_train)]
+    base = plant_metrics(Commands.nominal(), params, sim_kw)
+    lo, hi = bounds()
+    hist = []
+
+    def cost_of(m):
+        r = m / base
+        c = r[:, 0] + r[:, 1] + time_weight * np.maximum(r[:, 2] - time_slack, 0.0) ** 2
+        return float(np.mean(np.where(np.isfinite(c), c, 10.0)))
+
+    def f(z):
+        ff = FeedforwardParams.from_vector(lo + np.clip(z, 0, 1) * (hi - lo))
+        c = cost_of(plant_metrics(ff, params, sim_kw))
+        c += 10.0 * float(np.sum(np.minimum(z, 0) ** 2 + np.maximum(z - 1, 0) ** 2))
+        hist.append(c)
+        return c
+
+    cands = dict(starts or {})
+    if start is not None or not cands:
+        cands["given" if start is not None else "default"] = start or FeedforwardParams()
+    scored = {k: (f((v.vector() - lo) / (hi - lo)), v) for k, v in cands.items()}
+    label = min(scored, key=lambda k: scored[k][0])
+    c0, start = scored[label]
+    z0 = (start.vector() - lo) / (hi - lo)
+    if max_evals <= 0:
+        return TuneResult(start, c0, c0, hist, len(hist), np.nanmean(base, 0),
+                          np.nanmean(plant_metrics(start, params, sim_kw), 0), "start_only",
+                          label)
+    r = minimize(f, z0, method="Nelder-Mead",
+                 options={"maxfev": int(max_evals), "xatol": 1e-3, "fatol": 1e-4,
+                          "initial_simplex": np.vstack([z0] + [
+                              np.clip(z0 + 0.15 * np.eye(z0.size)[k], 0, 1)
+                              if z0[k] < 0.8 else z0 - 0.15 * np.eye(z0.size)[k]
+                              for k in range(z0.size)])})
+    ff = FeedforwardParams.from_vector(lo + np.clip(r.x, 0, 1) * (hi - lo))
+    tuned = plant_metrics(ff, params, sim_kw)
+    if r.fun > c0:  # never worse than the chosen start
+        ff, tuned = start, plant_metrics(start, params, sim_kw)
+    return TuneResult(ff, c0, float(min(r.fun, c0)), hist, len(hist), np.nanmean(base, 0),
+                      np.nanmean(tuned, 0), "converged" if r.success else "max_iter", label)
