@@ -11,7 +11,9 @@ E larger than fits in ``--mem-frac`` of the device memory is computed in chunks 
 largest power of ten that fits (the same compiled kernel, one chunk after another,
 partial sums added - exactly what a Dask worker does with its shards).  The chunks reuse
 one resident chunk of data, so the numbers are compute, not host-to-device streaming.
-Stops before an E whose projected time exceeds what is left of ``--budget`` seconds.
+Columns: setup = synthetic data + compile of that chunk size (0 when reused), grad =
+one full ensemble gradient (median of ``--reps`` when it is one chunk).  Stops before an
+E whose projected time exceeds what is left of ``--budget`` seconds.
 
     python benchmarks/gpu.py                  # 10^3 .. 10^6 (a GPU: < 5 min on one H100)
     python benchmarks/gpu.py --max-E 10000    # CPU smoke run
@@ -101,8 +103,10 @@ def main(argv=None):
     model = Combined()
     t = np.arange(121) * 0.01
     mem, mem_src = device_memory(dev)
+    t0 = time.perf_counter()
     probe, th, q0 = make_chunk(model, t, 1000)
-    bps = bytes_per_shift(probe, th, q0)
+    bps = bytes_per_shift(probe, th, q0)  # compiles the E = 1000 kernel
+    t_probe = time.perf_counter() - t0
     per_shift = bps if bps else 400e3  # conservative guess when not measurable
     fit = max(1, int(a.mem_frac * mem / per_shift))
     cmax = 10 ** int(math.floor(math.log10(fit)))
@@ -110,7 +114,7 @@ def main(argv=None):
           f"{mem / 2**30:.1f} GiB ({mem_src}); gradient kernel "
           f"{(per_shift / 1e3):.0f} kB/shift{'' if bps else ' (guessed)'} -> chunks of at "
           f"most {cmax:,} shifts")
-    print(f"{'E':>9} {'chunk':>9} {'compile [s]':>11} {'grad [s]':>9} {'us/shift':>9} "
+    print(f"{'E':>9} {'chunk':>9} {'setup [s]':>11} {'grad [s]':>9} {'us/shift':>9} "
           f"{'shifts/s':>10} {'peak [GiB]':>10}")
     rows, cache = [], {}
     Es = [10 ** k for k in range(3, 7) if a.min_E <= 10 ** k <= a.max_E]
@@ -124,10 +128,11 @@ def main(argv=None):
                   f"{left:.0f} s left of --budget")
             break
         t0 = time.perf_counter()
-        if C not in cache:
+        new = C not in cache
+        if new:
             cache[C] = probe_c = (probe, th, q0) if C == 1000 else make_chunk(model, t, C)
             jax.block_until_ready(probe_c[0].value_and_grad(probe_c[1], probe_c[2])[1])
-        t_compile = time.perf_counter() - t0
+        t_compile = time.perf_counter() - t0 + (t_probe if new and C == 1000 else 0.0)
         cost, th_c, q0_c = cache[C]
 
         def full(cost=cost, th_c=th_c, q0_c=q0_c, n_chunks=n_chunks):

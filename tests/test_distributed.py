@@ -49,7 +49,9 @@ def shift_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def problem(shift_dir):
-    return IdentificationProblem(TorqueConverter(), read_experiments(shift_dir), Rbar=1e-2)
+    """The plain problem (no per-shift gains, no delays): the files hold all it needs."""
+    return IdentificationProblem(TorqueConverter(), read_experiments(shift_dir), Rbar=1e-2,
+                                 nuisance=None)
 
 
 @pytest.fixture(scope="module")
@@ -105,6 +107,26 @@ def test_local_backend_equals_output_error_cost(problem, point, reference, shift
         J2, gt2, gq2 = c.value_and_grad(*point)
         assert abs(J2 - J) <= 1e-13 * abs(J) and rel(gt2, gt) < 1e-13 and rel(gq2, gq) < 1e-13
         assert c.value(*point) == pytest.approx(J, rel=1e-13)
+
+
+def test_build_arrays_equals_the_problems_cost(shift_dir):
+    """The IdentificationProblem hook: its prepared u/y (gains, delays) in shards."""
+    p = IdentificationProblem(TorqueConverter(), read_experiments(shift_dir), Rbar=1e-2,
+                              input_delay_s=0.01)
+    th = p.model.nominal_theta()
+    q0 = p.initial_states(th)
+    ref = p.cost(theta_ref=th)
+    J, gt, gq = ref.value_and_grad(th * 1.01, q0)
+    be = LocalBackend()
+    R0 = ref.data.R0
+    kw = dict(Q=p.Q, R0=np.asarray(R0), y0=p.y_smooth[:, 0, :], substeps=p.substeps,
+              adjoint=p.adjoint)
+    c = be.build_arrays(p.model, p.t, p.u, p.y, p.measured, names=p.names, Rbar=p.Rbar,
+                        theta_ref=th, **kw)
+    J2, gt2, gq2 = c.value_and_grad(th * 1.01, q0)
+    assert abs(J2 - J) <= 1e-13 * abs(J) and rel(gt2, gt) < 1e-13 and rel(gq2, gq) < 1e-13
+    c2 = be.build_arrays(p.model, p.t, p.u, p.y, p.measured, names=p.names, Rbar=0.0, **kw)
+    assert c2._ex is c._ex  # another prior: the same shards
 
 
 def test_auto_weights_from_files_match_the_problem(problem, shift_dir):
@@ -211,3 +233,20 @@ def test_killed_worker_error_triggers_resubmission(problem, point, reference, sh
         J2, gt2, gq2 = c.value_and_grad(*point)
         assert c.recoveries >= 1 and c.last_timing["recoveries"] >= 1
     assert abs(J2 - J) <= 1e-12 * abs(J) and rel(gt2, gt) < 1e-12 and rel(gq2, gq) < 1e-12
+
+
+@pytest.mark.slow
+def test_gpu_benchmark_runs_on_cpu_for_small_E(tmp_path):
+    """benchmarks/gpu.py on whatever device JAX sees (here the CPU), chunked path too."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "gpu.py"
+    spec = importlib.util.spec_from_file_location("bench_gpu", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "gpu.json"
+    rows = mod.main(["--max-E", "1000", "--reps", "1", "--json", str(out)])
+    assert [r["E"] for r in rows] == [1000] and rows[0]["grad_s"] > 0
+    assert json.loads(out.read_text())["bytes_per_shift"] > 0

@@ -11,6 +11,7 @@ unchanged.  See docs/distributed.md.
 """
 
 from shiftlab.distributed.backend import (
+    Arrays,
     DaskBackend,
     DaskExecutor,
     LocalBackend,
@@ -22,6 +23,6 @@ from shiftlab.distributed.backend import (
 )
 from shiftlab.distributed.cost import EnsembleCost, IncompleteReduction
 
-__all__ = ["DaskBackend", "DaskExecutor", "EnsembleCost", "IncompleteReduction",
+__all__ = ["Arrays", "DaskBackend", "DaskExecutor", "EnsembleCost", "IncompleteReduction",
            "LocalBackend", "LocalExecutor", "auto_Q", "build_cost", "make_backend",
            "parse_scheduler"]

@@ -7,8 +7,10 @@ Protocol (what identification needs from a backend)::
                   substeps=1, savgol_window=11, rate=None) -> EnsembleCost
     backend.close();  with backend: ...
 
-``sources``: a list of :class:`~shiftlab.data.Experiment` or a folder / glob / list of
-shift files (read by the workers, each task its own shard's files).  ``build`` is
+``sources``: a list of :class:`~shiftlab.data.Experiment`, a folder / glob / list of
+shift files (read by the workers, each task its own shard's files), or :class:`Arrays`
+(``build_arrays(model, t, u, y, measured, ...)``: prepared model inputs/outputs, e.g. an
+IdentificationProblem's ``u``/``y`` with its input delays applied).  ``build`` is
 memoized on its data arguments, so calling it again with another prior (``theta_ref``,
 ``Rbar``) reuses the shards already on the workers.
 
@@ -181,9 +183,28 @@ def _measured_default(model):
     return [s for s in model.state_names if s in SIGNAL_SOURCES]
 
 
+class Arrays:
+    """Prepared arrays as a source: t (K,), u (E, K, n_in), y (E, K, m), shift names."""
+
+    def __init__(self, t, u, y, names=None):
+        self.t = np.asarray(t, float)
+        self.u, self.y = np.asarray(u, float), np.asarray(y, float)
+        E = self.u.shape[0]
+        self.names = list(names) if names is not None else [f"shift_{i}" for i in range(E)]
+        if self.y.shape[0] != E or len(self.names) != E:
+            raise DataError(f"`u` has {E} shifts but `y` {self.y.shape[0]} and names "
+                            f"{len(self.names)}")
+
+    def __len__(self):
+        return len(self.names)
+
+
 def _resolve_sources(sources):
-    """('paths', [Path]) or ('experiments', [Experiment])."""
+    """('paths', [Path]), ('experiments', [Experiment]) or ('arrays', Arrays)."""
     from shiftlab.data import Experiment
+
+    if isinstance(sources, Arrays):
+        return "arrays", sources
 
     if isinstance(sources, str | os.PathLike):
         sources = [sources]
@@ -244,6 +265,10 @@ def build_cost(executor, model, sources, *, measured=None, scales=None, t=None, 
         if kind == "paths":
             specs.append(_shard.ShardSpec(i, ins, meas, scales, paths=tuple(items[a:b]),
                                           rate=rate, check_plausibility=check_plausibility))
+        elif kind == "arrays":
+            arr = (items.names[a:b], [items.t] * (b - a), list(items.u[a:b]),
+                   list(items.y[a:b]))
+            specs.append(_shard.ShardSpec(i, ins, meas, scales, arrays=arr))
         else:
             arr = _shard.experiment_arrays(items[a:b], ins, meas, scales)
             specs.append(_shard.ShardSpec(i, ins, meas, scales, arrays=arr))
@@ -295,6 +320,10 @@ class _Memo:
 
     def key(self, model, sources, kw):
         data = {k: v for k, v in kw.items() if k not in ("Rbar", "theta_ref")}
+        if isinstance(sources, Arrays):  # the caller's arrays (held by the memo entry)
+            src = ("arrays", id(sources.u), id(sources.y), sources.u.shape, sources.y.shape)
+            return hashlib.sha1(pickle.dumps((model, src, sorted(data.items(), key=str)),
+                                             protocol=4)).hexdigest()
         src = tuple(str(s) for s in sources) if isinstance(sources, list | tuple) and all(
             isinstance(s, str | os.PathLike) for s in sources) else (
             str(sources) if isinstance(sources, str | os.PathLike) else ("id", id(sources)))
@@ -339,6 +368,10 @@ class LocalBackend:
 
     def build(self, model, sources, **kw) -> EnsembleCost:
         return _build_memo(self, LocalExecutor, lambda s: 1, model, sources, kw)
+
+    def build_arrays(self, model, t, u, y, measured, names=None, **kw) -> EnsembleCost:
+        """From prepared arrays (what IdentificationProblem holds: delays applied...)."""
+        return self.build(model, Arrays(t, u, y, names), measured=measured, t=t, **kw)
 
     def close(self):
         self._memo.clear()
@@ -455,9 +488,14 @@ class DaskBackend:
             E = len(sources)
             return max(self.shards_per_worker * nw, -(-E // self.max_shard_size))
 
-        if not isinstance(sources, list | tuple):  # a folder or glob: count its files
+        if not isinstance(sources, list | tuple | Arrays):  # a folder or glob: its files
             sources = _resolve_sources(sources)[1]
         return _build_memo(self, factory, n_shards, model, sources, kw)
+
+    def build_arrays(self, model, t, u, y, measured, names=None, **kw) -> EnsembleCost:
+        """From prepared arrays (what IdentificationProblem holds: delays applied...);
+        the shards travel in the task graph (recomputable after a lost worker)."""
+        return self.build(model, Arrays(t, u, y, names), measured=measured, t=t, **kw)
 
     def close(self):
         self._memo.clear()
