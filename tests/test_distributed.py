@@ -250,3 +250,21 @@ def test_gpu_benchmark_runs_on_cpu_for_small_E(tmp_path):
     rows = mod.main(["--max-E", "1000", "--reps", "1", "--json", str(out)])
     assert [r["E"] for r in rows] == [1000] and rows[0]["grad_s"] > 0
     assert json.loads(out.read_text())["bytes_per_shift"] > 0
+
+
+def test_identification_problem_runs_unchanged_on_a_backend():
+    """The backend hook: the same problem and fit, with the cost built by a backend."""
+    import shiftlab.plant
+    from shiftlab.distributed import LocalBackend
+    from shiftlab.identify import IdentificationProblem
+    from shiftlab.models import TorqueConverter
+
+    shifts = shiftlab.plant.ensemble(2, seed=7)
+    local = IdentificationProblem(TorqueConverter(), shifts)
+    remote = IdentificationProblem(TorqueConverter(), shifts, backend=LocalBackend())
+    th = local.model.nominal_theta() if hasattr(local.model, "nominal_theta") else None
+    q0 = local.initial_states(th)
+    a = local.cost().value_and_grad(th, q0)
+    b = remote.cost().value_and_grad(th, q0)
+    assert b[0] == pytest.approx(a[0], rel=1e-12)
+    np.testing.assert_allclose(b[1], a[1], rtol=1e-10, atol=1e-14 * np.abs(a[1]).max())

@@ -93,7 +93,10 @@ class IdentificationProblem:
                  R0=0.0, Rbar=0.0, theta_ref=None, free=None, fixed=None, bounds=None,
                  estimate_q0="unmeasured", substeps: int = 1, adjoint=None,
                  savgol_window: int = 11, nuisance="auto", nuisance_weight: float = 1e-3,
-                 nuisance_sigma: float = NUISANCE_SIGMA, input_delay_s=None):
+                 nuisance_sigma: float = NUISANCE_SIGMA, input_delay_s=None,
+                 backend=None):
+        #: where value/gradient run: None (this process) or a shiftlab.distributed backend
+        self.backend = backend
         self._kw = dict(measured=measured, scales=scales, Q=Q, weights=weights, R0=R0,
                         Rbar=Rbar, theta_ref=theta_ref, free=free, fixed=fixed,
                         bounds=bounds, estimate_q0=estimate_q0, substeps=substeps,
@@ -280,6 +283,12 @@ class IdentificationProblem:
         th_ref = np.zeros(p) if th_ref is None else th_ref
         R0 = self.R0 * np.diag(np.diag(self.Q)) * (self.t[-1] - self.t[0]) if np.ndim(
             self.R0) == 0 else self.R0
+        if self.backend is not None:  # same cost, shards of shifts on a cluster
+            return self.backend.build_arrays(
+                self.model, self.t, self.u, self.y, self.measured, names=self.names, Q=self.Q,
+                R0=R0, y0=self.y_smooth[:, 0, :], adjoint=self.adjoint,
+                substeps=self.substeps, Rbar=self.Rbar if Rbar is None else Rbar,
+                theta_ref=th_ref)
         return OutputErrorCost(self.model, self.t, self.u, self.y, self.measured,
                                Q=self.Q, R0=R0, Rbar=self.Rbar if Rbar is None else Rbar,
                                theta_ref=th_ref, y0=self.y_smooth[:, 0, :],
