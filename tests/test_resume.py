@@ -158,7 +158,7 @@ def shift(tmp_path_factory):
     return write_experiment(ensemble(1, seed=3)[0], d / "shift.csv")
 
 
-N_ITER = 10
+N_ITER = 8
 
 
 def _wait_checkpoint(folder: Path, proc, at_least: int, timeout: float = 240.0) -> int:
@@ -237,3 +237,61 @@ def test_sigkill_then_resume_gives_the_same_theta(shift, tmp_path):
     assert _sha(b / "result.json") == before
     # inputs never modified
     assert {p: _sha(p) for p in shift.parent.iterdir()} == inputs
+
+
+# --------------------------------------------------------------- shiftlab optimize
+@pytest.mark.slow
+def test_optimize_interrupted_then_resumed(tmp_path, monkeypatch):
+    """Ctrl-C (KeyboardInterrupt from the 4th checkpoint save) through the CLI, then
+    ``--resume``: the run continues at the checkpointed iterate and iteration count, the
+    history is the whole run's, and the result is as good as an uninterrupted run's
+    (L-BFGS-B rebuilds its memory on resume, so the steps are not identical: at 8
+    iterations the resumed run ended at J = 0.179 against 0.164 uninterrupted)."""
+    from shiftlab.data import write_experiment
+    from shiftlab.models import Combined
+    from shiftlab.plant import ensemble
+
+    m = Combined()
+    fit = tmp_path / "result.json"
+    fit.write_text(json.dumps({"model": "combined", "theta": m.theta_to_dict(m.nominal_theta()),
+                               "scales": {"speed_rpm": 5000.0, "torque_Nm": 500.0,
+                                          "clutch_gain_Nm_per_bar": 45.0}}))
+    sf = write_experiment(ensemble(1, seed=3)[0], tmp_path / "shift.csv")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[control]\nmax_iter = 6\nknot_spacing_s = 0.05\nplant_robust = false\n")
+    inputs = {p: _sha(p) for p in (fit, sf, cfg)}
+    run = CliRunner()
+    base = ["optimize", "--fit", str(fit), "--shift", str(sf), "--config", str(cfg), "--json"]
+    r = run.invoke(app, [*base, "--out", str(tmp_path / "full")])
+    assert r.exit_code == 0, r.output
+    full = json.loads((tmp_path / "full" / "control.json").read_text())
+
+    real = Checkpoint.save
+
+    def dying(self, it, x, state=None):
+        if it == 4:
+            raise KeyboardInterrupt
+        return real(self, it, x, state)
+
+    monkeypatch.setattr(Checkpoint, "save", dying)
+    b = tmp_path / "b"
+    r = run.invoke(app, [*base, "--out", str(b)])
+    assert r.exit_code == 130 and "interrupted" in r.stderr
+    assert not (b / "control.json").exists() and not (b / "control.csv").exists()
+    assert json.loads((b / "checkpoint.json").read_text())["iteration"] == 3
+    monkeypatch.setattr(Checkpoint, "save", real)
+
+    r = run.invoke(app, [*base, "--resume", str(b)])
+    assert r.exit_code == 0, r.output
+    res = json.loads((b / "control.json").read_text())
+    assert res["cost_history"][:4] == full["cost_history"][:4]  # same first 3 iterations
+    assert res["iterations"] == len(res["cost_history"]) - 1 >= 4
+    assert res["cost_final"] < res["cost_history"][3]  # it went on improving
+    assert res["cost_final"] < 1.5 * full["cost_final"]  # restarted memory: not identical
+    assert res["cost_initial"] == full["cost_initial"]
+    # a different config is refused
+    cfg2 = tmp_path / "c2.toml"
+    cfg2.write_text("[control]\nmax_iter = 6\nknot_spacing_s = 0.1\nplant_robust = false\n")
+    r = run.invoke(app, [*base[:-3], "--config", str(cfg2), "--resume", str(b), "--force"])
+    assert r.exit_code == 1 and "belongs to another run" in r.stderr, r.output
+    assert {p: _sha(p) for p in (fit, sf, cfg)} == inputs

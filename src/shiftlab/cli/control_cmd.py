@@ -31,22 +31,38 @@ def read_fit_json(path) -> dict:
 def optimize(
     fit: Path = typer.Option(..., "--fit", help="identification result.json (combined θ)"),
     shift: Path = typer.Option(..., "--shift", help="measured shift file (CSV/Parquet)"),
-    out: Path = typer.Option(..., "--out", help="output folder"),
+    out: Path = typer.Option(None, "--out", help="output folder (control.*, checkpoint.*); "
+                             "default: the --resume folder"),
     config: Path = typer.Option(None, "--config", help="TOML file with a [control] section"),
+    resume: Path = typer.Option(None, "--resume",
+                                help="continue the interrupted run whose --out was DIR "
+                                     "(same --fit, --shift and config)"),
     force: bool = typer.Option(False, "--force", help="overwrite existing files"),
     json_out: bool = typer.Option(False, "--json", help="print a JSON summary on stdout"),
 ):
-    """Optimize the feedforward controls on the identified model (paper §4)."""
+    """Optimize the feedforward controls on the identified model (paper §4), then (default
+    ``[control] plant_robust = true``) tune the phase-structured feedforward on the mean
+    cost over plant variations; the latter is what `evaluate` runs on the plant."""
     from shiftlab.control.api import optimize_files
 
+    if out is None and resume is None:
+        raise ConfigError("pass --out DIR (or --resume DIR to continue a run there)")
+    out = resume if out is None else out
+    if resume is not None and not (Path(resume) / "checkpoint.json").is_file():
+        raise ConfigError(f"{resume}: no checkpoint.json there; pass the --out folder of "
+                          "an interrupted run to --resume")
     out = prepare_out(out, force, ("control.json",))
-    res, files = optimize_files(fit, shift, out, config)
+    res, files = optimize_files(fit, shift, out, config, resume=resume)
     summary = {"cost_initial": res.cost_initial, "cost_final": res.cost_final,
                "iterations": res.iterations, "status": res.status,
-               "files": [str(f) for f in files]}
+               "plant_tune": res.plant_tune, "files": [str(f) for f in files]}
+    pt = res.plant_tune
+    tuned = (f"; plant-robust feedforward (start {pt['start']}): mean cost over "
+             f"{pt['shifts']} plant variations {pt['cost_initial']:.4g} -> "
+             f"{pt['cost_final']:.4g}" if pt else "")
     emit(summary, json_out, lambda: typer.echo(
         f"J {res.cost_initial:.4g} -> {res.cost_final:.4g} in {res.iterations} iterations "
-        f"({res.status}); wrote {out / 'control.json'}"))
+        f"({res.status}){tuned}; wrote {out / 'control.json'}"))
 
 
 @handle_errors

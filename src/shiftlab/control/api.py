@@ -11,16 +11,32 @@ from .optimize import ControlResult, optimize_control
 from .problem import ControlOptions, ShiftControlProblem
 
 
-def optimize_files(fit_path, shift_path, out, config=None) -> tuple[ControlResult, list[Path]]:
+def optimize_files(fit_path, shift_path, out, config=None, resume=None,
+                   checkpoint: bool = True) -> tuple[ControlResult, list[Path]]:
     """Read result.json + a shift file, optimize, write control.json/.csv and the
-    calibration (CSV + DCM) into ``out``; returns (result, written paths)."""
+    calibration (CSV + DCM) into ``out``; returns (result, written paths).
+
+    ``out/checkpoint.{npz,json}`` is written atomically after every iteration (unless
+    ``checkpoint=False``); ``resume`` (a folder holding one) continues that run - the
+    fit, shift file and [control] options (except ``max_iter``) must be the same."""
     from shiftlab.cli.control_cmd import read_fit_json
     from shiftlab.data import load_shift_file
 
     fit = read_fit_json(fit_path)
     opts = load_section(config, "control", ControlOptions)
     exp = load_shift_file(shift_path)
-    res = optimize_control(ShiftControlProblem(fit, exp, opts))
+    ck = state = None
+    if checkpoint or resume is not None:
+        import dataclasses
+
+        from shiftlab.checkpoint import Checkpoint, fingerprint
+
+        o = dataclasses.asdict(opts)
+        o.pop("max_iter", None)
+        fp = fingerprint("optimize", [fit_path, shift_path], o)
+        state = None if resume is None else Checkpoint(resume, fp).load()
+        ck = Checkpoint(out, fp) if checkpoint else None
+    res = optimize_control(ShiftControlProblem(fit, exp, opts), checkpoint=ck, resume=state)
     res.fit_source, res.shift_source = str(fit_path), str(shift_path)
     out = Path(out)
     files = [*res.save(out), *export_calibration(res, out)]

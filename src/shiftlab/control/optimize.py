@@ -15,6 +15,7 @@ JSON (``control.json``) + CSV (``control.csv``).
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,7 +39,7 @@ def _bounds_arrays(bounds, n):
 
 
 def line_minimization(fun_and_grad, x0, bounds=None, max_iter: int = 100, tol: float = 1e-10,
-                      callback=None):
+                      callback=None, on_iterate=None):
     """Projected steepest descent with a line minimization per step.
 
     Returns dict(x, fun, nit, nfev, success, message, history).
@@ -104,6 +105,8 @@ def line_minimization(fun_and_grad, x0, bounds=None, max_iter: int = 100, tol: f
         hist.append(J)
         if callback is not None:
             callback(x)
+        if on_iterate is not None:  # e.g. a checkpoint: (iteration, x, J)
+            on_iterate(it, x, J)
         if dec <= tol * max(1.0, abs(J)):
             message, success = "relative decrease below tol", True
             break
@@ -111,7 +114,8 @@ def line_minimization(fun_and_grad, x0, bounds=None, max_iter: int = 100, tol: f
                 history=hist)
 
 
-def lbfgsb(fun_and_grad, x0, bounds=None, max_iter: int = 200, tol: float = 1e-10):
+def lbfgsb(fun_and_grad, x0, bounds=None, max_iter: int = 200, tol: float = 1e-10,
+           on_iterate=None):
     """scipy L-BFGS-B; +inf costs are mapped to a large value with a zero gradient."""
     from scipy.optimize import minimize
 
@@ -125,6 +129,8 @@ def lbfgsb(fun_and_grad, x0, bounds=None, max_iter: int = 200, tol: float = 1e-1
 
     def cb(xk):
         hist.append(fun_and_grad(xk)[0])
+        if on_iterate is not None:  # e.g. a checkpoint: (iteration, x, J)
+            on_iterate(len(hist), np.array(xk), hist[-1])
 
     J0 = fun_and_grad(np.asarray(x0, float))[0]
     r = minimize(f, np.asarray(x0, float), jac=True, method="L-BFGS-B", bounds=bounds,
@@ -223,7 +229,9 @@ class ControlResult:
         folder.mkdir(parents=True, exist_ok=True)
         pj = write_json_atomic(folder / "control.json", self.to_dict())
         pc = folder / "control.csv"
-        self.to_frame().to_csv(pc, index=False, float_format="%.9g")
+        tmp = folder / ".control.csv.tmp"  # never half-written: temp file, then rename
+        self.to_frame().to_csv(tmp, index=False, float_format="%.9g")
+        os.replace(tmp, pc)
         return pj, pc
 
     @classmethod
@@ -252,8 +260,14 @@ class ControlResult:
 
 
 def optimize_control(problem: ShiftControlProblem, x0=None, optimizer: str | None = None,
-                     max_iter: int | None = None, tol: float | None = None) -> ControlResult:
-    """Minimize the problem's J over its knot values from the initial guess (or ``x0``)."""
+                     max_iter: int | None = None, tol: float | None = None,
+                     checkpoint=None, resume=None) -> ControlResult:
+    """Minimize the problem's J over its knot values from the initial guess (or ``x0``).
+
+    checkpoint: object with ``save(iteration, x, state)`` called after every iteration;
+    resume: ``{"iteration", "x", "state": {"history"}}`` from ``Checkpoint.load()`` to
+    continue from (the optimizer restarts at that iterate; L-BFGS-B rebuilds its memory).
+    """
     opt = problem.options
     optimizer = optimizer or opt.optimizer
     max_iter = max_iter or opt.max_iter
@@ -263,12 +277,30 @@ def optimize_control(problem: ShiftControlProblem, x0=None, optimizer: str | Non
     lo, hi = _bounds_arrays(problem.bounds(), x0.size)
     x0 = np.clip(x0, lo, hi)
     fg = problem.value_and_grad
+    xs, it0, hist0 = x0, 0, []
+    if resume is not None:
+        xs = np.clip(np.asarray(resume["x"], float), lo, hi)
+        it0, hist0 = int(resume["iteration"]), list(resume["state"]["history"])
+    hist_now = list(hist0)
+
+    def on_iterate(it, x, J):
+        hist_now.append(float(J))
+        if checkpoint is not None:
+            checkpoint.save(it0 + it, x, {"history": hist_now, "optimizer": optimizer})
+
+    left = max(max_iter - it0, 1)
+    if checkpoint is not None and resume is None:
+        hist_now.append(float(fg(xs)[0]))
+        checkpoint.save(0, xs, {"history": hist_now, "optimizer": optimizer})
     if optimizer == "lbfgsb":
-        r = lbfgsb(fg, x0, problem.bounds(), max_iter, tol)
+        r = lbfgsb(fg, xs, problem.bounds(), left, tol, on_iterate=on_iterate)
     elif optimizer == "linemin":
-        r = line_minimization(fg, x0, problem.bounds(), max_iter, tol)
+        r = line_minimization(fg, xs, problem.bounds(), left, tol, on_iterate=on_iterate)
     else:
         raise DataError(f"unknown optimizer {optimizer!r}; use 'lbfgsb' or 'linemin'")
+    if hist0:  # resumed: the whole run's history and iteration count
+        r["history"] = hist0 + list(r["history"][1:])
+        r["nit"] += it0
     J0 = float(r["history"][0])
     Jf = float(r["fun"])
     if not np.isfinite(Jf):
