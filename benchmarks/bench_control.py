@@ -41,7 +41,7 @@ def _eval(res, n, model_mapping, keep=False):
             return None
     else:
         def opt(p):
-            return to_commands(res, throttle_pct=p.throttle_pct)
+            return to_commands(res, throttle_pct=p.throttle_pct, params=p)
     ev = evaluate_commands({"baseline": Commands.nominal(), "optimized": opt}, n, 99, keep)
     ev["change_pct"] = change_pct(ev["baseline"]["mean"], ev["optimized"]["mean"])
     return ev

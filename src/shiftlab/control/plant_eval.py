@@ -68,12 +68,14 @@ class CommandMapping:
 
 
 def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
-                throttle_pct: float | None = None, model_mapping: bool = False):
+                throttle_pct: float | None = None, model_mapping: bool = False,
+                params=None):
     """Plant :class:`~shiftlab.plant.Commands` for a :class:`ControlResult` (mapping above).
 
     ``throttle_pct``: driver throttle of the map row of a plant-tuned feedforward (None:
-    ``mapping.throttle_pct``, 30 %).  ``model_mapping``: map the model profiles even when a
-    plant-tuned feedforward is present.
+    ``mapping.throttle_pct``, 30 %); ``params``: the plant variation whose measured pre-shift
+    engine speed the ECU's map lookup uses (None: nominal).  ``model_mapping``: map the
+    model profiles even when a plant-tuned feedforward is present.
     """
     from shiftlab.plant import Commands
     from shiftlab.plant.tables import engine_torque
@@ -84,7 +86,7 @@ def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
         from .plant_tune import FeedforwardParams, commands
 
         thr = m.throttle_pct if throttle_pct is None else throttle_pct
-        return commands(FeedforwardParams.from_dict(ff), thr)
+        return commands(FeedforwardParams.from_dict(ff), thr, params)
     if result.status == "invalid_model_trajectory":
         raise DataError(f"to_commands: {result.message.split('; ', 1)[-1]}")
     base = baseline or Commands.nominal()
@@ -190,7 +192,7 @@ def evaluate_result(result, n_shifts: int = 20, seed: int = 0,
 
     if getattr(result, "feedforward", None):
         def optimized(p):
-            return to_commands(result, mapping, throttle_pct=p.throttle_pct)
+            return to_commands(result, mapping, throttle_pct=p.throttle_pct, params=p)
     else:
         optimized = to_commands(result, mapping)
     ev = evaluate_commands({"baseline": Commands.nominal(), "optimized": optimized},

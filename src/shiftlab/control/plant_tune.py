@@ -19,9 +19,13 @@ Profile (:class:`FeedforwardParams`, times τ [s] since the shift command):
   boost a trapezoid of height ``boost`` between ``boost_start_s`` and ``boost_end_s``
   (25 ms edges), sent ``request_lead_s`` early for the 50 ms engine-torque lag.  The plant
   takes any request (plant/dynamics.py: T_req replaces the map when given, no cap); the
-  profile caps it at the full-load (100 %) curve.  The map torque is evaluated along the
-  nominal plant's baseline engine-speed trace at the variation's driver throttle (the
-  pedal is known to the ECU; the delivered-torque gain error is not).
+  profile caps it at the full-load (100 %) curve.  The plant's request is an open-loop
+  time function, so the ECU's map lookup is emulated: before the command along the
+  variation's measured pre-shift engine speed (identical for every calibration, so the
+  pre-shift driver torque is unchanged), during/after the shift along the nominal
+  plant's predicted engine speed under this feedforward (:func:`predicted_engine_speed`)
+  shifted to the measured speed at the command; the map row is the variation's driver
+  throttle (the pedal is known to the ECU; the delivered-torque gain error is not).
 * **Inertia phase**: on-coming at ``inertia_bar``, torque reduction ``reduction_depth``
   from the torque-phase end to ``reduction_end_s`` (ramp-out ``reduction_ramp_out_s``).
 * **Lock**: on-coming ramps ``lock_start_s`` → ``lock_start_s + lock_ramp_s`` to the
@@ -101,22 +105,66 @@ def bounds() -> tuple[np.ndarray, np.ndarray]:
     return np.array([s[2] for s in SPEC]), np.array([s[3] for s in SPEC])
 
 
-_NE_BASE = None
+_NE_CACHE: dict = {}
 
 
-def _baseline_engine_speed():
-    """(τ, engine speed [rpm]) of the nominal plant under the baseline calibration."""
-    global _NE_BASE
-    if _NE_BASE is None:
-        from shiftlab.plant import Commands, simulate_shift
+def _engine_speed(params, cmds, t_before=0.3, t_after=1.5):
+    from shiftlab.plant import simulate_shift
 
-        tr = simulate_shift(None, Commands.nominal(), t_before=0.05, t_after=1.5, dt=5e-4)
-        _NE_BASE = (np.asarray(tr.time), np.asarray(tr["engine_speed_rpm"]))
-    return _NE_BASE
+    tr = simulate_shift(params, cmds, t_before=t_before, t_after=t_after, dt=5e-4)
+    return np.asarray(tr.time), np.asarray(tr["engine_speed_rpm"])
 
 
-def commands(ff: FeedforwardParams, throttle_pct: float = 30.0, end_s: float = 3.0):
-    """Plant :class:`~shiftlab.plant.Commands` of a feedforward (nominal-plant pressures)."""
+def pre_shift_engine_speed(params=None):
+    """(τ ≤ 0, rpm): the engine speed the ECU measures before the shift command.
+
+    Before the command every calibration commands the same (driver-map torque), so this is
+    the plant variation's own pre-shift trace (run with the baseline, cut at τ = 0 —
+    nothing after the command is used); extended linearly to τ = -1.5 s for the pre-roll.
+    """
+    from shiftlab.plant import Commands, PlantParams
+
+    params = params or PlantParams()
+    key = ("pre", params)
+    if key not in _NE_CACHE:
+        t, ne = _engine_speed(params, Commands.nominal(), t_after=0.01)
+        m = t <= 0
+        slope = np.polyfit(t[m], ne[m], 1)[0]
+        tp = np.r_[-1.5, t[m]]
+        _NE_CACHE[key] = (tp, np.r_[ne[m][0] + slope * (-1.5 - t[m][0]), ne[m]])
+    return _NE_CACHE[key]
+
+
+def predicted_engine_speed(ff: FeedforwardParams, iterations: int = 2):
+    """(τ, rpm) engine speed of the *nominal* plant under ``ff`` (fixed point of request
+    ↔ speed, ``iterations`` passes from the baseline trace): the ECU's open-loop
+    prediction for the map lookup during the shift."""
+    from shiftlab.plant import Commands
+
+    key = ("pred", tuple(np.round(ff.vector(), 6)), ff.request_lead_s,
+           ff.full_load_throttle_pct, iterations)
+    if key not in _NE_CACHE:
+        trace = _engine_speed(None, Commands.nominal())
+        for _ in range(iterations):
+            trace = _engine_speed(None, _commands(ff, 30.0, trace, pre_shift_engine_speed()))
+        _NE_CACHE[key] = trace
+    return _NE_CACHE[key]
+
+
+def commands(ff: FeedforwardParams, throttle_pct: float = 30.0, params=None,
+             end_s: float = 3.0):
+    """Plant :class:`~shiftlab.plant.Commands` of a feedforward (nominal-plant pressures).
+
+    Engine torque request = map_throttle(N_e) × (1 + boost), N_e = the pre-shift measured
+    speed of ``params`` (the plant variation; None: nominal) for τ ≤ 0 — so the pre-shift
+    request is the driver's — and :func:`predicted_engine_speed` shifted to it at τ = 0
+    for τ > 0.
+    """
+    pre = pre_shift_engine_speed(params)
+    return _commands(ff, throttle_pct, predicted_engine_speed(ff), pre, end_s)
+
+
+def _commands(ff, throttle_pct, trace, pre, end_s=3.0):
     from shiftlab.plant import Commands
     from shiftlab.plant.tables import engine_torque
 
@@ -130,12 +178,15 @@ def commands(ff: FeedforwardParams, throttle_pct: float = 30.0, end_s: float = 3
         lock_start_s=ls, lock_end_s=ls + ff.lock_ramp_s, reduction_depth=ff.reduction_depth,
         reduction_start_s=tp1, reduction_end_s=r_end,
         reduction_ramp_out_s=ff.reduction_ramp_out_s, end_s=end_s)
-    tau = np.unique(np.round(np.r_[c.time, np.arange(0.0, 1.5, 0.005)], 9))
+    tpre, nepre = pre
+    tau = np.unique(np.round(np.r_[tpre[0], np.arange(-0.3, 0.0, 0.01), c.time,
+                                   np.arange(0.0, 1.5, 0.005)], 9))
     b = c.at(tau)
-    tb, neb = _baseline_engine_speed()
-    ne = np.interp(tau, tb, neb)
+    tb, neb = trace
+    off = float(np.interp(0.0, tpre, nepre) - np.interp(0.0, tb, neb))
+    ne = np.where(tau <= 0, np.interp(tau, tpre, nepre), np.interp(tau, tb, neb) + off)
     b0, b1 = ff.boost_start_s, max(ff.boost_end_s, ff.boost_start_s + 0.03)
-    g = np.interp(tau + ff.request_lead_s, [-1.0, b0 - 0.025, b0, b1, b1 + 0.025, 99.0],
+    g = np.interp(tau + ff.request_lead_s, [-9.0, b0 - 0.025, b0, b1, b1 + 0.025, 99.0],
                   [0.0, 0.0, ff.boost, ff.boost, 0.0, 0.0])
     req = np.minimum(engine_torque(ne, throttle_pct) * (1.0 + g),
                      engine_torque(ne, ff.full_load_throttle_pct))
@@ -154,7 +205,7 @@ def plant_metrics(ff_or_cmds, params_list, sim_kw=None):
     kw = {"t_before": 0.3, "t_after": 1.2, "dt": 2e-4, **(sim_kw or {})}
     out = np.full((len(params_list), 3), np.nan)
     for i, p in enumerate(params_list):
-        cm = (commands(ff_or_cmds, p.throttle_pct)
+        cm = (commands(ff_or_cmds, p.throttle_pct, p)
               if isinstance(ff_or_cmds, FeedforwardParams) else ff_or_cmds)
         try:
             q = _metrics(simulate_shift(p, cm, **kw))

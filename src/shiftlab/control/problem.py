@@ -186,6 +186,8 @@ class ControlOptions:
 
     Defaults (issue 5 revision, reasons):
 
+    * ``Q = (1, 0.3, 6, 0, 0)``: the speed-ratio progress weight doubled (3 → 6), so the
+      model shift completes on time (J_final/J_initial 0.36 → 0.25 on a quick fit).
     * ``setpoints = "no_dip"``: Ῡp held at its *pre-shift* level through the torque phase
       (fill end + ``torque_phase_s``: no dip), then a smoothstep to the post-shift level by
       the measured sync; N̄p/N̄f along the same smoothstep (speed-ratio progress, so the
@@ -207,7 +209,7 @@ class ControlOptions:
       model-only path (commands mapped by :func:`plant_eval.to_commands`).
     """
 
-    Q: list[float] = field(default_factory=lambda: [1.0, 0.3, 3.0, 0.0, 0.0])
+    Q: list[float] = field(default_factory=lambda: [1.0, 0.3, 6.0, 0.0, 0.0])
     setpoints: str = "no_dip"
     torque_phase_s: float = 0.12  # no-dip window after the fill end [s]
     clutch_tracking_weight: float = 0.3  # ½ρ∫(Ῡc1 − Ῡc1_measured)² dt: stay near the data
