@@ -223,6 +223,11 @@ CASES = [
               "[identify]\nweights = { engine_speed = -1.0 }\n",
               ("bad.toml", "weights.engine_speed", ">= 0")),
     toml_case("config invalid TOML", "[identify\nmax_iter = 5\n", ("bad.toml", "invalid toml")),
+    toml_case("config channel map to a misspelled channel",
+              "[data]\nchannel_map = { EngSpeed = \"engine_sped_rpm\" }\n",
+              ("bad.toml", "[data]", "channel_map", "engine_sped_rpm", "engine_speed_rpm")),
+    toml_case("config unknown unit", "[data]\nchannel_map = { EngSpeed = \"engine_speed_rpm\" }\n"
+              "units = { EngSpeed = \"furlongs\" }\n", ("bad.toml", "furlongs", "known units")),
     toml_case("config unknown optimizer", "[identify]\noptimizer = \"newton\"\n",
               ("bad.toml", "optimizer", "gauss-newton")),
     toml_case("unknown parameter (fixed)", "[identify]\nfixed = [\"theta99\"]\n",
@@ -244,9 +249,28 @@ CASES = [
          ("control.json", "not valid json")),
     Case("control result missing key", "evaluate", _control_json('{"time": [0, 0.1]}'),
          ("control", "missing key")),
+    Case("optimize on a shift with a NaN run", "optimize-shift",
+         csv_case("", _set("oncoming_pressure_bar", slice(10, 12), np.nan), ()).build,
+         ("bad.csv", "oncoming_pressure_bar", "rows 10-12")),
+    Case("identify --resume without a checkpoint", "identify-resume",
+         lambda tmp, good: tmp, ("no checkpoint.json", "--resume")),
+    Case("optimize --resume without a checkpoint", "optimize-resume",
+         lambda tmp, good: tmp, ("no checkpoint.json", "--resume")),
     Case("report of a missing run folder", "report", lambda tmp, good: tmp / "no-such-run",
          ("no-such-run", "--out")),
 ]
+
+
+def _combined_fit(folder: Path) -> Path:
+    """A valid combined result.json (nominal θ) next to (not in) the inputs folder."""
+    from shiftlab.models import Combined
+
+    p = folder / "fit.json"
+    if not p.exists():
+        m = Combined()
+        p.write_text(json.dumps({"model": "combined",
+                                 "theta": m.theta_to_dict(m.nominal_theta())}))
+    return p
 
 
 def _cli_args(case: Case, bad: Path, out: Path, good: Path) -> list[str]:
@@ -260,6 +284,13 @@ def _cli_args(case: Case, bad: Path, out: Path, good: Path) -> list[str]:
     if k == "identify-model":
         return ["identify", "--model", "torque-convertr", "--train", str(good), "--out",
                 str(out)]
+    if k == "identify-resume":
+        return ["identify", "--train", str(good), "--resume", str(bad)]
+    if k in ("optimize-shift", "optimize-resume"):
+        fit = _combined_fit(bad.parent.parent if k == "optimize-shift" else bad.parent)
+        if k == "optimize-shift":
+            return ["optimize", "--fit", str(fit), "--shift", str(bad), "--out", str(out)]
+        return ["optimize", "--fit", str(fit), "--shift", str(good), "--resume", str(bad)]
     if k == "config":
         return ["config", "--check", str(bad)]
     if k == "optimize":
@@ -286,6 +317,16 @@ def _api(case: Case, bad: Path, out: Path, good: Path):
     if k == "identify-model":
         return identify_files([good], out=out,
                               options=IdentifyOptions(model="torque-convertr"))
+    if k == "identify-resume":
+        return identify_files([good], out=out, resume=bad)
+    if k == "optimize-shift":
+        from shiftlab.control.api import optimize_files
+
+        return optimize_files(_combined_fit(bad.parent.parent), bad, out)
+    if k == "optimize-resume":
+        from shiftlab.control.api import optimize_files
+
+        return optimize_files(_combined_fit(bad.parent), good, out, resume=bad)
     if k == "config":
         return load_config(bad)
     if k == "optimize":

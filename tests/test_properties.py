@@ -81,6 +81,77 @@ def test_no_code_runs_from_data_or_config():
     assert hits == []
 
 
+def test_no_other_deserializer_or_dynamic_import():
+    """The holes the eval/pickle check above leaves: other unpicklers (``pickle.loads``,
+    ``pd.read_pickle``, marshal, shelve, joblib, dill, torch) and dynamic imports.
+    Imports by name are allowed only where the names are package constants (lazy
+    attributes, CLI command modules); loading a Python file only in models/user.py,
+    behind ``trust=True``."""
+    src = Path(shiftlab.__file__).parent
+    unpicklers = re.compile(r"pickle\.loads?\(|read_pickle\(|marshal\.loads?\(|shelve\.open|"
+                            r"joblib\.load|dill\.|torch\.load|cloudpickle\.loads?\(")
+    dynamic = re.compile(r"\b(import_module|__import__|spec_from_file_location|"
+                         r"run_path|compile)\(")
+    allowed = {"__init__.py": ("import_module",), "cli/__init__.py": ("__import__",),
+               "models/user.py": ("spec_from_file_location",)}
+    hits = []
+    for p in src.rglob("*.py"):
+        rel = p.relative_to(src).as_posix()
+        for i, line in enumerate(p.read_text().splitlines()):
+            code = line.split("#", 1)[0]
+            if unpicklers.search(code):
+                hits.append(f"{rel}:{i + 1}: {line.strip()}")
+            m = dynamic.search(code)
+            if m and not any(m.group(1) == a for a in allowed.get(rel, ())) \
+                    and "re.compile" not in code and "jit" not in code:
+                hits.append(f"{rel}:{i + 1}: {line.strip()}")
+    assert hits == []
+
+
+HOSTILE = "__import__('pathlib').Path('{sentinel}').touch()"
+
+
+def test_hostile_strings_in_config_and_data_are_never_run(tmp_path):
+    """Python expressions in config values, data cells, headers and sidecars are data:
+    each is refused (or kept as text) and the sentinel file is never created."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from shiftlab.cli import app
+    from shiftlab.config import load_config
+    from shiftlab.data import load_shift_file, write_experiment
+    from shiftlab.errors import ShiftlabError
+    from shiftlab.plant import ensemble
+
+    sentinel = tmp_path / "PWNED"
+    code = HOSTILE.format(sentinel=sentinel)
+    cfgs = [f'[identify]\nmodel = "{code}"\n', f'[identify]\nmax_iter = "{code}"\n',
+            f'[identify]\nweights = {{ engine_speed = "{code}" }}\n',
+            f'[control]\noptimizer = "{code}"\n', f'[data]\nchannel_map = {{ x = "{code}" }}\n']
+    for i, text in enumerate(cfgs):
+        f = tmp_path / f"c{i}.toml"
+        f.write_text(text.replace("\\", "/"))
+        with pytest.raises(ShiftlabError):
+            load_config(f)
+        r = CliRunner().invoke(app, ["config", "--check", str(f)])
+        assert r.exit_code == 1 and "Traceback" not in r.output
+    good = write_experiment(ensemble(1, seed=0)[0], tmp_path / "s.csv")
+    lines = good.read_text().splitlines()
+    cells = lines[3].split(",")
+    cells[1] = '"' + code + '"'
+    bad = tmp_path / "cell.csv"
+    bad.write_text("\n".join(lines[:3] + [",".join(cells)] + lines[4:]) + "\n")
+    with pytest.raises(ShiftlabError, match="text"):
+        load_shift_file(bad)
+    side = json.loads((tmp_path / "s.csv.json").read_text())
+    side["units"]["engine_speed_rpm"] = code
+    (tmp_path / "s.csv.json").write_text(json.dumps(side))
+    with pytest.raises(ShiftlabError):
+        load_shift_file(good)
+    assert not sentinel.exists()
+
+
 def test_model_file_needs_explicit_trust(tmp_path):
     f = tmp_path / "my_model.py"
     f.write_text("from shiftlab.models import FunctionModel\n"

@@ -122,6 +122,12 @@ class DataOptions:
             raise ConfigError(f"`rate_hz` must be > 0, got {self.rate_hz}")
         if self.before_s < 0 or self.after_s <= 0:
             raise ConfigError("`before_s` must be >= 0 and `after_s` > 0 [s]")
+        from shiftlab.errors import DataError
+
+        try:  # `config --check` must catch a misspelled target channel or unit too
+            self.channel_map_object()
+        except DataError as e:
+            raise ConfigError(str(e).replace("channel map: ", "`channel_map`: ", 1)) from None
 
     def channel_map_object(self):
         from shiftlab.data import ChannelMap
