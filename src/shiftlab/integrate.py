@@ -17,11 +17,51 @@ import numpy as np
 from shiftlab.errors import DataError, SimulationError
 
 
+def stage_fractions(substeps: int = 1) -> np.ndarray:
+    """Where each RK4 stage samples the input: u = u0 + a (u1 − u0), a of shape (4m,)."""
+    m = int(substeps)
+    return np.array([a for j in range(m)
+                     for a in (j / m, (j + 0.5) / m, (j + 0.5) / m, (j + 1) / m)])
+
+
+def make_stage_step(rhs, substeps: int = 1):
+    """Like :func:`make_step`, also returning the 4m RK4 stage points X (4m, n).
+
+    Stage i of the step evaluates ``rhs(X[i], theta, u0 + a[i] (u1 − u0))`` with
+    ``a = stage_fractions(m)``; the discrete adjoint linearizes ``rhs`` there.
+    """
+    m = int(substeps)
+    if m < 1:
+        raise SimulationError(f"`substeps` must be a positive integer, got {substeps!r}")
+
+    def step(q, theta, u0, u1, h):
+        hs = h / m
+        du = u1 - u0
+        xs = []
+        for j in range(m):
+            ua = u0 + (j / m) * du
+            ub = u0 + ((j + 0.5) / m) * du
+            uc = u0 + ((j + 1) / m) * du
+            k1 = rhs(q, theta, ua)
+            x2 = q + 0.5 * hs * k1
+            k2 = rhs(x2, theta, ub)
+            x3 = q + 0.5 * hs * k2
+            k3 = rhs(x3, theta, ub)
+            x4 = q + hs * k3
+            k4 = rhs(x4, theta, uc)
+            xs += [q, x2, x3, x4]
+            q = q + (hs / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return q, jnp.stack(xs)
+
+    return step
+
+
 def make_step(rhs, substeps: int = 1):
     """One data-grid step q_k -> q_{k+1} of ``m`` RK4 substeps for a single experiment.
 
     ``step(q, theta, u0, u1, h)``: u0, u1 are the input samples at both ends of the
-    interval of length h [s]; the input is linear in between.
+    interval of length h [s]; the input is linear in between.  (The same arithmetic as
+    :func:`make_stage_step`, without keeping the stage points.)
     """
     m = int(substeps)
     if m < 1:
@@ -61,6 +101,21 @@ def forward_states(step, theta, q0, u, h, unroll: int = 1):
 
     _, qs = jax.lax.scan(body, q0, (ut[:-1], ut[1:], h), unroll=unroll)
     return jnp.concatenate([q0[:, None, :], jnp.swapaxes(qs, 0, 1)], axis=1)
+
+
+def forward_stages(stage_step, theta, q0, u, h, unroll: int = 1):
+    """Scan a :func:`make_stage_step` step over the grid, keeping every stage point.
+
+    -> (q_K (E, n), X (K-1, E, 4m, n)); the grid states are X[:, :, 0] and q_K.
+    """
+    bstep = jax.vmap(stage_step, in_axes=(0, None, 0, 0, None))
+    ut = jnp.swapaxes(u, 0, 1)  # (K, E, n_in)
+
+    def body(q, xs):
+        u0, u1, hk = xs
+        return bstep(q, theta, u0, u1, hk)
+
+    return jax.lax.scan(body, q0, (ut[:-1], ut[1:], h), unroll=unroll)
 
 
 @partial(jax.jit, static_argnums=(0, 1))
