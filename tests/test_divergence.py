@@ -71,3 +71,31 @@ def test_random_starts_never_nan_never_crash(variables):
         assert np.all(np.isfinite(th_out))
     assert sum(seen.values()) == N_STARTS
     print({s.value: n for s, n in seen.items() if n}, "invalid-region notes:", invalid_msgs)
+
+
+def test_fit_end_to_end_from_perturbed_and_invalid_starts():
+    """Through fit() / identify_experiments: a perturbed start gives a finite θ and
+    metrics with an honest max_iter status; a start that simulates outside the valid
+    region is an error that says so (nothing is returned or saved with J = inf)."""
+    import warnings
+
+    from shiftlab.errors import SimulationError
+    from shiftlab.identify.api import identify_experiments
+    from shiftlab.identify.fit import start_point
+    from shiftlab.identify.options import IdentifyOptions
+    from shiftlab.identify.problem import IdentificationProblem
+    from shiftlab.models import TorqueConverter
+    from shiftlab.plant import ensemble
+
+    exps = ensemble(1, seed=5)
+    th0, _ = start_point(IdentificationProblem(TorqueConverter(), exps))
+    opts = IdentifyOptions(max_iter=2, covariance=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = identify_experiments(exps, options=opts, theta0=th0 * 1.4)
+    th = np.array([r.theta[k] for k in r.param_names])
+    assert np.all(np.isfinite(th)) and np.isfinite(r.cost) and r.cost <= r.cost_start
+    assert r.status == "max_iter" and "iteration limit" in r.message
+    assert all(np.isfinite(v) for d in r.fit["train"].values() for v in d.values())
+    with pytest.raises(SimulationError, match="outside the model's valid region"):
+        identify_experiments(exps, options=opts, theta0=th0 * -50.0)

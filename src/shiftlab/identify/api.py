@@ -50,9 +50,18 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
         check_excitation(prob.y[e], prob.measured, exp.metadata.get("source", exp.name))
     opt = make_optimizer(o.optimizer, max_iter=o.max_iter, gtol=o.gtol, ftol=o.ftol)
     opt.checkpoint, opt.resume = checkpoint, resume
-    return fit(prob, theta0=theta0, optimizer=opt, init=o.init, validate=list(validate),
-               callback=callback, covariance=o.covariance,
-               options=dataclasses.asdict(o))
+    res = fit(prob, theta0=theta0, optimizer=opt, init=o.init, validate=list(validate),
+              callback=callback, covariance=o.covariance,
+              options=dataclasses.asdict(o))
+    if res.status == "invalid_start":  # never hand back (or save) a result with J = inf
+        from shiftlab.errors import SimulationError
+
+        start = "the given θ0" if theta0 is not None else f"the {o.init} start θ"
+        raise SimulationError(
+            f"{', '.join(prob.names)}: {start} simulates outside the model's valid region, "
+            "so nothing was fitted; check the data's units and channel mapping, or set "
+            "`init`, `bounds` or `fixed` in [identify]")
+    return res
 
 
 def identify_files(train, validate=(), out=None, options: IdentifyOptions | None = None,
