@@ -236,6 +236,10 @@ CASES = [
               ("thetaa1", "theta1"), kind="identify-config"),
     toml_case("weight for an unknown channel", "[identify]\nweights = { engine_sped = 2.0 }\n",
               ("engine_sped", "engine_speed"), kind="identify-config"),
+    Case("train file does not exist", "identify", lambda tmp, good: tmp / "shift_999.csv",
+         ("shift_999.csv", "no such file", "check the path")),
+    Case("--out is an existing file", "identify-outfile", lambda tmp, good: good,
+         ("out.txt", "not a folder", "--out")),
     Case("unknown model", "identify-model", lambda tmp, good: good,
          ("torque-convertr", "torque-converter")),
     Case("fit result missing", "optimize", lambda tmp, good: tmp / "nope" / "result.json",
@@ -273,6 +277,14 @@ def _combined_fit(folder: Path) -> Path:
     return p
 
 
+def _outfile(out: Path) -> Path:
+    """An existing plain file where --out should be a folder (inside ``out``)."""
+    out.mkdir(exist_ok=True)
+    f = out / "out.txt"
+    f.write_text("keep me\n")
+    return f
+
+
 def _cli_args(case: Case, bad: Path, out: Path, good: Path) -> list[str]:
     k = case.kind
     if k == "identify":
@@ -281,6 +293,8 @@ def _cli_args(case: Case, bad: Path, out: Path, good: Path) -> list[str]:
     if k == "identify-config":
         return ["identify", "--train", str(good), "--config", str(bad), "--out", str(out),
                 "--max-iter", "1"]
+    if k == "identify-outfile":
+        return ["identify", "--train", str(good), "--out", str(_outfile(out))]
     if k == "identify-model":
         return ["identify", "--model", "torque-convertr", "--train", str(good), "--out",
                 str(out)]
@@ -317,6 +331,10 @@ def _api(case: Case, bad: Path, out: Path, good: Path):
     if k == "identify-model":
         return identify_files([good], out=out,
                               options=IdentifyOptions(model="torque-convertr"))
+    if k == "identify-outfile":
+        from shiftlab.cli.common import prepare_out
+
+        return prepare_out(_outfile(out), False, ("result.json",))
     if k == "identify-resume":
         return identify_files([good], out=out, resume=bad)
     if k == "optimize-shift":
@@ -377,7 +395,8 @@ def test_bad_input_cli_and_api(case, good, tmp_path):
         assert _has(line, n), f"{case.name}: {n!r} not in {line!r}"
     # nothing written into --out (the folder may exist, empty)
     if out.exists():
-        assert not any(out.iterdir()), f"{case.name}: wrote {list(out.iterdir())}"
+        made = [p for p in out.iterdir() if p.name != "out.txt"]
+        assert not made, f"{case.name}: wrote {made}"
 
     with pytest.raises(ShiftlabError) as ei:
         _api(case, bad, out, good)
@@ -385,7 +404,9 @@ def test_bad_input_cli_and_api(case, good, tmp_path):
     for n in case.needles:
         assert _has(msg, n), f"{case.name} (API): {n!r} not in {msg!r}"
     if out.exists():
-        assert not any(out.iterdir())
+        assert [p.name for p in out.iterdir() if p.name != "out.txt"] == []
+    if case.kind == "identify-outfile":
+        assert (out / "out.txt").read_text() == "keep me\n"
     # inputs are never modified
     assert _digest(inputs) == before
     assert hashlib.sha256(good.read_bytes()).hexdigest() == good_hash

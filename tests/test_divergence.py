@@ -22,7 +22,7 @@ import pytest
 from shiftlab.identify.optimizers import LBFGSB, GaussNewton, NonlinearCG, Status, SteepestDescent
 
 N_STARTS = 100
-MAX_ITER = 4
+MAX_ITER = 10
 
 
 @pytest.fixture(scope="module")
