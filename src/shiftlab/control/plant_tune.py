@@ -215,24 +215,25 @@ def plant_metrics(ff_or_cmds, params_list, sim_kw=None):
     return out
 
 
-#: pre-tuned start: :func:`tune` (n_train 6, seed 7, 500 evaluations, from the baseline)
-#: run offline; training cost 2.03 -> 0.634.  Reads as: fill-in boost +102 % of the
-#: driver-map torque (capped at full load) 0.21-0.27 s, a shorter overlap (torque phase
-#: 0.15-0.243 s) to 6.5 bar, inertia phase at 6.0 bar with 42 % reduction that ends at
-#: 0.40 s, and a long (0.21 s) lock ramp from 0.43 s.
+#: pre-tuned start: :func:`tune` (n_train 6, seed 7) run offline, 500 evaluations from the
+#: baseline, then 300 from that (final request mapping; training cost 0.742 -> 0.671).
+#: Reads as: fill-in boost +103 % of the driver-map torque (capped at full load) at
+#: 0.21-0.28 s, a shorter overlap (torque phase 0.149-0.249 s) to 6.4 bar, inertia phase
+#: at 5.9 bar with 34 % reduction ending at 0.40 s, a long (0.30 s) lock ramp from 0.41 s
+#: (the on-coming pressure rises smoothly through sync instead of a step at lock).
 PRETUNED: dict = {
-    "boost": 1.0193,
-    "boost_start_s": 0.2079,
-    "boost_end_s": 0.2683,
-    "torque_phase_start_s": 0.15,
-    "torque_phase_end_s": 0.2433,
-    "oncoming_tp_end_bar": 6.4777,
-    "inertia_bar": 5.9807,
-    "reduction_depth": 0.4244,
-    "reduction_end_s": 0.4,
-    "reduction_ramp_out_s": 0.0202,
-    "lock_start_s": 0.427,
-    "lock_ramp_s": 0.2134,
+    "boost": 1.0306,
+    "boost_start_s": 0.2061,
+    "boost_end_s": 0.2811,
+    "torque_phase_start_s": 0.1491,
+    "torque_phase_end_s": 0.2493,
+    "oncoming_tp_end_bar": 6.3866,
+    "inertia_bar": 5.9196,
+    "reduction_depth": 0.341,
+    "reduction_end_s": 0.4011,
+    "reduction_ramp_out_s": 0.0326,
+    "lock_start_s": 0.4113,
+    "lock_ramp_s": 0.3,
 }
 
 
