@@ -1,0 +1,187 @@
+"""Scaling (issue 7, targets 2 and 4): gradient cost vs number of controls and of shifts.
+
+(a) Control gradient over all 2·N control samples of ``ShiftControl`` (``TrajectoryCost``
+    on ``model.outputs``, ``value_and_grad_inputs``) for N = 150 … 15 000, as a multiple
+    of one forward cost evaluation of the same N, against central finite differences
+    (2 evaluations per control sample = 4N forward costs).  FD is timed in full for the
+    smallest N and extrapolated linearly (4N × the measured forward) for the rest.
+(b) Ensemble gradient (standard problem, θ) for E = 1 … 10 000 shifts: time, time per
+    shift, XLA temp buffer (``memory_analysis``) and, for the largest E, the peak RSS of
+    a subprocess.
+
+Medians of interleaved repetitions on a shared, noisy 2-core machine: read the ratios.
+
+    python benchmarks/bench_scaling.py [--plot docs/bench_control_scaling.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent / "tests"))
+
+import shiftlab  # noqa: E402
+from shiftlab.adjoint import DiscreteAdjoint, TrajectoryCost  # noqa: E402
+from shiftlab.adjoint import cost as cm  # noqa: E402
+from shiftlab.models import ShiftControl  # noqa: E402
+
+
+def medians(fns: dict, reps: int) -> dict:
+    for f in fns.values():
+        jax.block_until_ready(f())
+    ts = {k: [] for k in fns}
+    for _ in range(reps):
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(f())
+            ts[k].append(time.perf_counter() - t0)
+    return {k: float(np.median(v)) for k, v in ts.items()}
+
+
+def _fns(spec, T, Q, D, wrt):
+    return {"fwd": lambda: cm._value(spec, T, Q, D),
+            "grad": lambda: cm._value_and_grad(DiscreteAdjoint(), spec, T, Q, D, wrt)}
+
+
+def control_problem(N, dt=0.01):
+    from helpers import initial_states, shift_inputs
+
+    m = ShiftControl()
+    t = np.arange(N) * dt
+    u = shift_inputs(m, t, 1, 0)
+    q0 = initial_states(m, 1, 0)
+    s = np.asarray(m.outputs(shiftlab.simulate(m, m.theta, q0, t, u).states))
+    cost = TrajectoryCost(m, t, u, s * 1.01, m.outputs, Q=[1, 1, 0.5, 0.1, 0.5])
+    return cost, m.theta, q0
+
+
+def control_scaling(Ns=(150, 500, 1500, 5000, 15000), reps=20):
+    rows = []
+    for N in Ns:
+        cost, th, q0 = control_problem(N)
+        T, Q, D = cost._args(th, q0, None)
+        r = medians(_fns(cost.spec, T, Q, D, ("u",)), reps)
+        row = dict(N=N, controls=2 * N, forward_ms=1e3 * r["fwd"], grad_ms=1e3 * r["grad"],
+                   grad_x=r["grad"] / r["fwd"], fd_x=4.0 * N, fd_measured=False)
+        if N == Ns[0]:  # full central FD over every control sample, once
+            u = np.asarray(cost.data.u)
+            ctrl = [cost.model.input_names.index(c) for c in cost.model.control_names]
+            t0 = time.perf_counter()
+            g = np.zeros((N, 2))
+            for k in range(N):
+                for j, i in enumerate(ctrl):
+                    e = 1e-6
+                    up, um = u.copy(), u.copy()
+                    up[0, k, i] += e
+                    um[0, k, i] -= e
+                    g[k, j] = (cost.value(th, q0, up) - cost.value(th, q0, um)) / (2 * e)
+            fd_s = time.perf_counter() - t0
+            ga = cost.grad_inputs(th, q0)[0][:, ctrl]
+            row.update(fd_x=fd_s / r["fwd"], fd_measured=True,
+                       fd_rel_err=float(np.linalg.norm(g - ga) / np.linalg.norm(ga)))
+        rows.append(row)
+    return rows
+
+
+def plot_control(rows, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    N = np.array([r["N"] for r in rows])
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.loglog(2 * N, [r["grad_x"] for r in rows], "o-", label="adjoint DJ/Du (all controls)")
+    fd = np.array([r["fd_x"] for r in rows])
+    meas = np.array([r["fd_measured"] for r in rows])
+    ax.loglog(2 * N, fd, "s--", label="central FD (extrapolated: 4N forwards)")
+    ax.loglog(2 * N[meas], fd[meas], "ks", label="central FD (measured)")
+    ax.axhline(4, color="gray", lw=0.8, ls=":", label="target: 4× forward")
+    ax.set_xlabel("number of control samples 2·N")
+    ax.set_ylabel("cost / one forward simulation")
+    ax.set_title("ShiftControl gradient cost vs number of controls")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _ensemble_child(E, reps):
+    from bench_core import standard_problem
+
+    cost, th, q0 = standard_problem(E=E)
+    T, Q, D = cost._args(th, q0, None)
+    adj = DiscreteAdjoint()
+    ma = cm._value_and_grad.lower(adj, cost.spec, T, Q, D, ("theta",)).compile().memory_analysis()
+    r = medians({"fwd": lambda: cm._value(cost.spec, T, Q, D),
+                 "grad": lambda: cm._value_and_grad(adj, cost.spec, T, Q, D, ("theta",))}, reps)
+    return dict(E=E, forward_ms=1e3 * r["fwd"], grad_ms=1e3 * r["grad"],
+                temp_MB=ma.temp_size_in_bytes / 2**20,
+                maxrss_MB=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+
+
+def ensemble_scaling(Es=(1, 10, 100, 1000, 10000)):
+    rows = []
+    for E in Es:
+        reps = 30 if E <= 100 else (7 if E <= 1000 else 3)
+        p = subprocess.run([sys.executable, __file__, "--child-ensemble", str(E), "--reps",
+                            str(reps)], capture_output=True, text=True)
+        if p.returncode:
+            rows.append(dict(E=E, error=(p.stderr.strip().splitlines() or ["?"])[-1]))
+        else:
+            rows.append(json.loads(p.stdout.strip().splitlines()[-1]))
+    return rows
+
+
+def tables(ctrl, ens) -> str:
+    out = ["| N | control samples | forward [ms] | gradient [ms] | gradient × forward | "
+           "FD × forward |", "|---:|---:|---:|---:|---:|---:|"]
+    for r in ctrl:
+        fd = f"{r['fd_x']:.0f}" + (" (measured)" if r["fd_measured"] else " (4N, extrap.)")
+        out.append(f"| {r['N']} | {r['controls']} | {r['forward_ms']:.3f} | {r['grad_ms']:.3f} | "
+                   f"{r['grad_x']:.2f} | {fd} |")
+    m = [r for r in ctrl if "fd_rel_err" in r]
+    if m:
+        out.append(f"\nFD vs adjoint DJ/Du at N = {m[0]['N']}: rel. error {m[0]['fd_rel_err']:.1e}")
+    out += ["", "| E | forward [ms] | gradient [ms] | gradient × forward | gradient per shift "
+            "[µs] | XLA temp [MB] | peak RSS [MB] |", "|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in ens:
+        if "error" in r:
+            out.append(f"| {r['E']} | failed: {r['error']} | | | | | |")
+            continue
+        out.append(f"| {r['E']} | {r['forward_ms']:.2f} | {r['grad_ms']:.2f} | "
+                   f"{r['grad_ms'] / r['forward_ms']:.2f} | {1e3 * r['grad_ms'] / r['E']:.1f} | "
+                   f"{r['temp_MB']:.1f} | {r['maxrss_MB']:.0f} |")
+    return "\n".join(out)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--plot", default=str(HERE.parent / "docs" / "bench_control_scaling.png"))
+    ap.add_argument("--child-ensemble", type=int)
+    ap.add_argument("--reps", type=int, default=20)
+    a = ap.parse_args(argv)
+    if a.child_ensemble:
+        print(json.dumps(_ensemble_child(a.child_ensemble, a.reps)))
+        return None
+    ctrl = control_scaling(reps=a.reps)
+    plot_control(ctrl, a.plot)
+    ens = ensemble_scaling()
+    print(tables(ctrl, ens))
+    return ctrl, ens
+
+
+if __name__ == "__main__":
+    main()
