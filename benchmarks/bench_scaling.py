@@ -3,8 +3,9 @@
 (a) Control gradient over all 2·N control samples of ``ShiftControl`` (``TrajectoryCost``
     on ``model.outputs``, ``value_and_grad_inputs``) for N = 150 … 15 000, as a multiple
     of one forward cost evaluation of the same N, against central finite differences
-    (2 evaluations per control sample = 4N forward costs).  FD is timed in full for the
-    smallest N and extrapolated linearly (4N × the measured forward) for the rest.
+    (2 evaluations per control sample: 4N cost calls).  FD is timed in full for the
+    smallest N and extrapolated linearly in N from that measurement for the rest
+    (its cost per call, Python overhead included, × 4N).
 (b) Ensemble gradient (standard problem, θ) for E = 1 … 10 000 shifts: time, time per
     shift, XLA temp buffer (``memory_analysis``) and, for the largest E, the peak RSS of
     a subprocess.
@@ -67,13 +68,14 @@ def control_problem(N, dt=0.01):
 
 
 def control_scaling(Ns=(150, 500, 1500, 5000, 15000), reps=20):
-    rows = []
+    rows, fd_per_call = [], None
     for N in Ns:
         cost, th, q0 = control_problem(N)
         T, Q, D = cost._args(th, q0, None)
         r = medians(_fns(cost.spec, T, Q, D, ("u",)), reps)
         row = dict(N=N, controls=2 * N, forward_ms=1e3 * r["fwd"], grad_ms=1e3 * r["grad"],
-                   grad_x=r["grad"] / r["fwd"], fd_x=4.0 * N, fd_measured=False)
+                   grad_x=r["grad"] / r["fwd"], fd_measured=False,
+                   fd_s=fd_per_call * 4 * N if rows else None)
         if N == Ns[0]:  # full central FD over every control sample, once
             u = np.asarray(cost.data.u)
             ctrl = [cost.model.input_names.index(c) for c in cost.model.control_names]
@@ -88,8 +90,10 @@ def control_scaling(Ns=(150, 500, 1500, 5000, 15000), reps=20):
                     g[k, j] = (cost.value(th, q0, up) - cost.value(th, q0, um)) / (2 * e)
             fd_s = time.perf_counter() - t0
             ga = cost.grad_inputs(th, q0)[0][:, ctrl]
-            row.update(fd_x=fd_s / r["fwd"], fd_measured=True,
+            fd_per_call = fd_s / (4 * N)
+            row.update(fd_s=fd_s, fd_measured=True,
                        fd_rel_err=float(np.linalg.norm(g - ga) / np.linalg.norm(ga)))
+        row["fd_x"] = row["fd_s"] / r["fwd"]
         rows.append(row)
     return rows
 
@@ -105,7 +109,7 @@ def plot_control(rows, path):
     ax.loglog(2 * N, [r["grad_x"] for r in rows], "o-", label="adjoint DJ/Du (all controls)")
     fd = np.array([r["fd_x"] for r in rows])
     meas = np.array([r["fd_measured"] for r in rows])
-    ax.loglog(2 * N, fd, "s--", label="central FD (extrapolated: 4N forwards)")
+    ax.loglog(2 * N, fd, "s--", label="central FD (extrapolated linearly in N)")
     ax.loglog(2 * N[meas], fd[meas], "ks", label="central FD (measured)")
     ax.axhline(4, color="gray", lw=0.8, ls=":", label="target: 4× forward")
     ax.set_xlabel("number of control samples 2·N")
@@ -149,7 +153,7 @@ def tables(ctrl, ens) -> str:
     out = ["| N | control samples | forward [ms] | gradient [ms] | gradient × forward | "
            "FD × forward |", "|---:|---:|---:|---:|---:|---:|"]
     for r in ctrl:
-        fd = f"{r['fd_x']:.0f}" + (" (measured)" if r["fd_measured"] else " (4N, extrap.)")
+        fd = f"{r['fd_x']:.0f}" + (" (measured)" if r["fd_measured"] else " (extrapolated)")
         out.append(f"| {r['N']} | {r['controls']} | {r['forward_ms']:.3f} | {r['grad_ms']:.3f} | "
                    f"{r['grad_x']:.2f} | {fd} |")
     m = [r for r in ctrl if "fd_rel_err" in r]
