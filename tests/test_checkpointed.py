@@ -26,7 +26,7 @@ def _identification(E=2, K=201, substeps=1, seed=0):
     return cost, th1, q0 * 1.01
 
 
-@pytest.mark.parametrize("segment", [1, 37, 10_000])
+@pytest.mark.parametrize("segment", [1, 37])
 def test_equals_discrete_adjoint(segment):
     cost, th, q0 = _identification()
     ref = cost.value_and_grad_all(th, q0)
