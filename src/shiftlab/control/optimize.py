@@ -336,7 +336,8 @@ def robust_plant_refine(res: ControlResult, opt) -> ControlResult:
     res.plant_tune = {
         "start": t.start_label, "cost_initial": t.cost_initial, "cost_final": t.cost_final,
         "evaluations": t.nfev, "status": t.status, "shifts": opt.plant_shifts,
-        "seed": opt.plant_seed, "metrics": ["torque_dip_Nm", "peak_jerk_m_s3", "shift_time_s"],
+        "seed": opt.plant_seed, "metrics": ["torque_dip_Nm", "peak_jerk_m_s3", "shift_time_s",
+                                                     "flare_rpm"],
         "baseline_mean": t.baseline_mean.tolist(), "tuned_mean": t.tuned_mean.tolist()}
     return res
 

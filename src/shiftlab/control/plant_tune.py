@@ -195,15 +195,16 @@ def _commands(ff, throttle_pct, trace, pre, end_s=3.0):
 
 
 def plant_metrics(ff_or_cmds, params_list, sim_kw=None):
-    """(n, 3) array of (torque dip [N*m], peak jerk [m/s^3], shift time [s]) per variation;
-    NaN rows where the plant run fails.  ``ff_or_cmds``: FeedforwardParams or Commands."""
+    """(n, 4) array of (torque dip [N*m], peak jerk [m/s^3], shift time [s], flare [rpm],
+    max(ω_t − R1·ω_o, 0)) per variation; NaN rows where the plant run fails.
+    ``ff_or_cmds``: FeedforwardParams or Commands."""
     from shiftlab.errors import ShiftlabError
     from shiftlab.plant import simulate_shift
 
     from .plant_eval import _metrics
 
     kw = {"t_before": 0.3, "t_after": 1.2, "dt": 2e-4, **(sim_kw or {})}
-    out = np.full((len(params_list), 3), np.nan)
+    out = np.full((len(params_list), 4), np.nan)
     for i, p in enumerate(params_list):
         cm = (commands(ff_or_cmds, p.throttle_pct, p)
               if isinstance(ff_or_cmds, FeedforwardParams) else ff_or_cmds)
@@ -211,29 +212,31 @@ def plant_metrics(ff_or_cmds, params_list, sim_kw=None):
             q = _metrics(simulate_shift(p, cm, **kw))
         except ShiftlabError:
             continue
-        out[i] = q.torque_dip_Nm, q.peak_jerk_m_s3, q.shift_time_s
+        out[i] = (q.torque_dip_Nm, q.peak_jerk_m_s3, q.shift_time_s,
+                  max(float(q.flare_rpm), 0.0))
     return out
 
 
-#: pre-tuned start: :func:`tune` (n_train 6, seed 7) run offline, 500 evaluations from the
-#: baseline, then 300 from that (final request mapping; training cost 0.742 -> 0.671).
-#: Reads as: fill-in boost +103 % of the driver-map torque (capped at full load) at
-#: 0.21-0.28 s, a shorter overlap (torque phase 0.149-0.249 s) to 6.4 bar, inertia phase
-#: at 5.9 bar with 34 % reduction ending at 0.40 s, a long (0.30 s) lock ramp from 0.41 s
-#: (the on-coming pressure rises smoothly through sync instead of a step at lock).
+#: pre-tuned start: :func:`tune` (n_train 6, seed 7) run offline: 500 evaluations from the
+#: baseline, 300 with the final request mapping, 220 with the flare term (training cost
+#: 2.03 -> 0.858; training flare 34 -> 0.06 rpm).  Reads as: fill-in boost +93 % of the
+#: driver-map torque (capped at full load) at 0.20-0.27 s, a shorter overlap (torque
+#: phase 0.151-0.239 s) to 6.9 bar, inertia phase at 5.8 bar with 34 % reduction ending
+#: at 0.42 s, a long (0.29 s) lock ramp from 0.41 s (the on-coming pressure rises through
+#: sync instead of stepping at lock).
 PRETUNED: dict = {
-    "boost": 1.0306,
-    "boost_start_s": 0.2061,
-    "boost_end_s": 0.2811,
-    "torque_phase_start_s": 0.1491,
-    "torque_phase_end_s": 0.2493,
-    "oncoming_tp_end_bar": 6.3866,
-    "inertia_bar": 5.9196,
-    "reduction_depth": 0.341,
-    "reduction_end_s": 0.4011,
-    "reduction_ramp_out_s": 0.0326,
-    "lock_start_s": 0.4113,
-    "lock_ramp_s": 0.3,
+    "boost": 0.9302,
+    "boost_start_s": 0.2023,
+    "boost_end_s": 0.2697,
+    "torque_phase_start_s": 0.1513,
+    "torque_phase_end_s": 0.2392,
+    "oncoming_tp_end_bar": 6.8596,
+    "inertia_bar": 5.7748,
+    "reduction_depth": 0.3416,
+    "reduction_end_s": 0.418,
+    "reduction_ramp_out_s": 0.0297,
+    "lock_start_s": 0.4146,
+    "lock_ramp_s": 0.2853,
 }
 
 
@@ -278,17 +281,19 @@ class TuneResult:
     history: list
     nfev: int
     baseline_mean: np.ndarray  # (dip, jerk, shift time) on the training variations
-    tuned_mean: np.ndarray
+    tuned_mean: np.ndarray  # (dip, jerk, shift time, flare)
     status: str
     start_label: str = "default"
 
 
 def tune(n_train: int = 6, seed: int = 7, start: FeedforwardParams | None = None,
          max_evals: int = 400, time_weight: float = 50.0, time_slack: float = 1.05,
-         sim_kw=None, starts: dict | None = None) -> TuneResult:
+         sim_kw=None, starts: dict | None = None,
+         flare_scale_rpm: float = 25.0) -> TuneResult:
     """Minimize the mean over ``n_train`` plant variations (seed ``seed``) of
 
         dip/dip_base + jerk/jerk_base + time_weight·max(0, T/T_base − time_slack)²
+        + flare/flare_scale_rpm
 
     (per variation, baseline = the baseline calibration on the same variation; failed
     runs cost 10).  Nelder-Mead on box-normalized parameters.
@@ -303,8 +308,9 @@ def tune(n_train: int = 6, seed: int = 7, start: FeedforwardParams | None = None
     hist = []
 
     def cost_of(m):
-        r = m / base
+        r = m[:, :3] / base[:, :3]
         c = r[:, 0] + r[:, 1] + time_weight * np.maximum(r[:, 2] - time_slack, 0.0) ** 2
+        c = c + m[:, 3] / flare_scale_rpm  # turbine flare over the 1st-gear ratio
         return float(np.mean(np.where(np.isfinite(c), c, 10.0)))
 
     def f(z):
