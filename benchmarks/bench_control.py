@@ -8,7 +8,7 @@ variations (seed 99; training variations use seed 7 / the fits seed 11) for
 
 * ``model``: the single-model eq. (12) optimum mapped to plant commands (paper's path),
 * ``robust-model``: the mean cost over 4 identified models, same mapping,
-* ``plant-robust``: the default (``ControlOptions.plant_robust``): the phase-structured
+* ``plant-robust``: ``ControlOptions.plant_robust = True`` (the demo's choice): the phase-structured
   feedforward tuned on the mean cost over 6 plant variations from the better of the
   model-derived and the pre-tuned start.
 """

@@ -154,11 +154,13 @@ class EvaluateOptions:
 @dataclasses.dataclass
 class DemoOptions:
     """`shiftlab demo`: train = shifts used for training, validate = held-out shifts,
-    seed = plant ensemble seed."""
+    seed = plant ensemble seed; plant_robust = also tune the feedforward over truth-plant
+    variations (the demo's data come from that plant, so it stands for the vehicle)."""
 
     train: int = 10
     validate: int = 1
     seed: int = 0
+    plant_robust: bool = True
 
     def __post_init__(self):
         if self.train < 1 or self.validate < 1:

@@ -106,7 +106,7 @@ def run_demo(out, config: RunConfig | None = None,
 
     # 4. feedforward optimization on the identified combined model (Figs. 4-5) ----------
     with timed("optimize feedforward"):
-        copts = cfg.control
+        copts = dataclasses.replace(cfg.control, plant_robust=demo.plant_robust)
         cres = optimize_control(ShiftControlProblem(cb.to_dict(), train[0], copts))
         cdir = out / "control"
         cdir.mkdir(exist_ok=True)

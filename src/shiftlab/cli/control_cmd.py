@@ -40,9 +40,9 @@ def optimize(
     force: bool = typer.Option(False, "--force", help="overwrite existing files"),
     json_out: bool = typer.Option(False, "--json", help="print a JSON summary on stdout"),
 ):
-    """Optimize the feedforward controls on the identified model (paper §4), then (default
-    ``[control] plant_robust = true``) tune the phase-structured feedforward on the mean
-    cost over plant variations; the latter is what `evaluate` runs on the plant."""
+    """Optimize the feedforward controls on the identified model (paper §4); with
+    ``[control] plant_robust = true`` then tune the phase-structured feedforward on the
+    mean cost over truth-plant variations (what `shiftlab demo` does)."""
     from shiftlab.control.api import optimize_files
 
     if out is None and resume is None:

@@ -24,7 +24,7 @@ Mapping (documented, nominal-plant values; see :class:`CommandMapping`):
   optimized controls) cannot be mapped: :func:`to_commands` raises a DataError naming it
   instead of passing NaN on.
 
-**Robust plant-tuned feedforward** (the default, ``ControlOptions.plant_robust``): a
+**Robust plant-tuned feedforward** (``ControlOptions.plant_robust = True``, the demo's choice): a
 result with a ``feedforward`` dict maps through :func:`plant_tune.commands` instead
 (fill kept from the baseline; engine torque *request* = driver-map × (1 + boost) up to
 the full-load curve, the fast reduction path for the inertia phase; see that module).

@@ -197,7 +197,9 @@ class ControlOptions:
       2.0-2.5× the 30 % map in 1900-2300 rpm (plant/dynamics.py: a given request replaces
       the map, no cap).  ``engine_rate_weight``: ½ρ∫(dῩf/dt)² dt, an engine-torque
       smoothness term (the request path lags 50 ms; a rough profile cannot be delivered).
-    * ``plant_robust = True``: the robust option over *plant variations*
+    * ``plant_robust = True`` (off by default; ``shiftlab demo`` turns it on): the robust
+      option over *plant variations* of shiftlab's truth plant — a simulation of one car,
+      so it is only meaningful where that plant stands for the vehicle:
       (:mod:`shiftlab.control.plant_tune`): the model optimum only initializes a
       phase-structured feedforward (fill-in boost, overlap, inertia pressure, reduction,
       lock ramp) whose mean shift-quality cost over ``plant_shifts`` drawn plant
@@ -229,7 +231,7 @@ class ControlOptions:
     optimizer: str = "lbfgsb"
     max_iter: int = 200
     tol: float = 1e-10
-    plant_robust: bool = True
+    plant_robust: bool = False
     plant_shifts: int = 6
     plant_seed: int = 7
     plant_max_evals: int = 60
