@@ -128,6 +128,28 @@ def internal_torques(theta, yp, yf, yc0, yc1):
     return jnp.where(ok, sol, jnp.array([yp, yp]))
 
 
+def fitted_q0(fit, exp: Experiment):
+    """The identification's estimated q0 of ``exp`` (6 Combined states) if the fit has it.
+
+    Looked up by shift name or source file name in ``fit["q0"]`` (result.json) or
+    ``fit.q0``; None otherwise.  The fit's hidden Υp1, Υp2 are what its θ was fitted
+    with, so starting from them keeps the control model on the identified trajectory.
+    """
+    from pathlib import Path
+
+    q0s = fit.get("q0") if isinstance(fit, dict) else getattr(fit, "q0", None)
+    if not isinstance(q0s, dict):
+        return None
+    keys = [exp.name, Path(str(exp.metadata.get("source", ""))).name]
+    for k in keys:
+        entry = q0s.get(k)
+        if isinstance(entry, dict):
+            names = ShiftControl.state_names[:6]
+            if all(n in entry and entry[n] is not None for n in names):
+                return np.array([float(entry[n]) for n in names])
+    return None
+
+
 def initial_state(theta, exp: Experiment, scales: Scales, k: int = 0) -> np.ndarray:
     """q0 (7,) of eq. (11) from sample ``k`` of ``exp`` (the documented rule above)."""
     meas = exp.signals(["engine_speed", "turbine_speed", "propshaft_speed", "propshaft_torque",
@@ -327,6 +349,7 @@ class ShiftControlProblem:
                                                     "offgoing_clutch"], sc) for s in shifts])
         self.measured_outputs = []
         self.q0 = np.stack([initial_state(self.theta, s, sc) for s in shifts])
+        self._use_fitted_q0(fit, shifts)
         pre = self.tau < 0
         yf = self.measured_inputs[:, :, 0]
         self.yf_pre = float(np.mean(yf[:, pre])) if pre.any() else float(yf[:, 0].mean())
@@ -486,6 +509,15 @@ class ShiftControlProblem:
 
         w = trapezoid_weights(self.tau)
         return float(0.5 * rho * np.sum(w * rate * rate)), rho * w * rate
+
+    def _use_fitted_q0(self, fit, shifts):
+        """Start each shift from the identification's estimated q0 where it is known."""
+        self.q0_source = []
+        for e, s in enumerate(shifts):
+            q = fitted_q0(fit, s)
+            if q is not None:
+                self.q0[e, :6] = q
+            self.q0_source.append("fit" if q is not None else "rule")
 
     def value(self, x, base=None) -> float:
         """J(x) (+inf when the model leaves its valid region)."""
