@@ -39,7 +39,8 @@ def run_demo(out, config: RunConfig | None = None,
     from shiftlab.control.optimize import ControlResult, optimize_control
     from shiftlab.control.problem import ShiftControlProblem
     from shiftlab.data import write_experiment
-    from shiftlab.identify import IdentificationProblem, fit
+    from shiftlab.identify import IdentificationProblem
+    from shiftlab.identify.api import identify_experiments
     from shiftlab.models import Combined, TorqueConverter
     from shiftlab.report.figures import plot_experiment
     from shiftlab.report.html import write_report
@@ -89,18 +90,18 @@ def run_demo(out, config: RunConfig | None = None,
 
     # 2. identification: torque converter on the ensemble (paper Fig. 2) ----------------
     with timed("identify torque converter (18 parameters, ensemble)"):
-        prob = IdentificationProblem(TorqueConverter(), train, scales=scales,
-                                     R0=ident.R0, Rbar=ident.Rbar)
-        tc = fit(prob, validate=val)
-        d = tc.save(out / "identify_torque_converter")
+        opts18 = dataclasses.replace(ident, model="torque-converter")
+        prob = IdentificationProblem(TorqueConverter(), train, scales=scales)
+        tc = identify_experiments(train, val, opts18)
+        d = tc.save(out / "identify_torque_converter").parent
         summary["torque_converter"] = {"fit": tc.fit, "status": tc.status}
         _figures_identify(tc, prob, train, val, d)
 
     # 3. identification: combined model on one shift (paper Fig. 3) ---------------------
     with timed("identify combined model (38 parameters, one shift)"):
         prob38 = IdentificationProblem(Combined(), train[:1], scales=scales)
-        cb = fit(prob38, validate=val)
-        d38 = cb.save(out / "identify_combined")
+        cb = identify_experiments(train[:1], val, dataclasses.replace(ident, model="combined"))
+        d38 = cb.save(out / "identify_combined").parent
         summary["combined"] = {"fit": cb.fit, "status": cb.status}
         _figures_identify(cb, prob38, train[:1], val, d38)
 
@@ -142,17 +143,14 @@ def run_demo(out, config: RunConfig | None = None,
 
 
 def _figures_identify(res, problem, train, val, folder: Path):
-    """Paper Fig. 2 / Fig. 3 equivalents, if the identify module provides them."""
-    try:
-        from shiftlab.identify import plots
-    except ImportError:
-        return
-    for name in dir(plots):
-        if name.startswith("plot_") or name.startswith("fig"):
-            pass
-    fn = getattr(plots, "figure_identification", None)
-    if fn is not None:
-        _save_fig(fn(res, problem, train, val), folder / "identification.png")
+    """Paper Fig. 2 (ensemble) / Fig. 3 (one shift) equivalents and the convergence plot."""
+    from shiftlab.identify import plots
+
+    if len(train) > 1:
+        _save_fig(plots.fig2(res, train[0], val[0]), folder / "fig2_identification.png")
+    else:
+        _save_fig(plots.fig3(res, train[0]), folder / "fig3_identification.png")
+    _save_fig(plots.convergence(res), folder / "convergence.png")
 
 
 def _figures_control(res, shift, folder: Path):
