@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import time
@@ -26,6 +25,15 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tests"))
 
 MEASURED = ["engine_speed", "turbine_speed", "propshaft_speed", "propshaft_torque"]
+
+
+def peak_rss_MB() -> float:
+    """This process's peak RSS (VmHWM; unlike ru_maxrss not inherited from a forking parent)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
 
 
 def long_problem(hours=1.0, fs=100.0):
@@ -58,7 +66,6 @@ def run_one(kind, hours, segment, reps):
     cost, th, q0 = long_problem(hours)
     T, Q, D = cost._args(th, q0, None)
     adj = DiscreteAdjoint() if kind == "store" else CheckpointedAdjoint(segment)
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     comp = cm._value_and_grad.lower(adj, cost.spec, T, Q, D, ("theta",)).compile()
     ma = comp.memory_analysis()
     f = lambda: cm._value_and_grad(adj, cost.spec, T, Q, D, ("theta",))  # noqa: E731
@@ -78,8 +85,8 @@ def run_one(kind, hours, segment, reps):
     return dict(kind=kind, steps=int(T.size and D.h.shape[0]), time_s=float(np.median(ts)),
                 forward_s=float(np.median(tf)),
                 temp_MB=ma.temp_size_in_bytes / 2**20 if ma else None,
-                maxrss_MB=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                rss_before_MB=rss0 / 1024, grad=np.asarray(out[1]).tolist())
+                maxrss_MB=peak_rss_MB(),
+                grad=np.asarray(out[1]).tolist())
 
 
 def measure(hours=1.0, segment=2000, reps=3):

@@ -4,8 +4,8 @@
     on ``model.outputs``, ``value_and_grad_inputs``) for N = 150 … 15 000, as a multiple
     of one forward cost evaluation of the same N, against central finite differences
     (2 evaluations per control sample: 4N cost calls).  FD is timed in full for the
-    smallest N and extrapolated linearly in N from that measurement for the rest
-    (its cost per call, Python overhead included, × 4N).
+    smallest N; for the rest, 4N × the measured time of one ``cost.value`` call at that N
+    (linear extrapolation in the number of evaluations, Python overhead included).
 (b) Ensemble gradient (standard problem, θ) for E = 1 … 10 000 shifts: time, time per
     shift, XLA temp buffer (``memory_analysis``) and, for the largest E, the peak RSS of
     a subprocess.
@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import time
@@ -36,6 +35,15 @@ import shiftlab  # noqa: E402
 from shiftlab.adjoint import DiscreteAdjoint, TrajectoryCost  # noqa: E402
 from shiftlab.adjoint import cost as cm  # noqa: E402
 from shiftlab.models import ShiftControl  # noqa: E402
+
+
+def peak_rss_MB() -> float:
+    """This process's peak RSS (VmHWM; unlike ru_maxrss not inherited from a forking parent)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
 
 
 def medians(fns: dict, reps: int) -> dict:
@@ -68,14 +76,15 @@ def control_problem(N, dt=0.01):
 
 
 def control_scaling(Ns=(150, 500, 1500, 5000, 15000), reps=20):
-    rows, fd_per_call = [], None
+    rows = []
     for N in Ns:
         cost, th, q0 = control_problem(N)
         T, Q, D = cost._args(th, q0, None)
         r = medians(_fns(cost.spec, T, Q, D, ("u",)), reps)
+        call_s = medians({"call": lambda: cost.value(th, q0)}, reps)["call"]  # noqa: B023
         row = dict(N=N, controls=2 * N, forward_ms=1e3 * r["fwd"], grad_ms=1e3 * r["grad"],
                    grad_x=r["grad"] / r["fwd"], fd_measured=False,
-                   fd_s=fd_per_call * 4 * N if rows else None)
+                   fd_s=4 * N * call_s)
         if N == Ns[0]:  # full central FD over every control sample, once
             u = np.asarray(cost.data.u)
             ctrl = [cost.model.input_names.index(c) for c in cost.model.control_names]
@@ -90,7 +99,6 @@ def control_scaling(Ns=(150, 500, 1500, 5000, 15000), reps=20):
                     g[k, j] = (cost.value(th, q0, up) - cost.value(th, q0, um)) / (2 * e)
             fd_s = time.perf_counter() - t0
             ga = cost.grad_inputs(th, q0)[0][:, ctrl]
-            fd_per_call = fd_s / (4 * N)
             row.update(fd_s=fd_s, fd_measured=True,
                        fd_rel_err=float(np.linalg.norm(g - ga) / np.linalg.norm(ga)))
         row["fd_x"] = row["fd_s"] / r["fwd"]
@@ -133,7 +141,7 @@ def _ensemble_child(E, reps):
                  "grad": lambda: cm._value_and_grad(adj, cost.spec, T, Q, D, ("theta",))}, reps)
     return dict(E=E, forward_ms=1e3 * r["fwd"], grad_ms=1e3 * r["grad"],
                 temp_MB=ma.temp_size_in_bytes / 2**20,
-                maxrss_MB=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+                maxrss_MB=peak_rss_MB())
 
 
 def ensemble_scaling(Es=(1, 10, 100, 1000, 10000)):
