@@ -161,13 +161,15 @@ def _figures_control(res, shift, folder: Path):
 
 
 def _figures_evaluation(res, ev_opts, folder: Path):
+    import warnings
+
     from shiftlab.control import plots
     from shiftlab.control.plant_eval import to_commands
     from shiftlab.plant import simulate_shift
 
     try:
-        base = simulate_shift()
-        opt = simulate_shift(commands=to_commands(res))
+        base = [simulate_shift()]
+        opt = [simulate_shift(commands=to_commands(res))]
         _save_fig(plots.plot_plant_comparison(base, opt), folder / "plant_before_after.png")
-    except Exception:  # noqa: BLE001 - a figure must not fail the run
-        pass
+    except Exception as e:  # noqa: BLE001 - a figure must not fail the run; say so
+        warnings.warn(f"plant before/after figure not written: {e}", stacklevel=2)
