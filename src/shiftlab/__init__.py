@@ -7,6 +7,28 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+
+def _enable_compilation_cache() -> None:
+    """Persistent JIT cache: first calls 6-10x faster in a new process (benchmarks/
+    bench_startup.py).  ``~/.cache/shiftlab/jax`` or ``SHIFTLAB_JAX_CACHE_DIR``;
+    ``SHIFTLAB_JAX_CACHE=0`` turns it off; a user's own JAX_COMPILATION_CACHE_DIR wins."""
+    import os
+
+    if os.environ.get("SHIFTLAB_JAX_CACHE", "1") == "0" or os.environ.get(
+            "JAX_COMPILATION_CACHE_DIR"):
+        return
+    path = os.environ.get("SHIFTLAB_JAX_CACHE_DIR") or os.path.join(
+        os.path.expanduser("~"), ".cache", "shiftlab", "jax")
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:  # read-only home: run without the cache
+        return
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+
+
+_enable_compilation_cache()
+
 from shiftlab.adjoint import (  # noqa: E402
     AutoDiff,
     ContinuousAdjoint,
