@@ -25,6 +25,8 @@ def identify(
     resume: Path = typer.Option(None, "--resume",
                                 help="continue the interrupted run whose --out was DIR "
                                      "(same --train files and options)"),
+    scheduler: str = typer.Option(None, "--scheduler",
+                                  help="compute the ensemble cost on Dask: ADDRESS or local:N"),
     json_out: bool = typer.Option(False, "--json", help="print the result JSON on stdout"),
 ):
     """Identify MODEL's parameters from TRAIN shifts; report fit on VALIDATE shifts."""
@@ -70,8 +72,14 @@ def identify(
 
         with warnings.catch_warnings():  # the summary prints the warnings itself
             warnings.simplefilter("ignore")
-            res = identify_files(train, validate, out, opts, callback=cb, force=True,
-                                 resume=resume)
+            import contextlib
+
+            from shiftlab.distributed import make_backend
+
+            ctx = make_backend(scheduler) if scheduler else contextlib.nullcontext()
+            with ctx as backend:
+                res = identify_files(train, validate, out, opts, callback=cb, force=True,
+                                     resume=resume, backend=backend)
     payload = res.to_dict()
     emit(payload, json_out, lambda: _print_summary(res, out))
 

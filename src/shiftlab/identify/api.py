@@ -29,7 +29,7 @@ def build_model(name: str):
 
 def identify_experiments(train, validate=(), options: IdentifyOptions | None = None,
                          callback=None, theta0=None, checkpoint=None,
-                         resume=None) -> FitResult:
+                         resume=None, backend=None) -> FitResult:
     """Fit ``options.model`` on Experiments ``train``, validate on ``validate``.
 
     checkpoint: a :class:`shiftlab.checkpoint.Checkpoint` written after every iteration;
@@ -43,7 +43,8 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
         Q="auto" if o.weighting == "variance" else 1.0, weights=o.weights, R0=o.R0,
         Rbar=o.Rbar, fixed=o.fixed or None, bounds=bounds, estimate_q0=o.estimate_q0,
         substeps=o.substeps, savgol_window=o.savgol_window, nuisance=o.nuisance,
-        nuisance_weight=o.nuisance_weight, input_delay_s=o.input_delay_s or None)
+        nuisance_weight=o.nuisance_weight, input_delay_s=o.input_delay_s or None,
+        backend=backend)
     from shiftlab.data.validate import check_excitation
 
     for e, exp in enumerate(prob.experiments):  # a stuck channel: nothing to identify
@@ -66,7 +67,7 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
 
 def identify_files(train, validate=(), out=None, options: IdentifyOptions | None = None,
                    callback=None, force: bool = False, checkpoint: bool = True,
-                   resume=None) -> FitResult:
+                   resume=None, backend=None) -> FitResult:
     """Load shift files, fit, validate; write ``out/result.json`` (+ .npz) if ``out``.
 
     With ``out`` and ``checkpoint``, ``out/checkpoint.{npz,json}`` is written atomically
@@ -102,7 +103,8 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
             state = Checkpoint(resume, fp).load()
         if out is not None and checkpoint:
             ck = Checkpoint(out, fp)
-    res = identify_experiments(tr, va, options, callback, checkpoint=ck, resume=state)
+    res = identify_experiments(tr, va, options, callback, checkpoint=ck, resume=state,
+                               backend=backend)
     res.train = [str(p) for p in train]
     res.validate = [str(p) for p in validate]
     if out is not None:
