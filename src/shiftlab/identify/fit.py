@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 
 from shiftlab.identify.metrics import channel_metrics
-from shiftlab.identify.optimizers import LBFGSB, GaussNewton, OptimizeResult, Status
+from shiftlab.identify.optimizers import GaussNewton, OptimizeResult, Status
 from shiftlab.identify.problem import IdentificationProblem, output_jacobian
 from shiftlab.identify.result import FitResult
 
@@ -164,13 +164,19 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
     """Identify θ (and every shift's q0) of ``problem``.
 
     theta0: start θ (default: equation-error fit; ``init="nominal"`` uses the model's
-    nominal θ).  optimizer: an optimizer object (default :class:`LBFGSB`).  validate:
+    nominal θ).  optimizer: an optimizer object (default: the one ``IdentifyOptions`` and
+    the CLI default to, Gauss-Newton/LM, chosen by measurement).  validate:
     held-out Experiments simulated from their first samples.  callback(it, J, |g|) is
     called once per iteration.  polish: finish with a few Gauss-Newton steps.
     """
     timings = {}
     t_all = time.perf_counter()
-    optimizer = optimizer or LBFGSB()
+    if optimizer is None:
+        from shiftlab.identify.optimizers import make_optimizer
+        from shiftlab.identify.options import IdentifyOptions
+
+        d = IdentifyOptions()
+        optimizer = make_optimizer(d.optimizer, max_iter=d.max_iter, gtol=d.gtol, ftol=d.ftol)
     t0 = time.perf_counter()
     if theta0 is None:
         th0, init_info = start_point(problem, init)
