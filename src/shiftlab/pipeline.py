@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from shiftlab.cli.common import write_json_atomic
+from shiftlab.atomic import write_json_atomic
 from shiftlab.config import RunConfig, load_config
 
 

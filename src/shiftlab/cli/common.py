@@ -6,12 +6,12 @@ import functools
 import json
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 import typer
 from rich.console import Console
 
+from shiftlab.atomic import _jsonable, write_json_atomic  # noqa: F401  (re-exported)
 from shiftlab.errors import ShiftlabError
 
 console = Console(stderr=True)
@@ -58,18 +58,6 @@ def emit(payload: dict, as_json: bool, human=None):
         human()
 
 
-def _jsonable(o):
-    import numpy as np
-
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON-serializable: {type(o).__name__}")
-
-
 def prepare_out(out: Path, force: bool, names=()) -> Path:
     """Create ``out``; refuse to overwrite existing result files unless ``force``."""
     out = Path(out)
@@ -94,16 +82,3 @@ def refuse_existing(paths, force: bool) -> None:
                                 "another --out")
 
 
-def write_json_atomic(path: Path, payload: dict) -> Path:
-    """Write JSON via a temp file in the same folder and rename (never half-written)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2, default=_jsonable)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path

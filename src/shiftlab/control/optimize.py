@@ -223,7 +223,7 @@ class ControlResult:
 
     def save(self, folder) -> tuple[Path, Path]:
         """Write ``control.json`` and ``control.csv`` into ``folder``."""
-        from shiftlab.cli.common import write_json_atomic
+        from shiftlab.atomic import write_json_atomic
 
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)

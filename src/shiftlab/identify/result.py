@@ -104,7 +104,7 @@ class FitResult:
 
     def save(self, folder, name: str = "result") -> Path:
         """Write ``folder/result.json`` and ``folder/result.npz``; returns the JSON path."""
-        from shiftlab.cli.common import write_json_atomic
+        from shiftlab.atomic import write_json_atomic
 
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
