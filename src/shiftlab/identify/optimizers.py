@@ -129,6 +129,26 @@ class _Checkpointing:
         if getattr(self, "checkpoint", None) is not None:
             self.checkpoint.save(it, x, {**tr.state(), "optimizer": self.name, **state})
 
+    def _start(self, fun, fun_grad, x0, bounds, callback):
+        """Common start: tracker, projected (or resumed) x, first f and g.
+
+        Returns (tracker, lb, ub, x, resumed, f, g); ``g is None`` means the start point
+        is invalid (see :meth:`_invalid_start`).
+        """
+        tr = _Tracker(fun, fun_grad, callback)
+        lb, ub = (None, None) if bounds is None else bounds
+        x = _project(np.asarray(x0, float), lb, ub)
+        res = self._resumed(tr)
+        if res is not None:
+            x = res[1]
+        f, g = tr.fg(x)
+        return tr, lb, ub, x, res, f, g
+
+    @staticmethod
+    def _invalid_start(x, tr):
+        return OptimizeResult(x, np.inf, np.zeros_like(x), 0, tr.nfev, tr.ngev,
+                              Status.INVALID_START, Status.INVALID_START.message)
+
     def _resumed(self, tr):
         """(iteration, x, state) of ``self.resume`` with the tracker restored, or None."""
         r = getattr(self, "resume", None)
@@ -210,16 +230,11 @@ class _LineSearchMethod(_Checkpointing):
 
     def minimize(self, fun, fun_grad, x0, bounds=None, callback=None, **_):
         t0 = time.perf_counter()
-        tr = _Tracker(fun, fun_grad, callback)
-        lb, ub = (None, None) if bounds is None else bounds
-        x = _project(np.asarray(x0, float), lb, ub)
-        res = self._resumed(tr)
+        tr, lb, ub, x, res, f, g = self._start(fun, fun_grad, x0, bounds, callback)
         if res is not None:
-            it0, x, st = res
-        f, g = tr.fg(x)
+            it0, _, st = res
         if g is None:
-            return OptimizeResult(x, np.inf, np.zeros_like(x), 0, tr.nfev, tr.ngev,
-                                  Status.INVALID_START, Status.INVALID_START.message)
+            return self._invalid_start(x, tr)
         g_prev = d = None
         if res is None:
             it0 = 0
@@ -409,16 +424,11 @@ class GaussNewton(_Checkpointing):
         if residuals is None:
             raise ValueError("GaussNewton needs `residuals`")
         t0 = time.perf_counter()
-        tr = _Tracker(fun, fun_grad, callback)
-        lb, ub = (None, None) if bounds is None else bounds
-        x = _project(np.asarray(x0, float), lb, ub)
-        res = self._resumed(tr)
+        tr, lb, ub, x, res, f, g = self._start(fun, fun_grad, x0, bounds, callback)
         if res is not None:
-            it0, x, st = res
-        f, g = tr.fg(x)
+            it0, _, st = res
         if g is None:
-            return OptimizeResult(x, np.inf, np.zeros_like(x), 0, tr.nfev, tr.ngev,
-                                  Status.INVALID_START, Status.INVALID_START.message)
+            return self._invalid_start(x, tr)
         if res is None:
             it0, mu = 0, 1e-3
             tr.iterate(f, g)
