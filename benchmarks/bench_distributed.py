@@ -94,7 +94,8 @@ def main(argv=None):
     a = ap.parse_args(argv)
     model = MODELS[a.model]()
     base, exps, t_plant = tiled_ensemble(a.E, min(a.base, a.E))
-    prob = IdentificationProblem(model, base)  # q0 rule on the base shifts, then tiled
+    # q0 rule on the base shifts, then tiled; plain model states (no per-shift gain state)
+    prob = IdentificationProblem(model, base, nuisance=())
     theta = model.nominal_theta() * 1.02
     q0b = prob.initial_states(theta)
     q0 = q0b[np.arange(a.E) % len(base)]
