@@ -136,3 +136,17 @@ def test_cost_matches_its_definition():
     J += 0.5 * 10.0 * np.sum(r0**2)
     J += 0.5 * 0.01 * np.sum((th - m.nominal_theta()) ** 2)
     assert cost.value(th, q0) == pytest.approx(J, rel=1e-12)
+
+
+def test_large_ensembles_are_evaluated_in_blocks_with_the_same_result():
+    """Blocks of experiments give the same J and gradients; the prior is counted once."""
+    m = Combined()
+    cost, th, q0 = make_cost(m, E=5, K=41)
+    J, g, gq, gu = cost.value_and_grad_all(th, q0)
+    v = cost.value(th, q0)
+    cost.block_size = 2  # blocks of 2, 2, 1
+    Jb, gb, gqb, gub = cost.value_and_grad_all(th, q0)
+    assert Jb == pytest.approx(J, rel=1e-13) and cost.value(th, q0) == pytest.approx(v, rel=1e-13)
+    np.testing.assert_allclose(gb, g, rtol=1e-12, atol=1e-15 * np.abs(g).max())
+    np.testing.assert_allclose(gqb, gq, rtol=1e-12, atol=1e-15 * np.abs(gq).max())
+    np.testing.assert_allclose(gub, gu, rtol=1e-12, atol=1e-15 * np.abs(gu).max())

@@ -124,9 +124,30 @@ class TrajectoryCost:
             u=jnp.broadcast_to(jnp.asarray(u, dtype=jnp.float64), self.data.u.shape))
         return theta, q0, d
 
+    #: ensembles larger than this are evaluated in blocks of this many experiments: the
+    #: same J and gradient (the prior counted once), a cache-sized working set and
+    #: bounded memory (E = 10 000, K = 121 Combined gradient: 1.77 s in blocks of 1 000,
+    #: 1.96 s in blocks of 2 500, 2.06 s in one batch, same loaded run)
+    block_size: int = 1000
+
+    def _blocks(self, theta, q0, u):
+        """(θ, q0, data) per block of experiments; the prior only in the first block."""
+        th, q0, d = self._args(theta, q0, u)
+        E, B = int(q0.shape[0]), int(self.block_size)
+        if E <= B:
+            return [(th, q0, d)]
+        out = []
+        for a in range(0, E, B):
+            sl = slice(a, min(a + B, E))
+            db = d._replace(u=d.u[sl], y=d.y[sl], y0=d.y0[sl])
+            if a:
+                db = db._replace(Rbar=jnp.zeros_like(d.Rbar))
+            out.append((th, q0[sl], db))
+        return out
+
     def value(self, theta, q0, u=None) -> float:
         """J (``inf`` when any simulation leaves the valid region)."""
-        return float(_value(self.spec, *self._args(theta, q0, u)))
+        return float(sum(_value(self.spec, *b) for b in self._blocks(theta, q0, u)))
 
     def value_and_grad(self, theta, q0, u=None):
         """(J, DJ/Dθ (p,), DJ/Dq0 (E, n)) from one forward and one adjoint solve."""
@@ -147,9 +168,13 @@ class TrajectoryCost:
         return self.value_and_grad_inputs(theta, q0, u)[2]
 
     def _vg(self, theta, q0, u, wrt):
-        J, g_th, g_q0, g_u = _value_and_grad(self.adjoint, self.spec,
-                                             *self._args(theta, q0, u), wrt)
-        return float(J), np.asarray(g_th), np.asarray(g_q0), np.asarray(g_u)
+        parts = [_value_and_grad(self.adjoint, self.spec, *b, wrt)
+                 for b in self._blocks(theta, q0, u)]
+        J = float(sum(p[0] for p in parts))
+        g_th = np.sum([np.asarray(p[1]) for p in parts], axis=0)
+        g_q0 = np.concatenate([np.asarray(p[2]) for p in parts])
+        g_u = np.concatenate([np.asarray(p[3]) for p in parts])
+        return J, g_th, g_q0, g_u
 
     def with_adjoint(self, adjoint) -> TrajectoryCost:
         """The same cost with another adjoint strategy."""
