@@ -54,6 +54,15 @@ def best_time(fn, reps: int) -> float:
     return float(np.median(ts))
 
 
+def peak_rss_MB() -> float:
+    """This process's peak RSS (VmHWM; unlike ru_maxrss not inherited from a forking parent)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
 def rows(cost, theta, q0, reps):
     th, q, d = cost._args(theta, q0, None)
     spec = cost.spec

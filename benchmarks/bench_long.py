@@ -23,17 +23,9 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tests"))
+from bench_core import peak_rss_MB  # noqa: E402
 
 MEASURED = ["engine_speed", "turbine_speed", "propshaft_speed", "propshaft_torque"]
-
-
-def peak_rss_MB() -> float:
-    """This process's peak RSS (VmHWM; unlike ru_maxrss not inherited from a forking parent)."""
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def long_problem(hours=1.0, fs=100.0):

@@ -30,20 +30,11 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent / "tests"))
-
 import shiftlab  # noqa: E402
+from bench_core import peak_rss_MB  # noqa: E402
 from shiftlab.adjoint import DiscreteAdjoint, TrajectoryCost  # noqa: E402
 from shiftlab.adjoint import cost as cm  # noqa: E402
 from shiftlab.models import ShiftControl  # noqa: E402
-
-
-def peak_rss_MB() -> float:
-    """This process's peak RSS (VmHWM; unlike ru_maxrss not inherited from a forking parent)."""
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def medians(fns: dict, reps: int) -> dict:
