@@ -39,9 +39,7 @@ def run_demo(out, config: RunConfig | None = None,
     from shiftlab.control.optimize import ControlResult, optimize_control
     from shiftlab.control.problem import ShiftControlProblem
     from shiftlab.data import write_experiment
-    from shiftlab.identify import IdentificationProblem
     from shiftlab.identify.api import identify_experiments
-    from shiftlab.models import Combined, TorqueConverter
     from shiftlab.report.figures import plot_experiment
     from shiftlab.report.html import write_report
 
@@ -49,7 +47,6 @@ def run_demo(out, config: RunConfig | None = None,
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     demo, ident = cfg.demo, cfg.identify
-    scales = ident.scales()
     timings: dict[str, float] = {}
     summary: dict = {"timings_s": timings}
 
@@ -91,19 +88,17 @@ def run_demo(out, config: RunConfig | None = None,
     # 2. identification: torque converter on the ensemble (paper Fig. 2) ----------------
     with timed("identify torque converter (18 parameters, ensemble)"):
         opts18 = dataclasses.replace(ident, model="torque-converter")
-        prob = IdentificationProblem(TorqueConverter(), train, scales=scales)
         tc = identify_experiments(train, val, opts18)
         d = tc.save(out / "identify_torque_converter").parent
         summary["torque_converter"] = {"fit": tc.fit, "status": tc.status}
-        _figures_identify(tc, prob, train, val, d)
+        _figures_identify(tc, train, val, d)
 
     # 3. identification: combined model on one shift (paper Fig. 3) ---------------------
     with timed("identify combined model (38 parameters, one shift)"):
-        prob38 = IdentificationProblem(Combined(), train[:1], scales=scales)
         cb = identify_experiments(train[:1], val, dataclasses.replace(ident, model="combined"))
         d38 = cb.save(out / "identify_combined").parent
         summary["combined"] = {"fit": cb.fit, "status": cb.status}
-        _figures_identify(cb, prob38, train[:1], val, d38)
+        _figures_identify(cb, train[:1], val, d38)
 
     # 4. feedforward optimization on the identified combined model (Figs. 4-5) ----------
     with timed("optimize feedforward"):
@@ -126,7 +121,7 @@ def run_demo(out, config: RunConfig | None = None,
         edir = out / "evaluate"
         edir.mkdir(exist_ok=True)
         write_json_atomic(edir / "evaluation.json", ev)
-        _figures_evaluation(ControlResult.load(cdir / "control.json"), ev_opts, edir)
+        _figures_evaluation(ControlResult.load(cdir / "control.json"), edir)
         summary["evaluation"] = {k: ev[k]["mean"] for k in ("baseline", "optimized")}
 
     # 6. report -------------------------------------------------------------------------
@@ -142,7 +137,7 @@ def run_demo(out, config: RunConfig | None = None,
     return summary
 
 
-def _figures_identify(res, problem, train, val, folder: Path):
+def _figures_identify(res, train, val, folder: Path):
     """Paper Fig. 2 (ensemble) / Fig. 3 (one shift) equivalents and the convergence plot."""
     from shiftlab.identify import plots
 
@@ -160,7 +155,7 @@ def _figures_control(res, shift, folder: Path):
     _save_fig(plots.plot_outputs(res), folder / "fig5_outputs.png")
 
 
-def _figures_evaluation(res, ev_opts, folder: Path):
+def _figures_evaluation(res, folder: Path):
     import warnings
 
     from shiftlab.control import plots
