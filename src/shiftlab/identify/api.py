@@ -44,7 +44,8 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
         Rbar=o.Rbar, fixed=o.fixed or None, bounds=bounds, estimate_q0=o.estimate_q0,
         substeps=o.substeps, savgol_window=o.savgol_window, nuisance=o.nuisance,
         nuisance_weight=o.nuisance_weight, input_delay_s=o.input_delay_s or None,
-        backend=backend)
+        stability=o.stability, stability_weight=o.stability_weight,
+        stability_margin=o.stability_margin, backend=backend)
     from shiftlab.data.validate import check_excitation
 
     for e, exp in enumerate(prob.experiments):  # a stuck channel: nothing to identify

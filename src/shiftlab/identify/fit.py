@@ -38,6 +38,8 @@ class Variables:
         self._gpos = np.flatnonzero(self.gmask[self.qmask])  # positions in zq
         self._gc = (problem.nuisance_weight / problem.n_experiments
                     / problem.nuisance_sigma ** 2)
+        #: Routh-Hurwitz penalty on θ (None when the problem's stability is off)
+        self.stability = problem.stability_penalty()
 
     def prior(self, q0):
         """(½·c·Σ (log g)², d/d zq) of the gain prior (zeros without nuisance)."""
@@ -78,12 +80,16 @@ class Variables:
 
     def fun(self, z):
         th, q0 = self.unpack(z)
-        return self.cost.value(th, q0) + self.prior(q0)[0]
+        s = self.stability.value(th) if self.stability is not None else 0.0
+        return self.cost.value(th, q0) + self.prior(q0)[0] + s
 
     def fun_grad(self, z):
         th, q0 = self.unpack(z)
         J, gt, gq = self.cost.value_and_grad(th, q0)
         Jp, gp = self.prior(q0)
+        if self.stability is not None:
+            Js, gs = self.stability.value_and_grad(th)
+            J, gt = J + Js, np.asarray(gt) + gs
         return J + Jp, np.concatenate([gt[self.fi] * self.s_theta[self.fi],
                                        (gq * Q0_SCALE)[self.qmask] + gp])
 
@@ -113,6 +119,12 @@ class Variables:
             Jg = np.zeros((g.size, Jr.shape[1]))
             Jg[np.arange(g.size), self.fi.size + self._gpos] = sc / g * Q0_SCALE
             rows_J.append(Jg)
+        if self.stability is not None:
+            rs, Js = self.stability.residuals(th)
+            rows_r.append(rs)
+            Jsz = np.zeros((rs.size, Jr.shape[1]))
+            Jsz[:, : self.fi.size] = Js[:, self.fi] * self.s_theta[self.fi]
+            rows_J.append(Jsz)
         Rbar = np.asarray(self.cost.data.Rbar)
         if np.any(Rbar):
             L = np.linalg.cholesky(Rbar + 1e-300 * np.eye(Rbar.shape[0]))
@@ -253,6 +265,7 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
         except np.linalg.LinAlgError as e:  # pragma: no cover - defensive
             warn.append(f"covariance not computed: {e}")
         timings["covariance_s"] = time.perf_counter() - t0
+    stab = _stability_info(problem, theta, warn)
     timings["total_s"] = time.perf_counter() - t_all
     for w in warn:
         warnings.warn(w, stacklevel=2)
@@ -264,7 +277,7 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
         state_names=list(model.state_names), measured=list(problem.measured),
         q0={exp.name: dict(zip(model.state_names, map(float, q0[e]), strict=True))
             for e, exp in enumerate(problem.experiments)},
-        nuisance=_nuisance_info(problem, q0, vq0, vnames),
+        nuisance=_nuisance_info(problem, q0, vq0, vnames), stability=stab,
         cost=float(res.fun), cost_start=float(J0), grad_norm=float(np.linalg.norm(res.jac)),
         iterations=int(res.nit), nfev=int(res.nfev), status=res.status.value,
         message=res.message, optimizer=getattr(optimizer, "name", type(optimizer).__name__),
@@ -275,6 +288,30 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
         cost_history=np.array(hist_c), grad_norm_history=np.array(hist_g),
         covariance=cov, correlation=corr, train_states=states, validate_states=vstates,
         t=problem.t)
+
+
+def _stability_info(problem, theta, warn: list) -> dict:
+    """Largest Re λ of ∂f/∂q per block at the training points; warns when positive."""
+    try:
+        info = problem.stability_penalty("all").report(theta)
+        pen = problem.stability_penalty()
+    except Exception as e:  # noqa: BLE001 - a diagnostic must not fail the fit
+        return {"error": str(e)}
+    info["mode"] = problem.stability_mode
+    info["constrained"] = ([] if pen is None else
+                           [[problem.base_model.state_names[i] for i in b] for b in pen.blocks])
+    info["penalty"] = pen.value(theta) if pen is not None else 0.0
+    from shiftlab.identify.stability import UNSTABLE_TOL
+
+    bad = [b for b in info["blocks"] if b["max_real_eig_1_s"] > UNSTABLE_TOL]
+    if bad:
+        warn.append("the identified model is unstable at training-data states ("
+                    + "; ".join(f"{'/'.join(b['states'])}: max Re λ = "
+                                f"{b['max_real_eig_1_s']:+.2f} 1/s" for b in bad)
+                    + "): it may diverge on other shifts"
+                    + ("" if problem.stability_mode == "all" else
+                       " (constrain it with `stability = \"all\"`)"))
+    return info
 
 
 def _nuisance_info(problem, q0, vq0, vnames) -> dict:

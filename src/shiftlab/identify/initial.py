@@ -24,6 +24,8 @@ shifts do not start at rest (the SVF assumption).  The TC rows stay equation-err
 
 from __future__ import annotations
 
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -222,7 +224,9 @@ def _refine_torque_path(problem: IdentificationProblem, theta, sel):
     th_t = tm.theta_from_dict({k: theta[problem.model.param_names.index(k)]
                                for k in tm.param_names})
     try:
-        r = fit(sub, theta0=th_t, optimizer=GaussNewton(max_iter=40), covariance=False)
+        with warnings.catch_warnings():  # the outer fit reports on the final θ
+            warnings.simplefilter("ignore")
+            r = fit(sub, theta0=th_t, optimizer=GaussNewton(max_iter=40), covariance=False)
     except Exception as e:  # noqa: BLE001 - the start stays usable without refinement
         return None, f"failed ({type(e).__name__}: {e})"
     if not np.isfinite(r.cost) or r.cost > r.cost_start:

@@ -27,7 +27,11 @@ class IdentifyOptions:
     shifts; [] for none), estimated in training under a log-prior of weight
     nuisance_weight and, for validation shifts, on their pre-command window only (see
     :mod:`shiftlab.identify.nuisance`).  input_delay_s: engine-torque measurement delay
-    [s] compensated by advancing that input (0: none).
+    [s] compensated by advancing that input (0: none).  stability: keep the model's
+    Jacobian Hurwitz at the training states (Routh-Hurwitz penalty of weight
+    stability_weight, decay margin stability_margin [1/s];
+    :mod:`shiftlab.identify.stability`): auto (= linear for the built-in models: eq. 4's
+    blocks), linear, all (also the converter), none.
     """
 
     model: str = "torque-converter"
@@ -53,6 +57,9 @@ class IdentifyOptions:
     nuisance: list[str] | str = "auto"
     nuisance_weight: float = 1e-3
     input_delay_s: float = 0.0
+    stability: str = "auto"
+    stability_weight: float = 1e3
+    stability_margin: float = 0.0
 
     def __post_init__(self):
         if self.model not in MODEL_NAMES:
@@ -67,7 +74,10 @@ class IdentifyOptions:
             raise ConfigError(f"`weighting` must be `variance` or `none`, got `{self.weighting}`")
         if self.max_iter < 0:
             raise ConfigError(f"`max_iter` must be >= 0, got {self.max_iter}")
-        for k in ("gtol", "ftol", "R0", "Rbar"):
+        if self.stability not in ("auto", "linear", "all", "none"):
+            raise ConfigError("`stability` must be auto, linear, all or none, got "
+                              f"`{self.stability}`")
+        for k in ("gtol", "ftol", "R0", "Rbar", "stability_weight", "stability_margin"):
             if getattr(self, k) < 0:
                 raise ConfigError(f"`{k}` must be >= 0, got {getattr(self, k)}")
         if self.substeps < 1:

@@ -36,6 +36,7 @@ from shiftlab.identify.nuisance import (
     base_model,
     gain_prior,
 )
+from shiftlab.identify.stability import STABILITY_WEIGHT, StabilityPenalty, linear_blocks
 from shiftlab.integrate import forward_states, make_step
 
 #: model inputs that are exogenous disturbances (ψ) rather than controls (φ)
@@ -86,6 +87,21 @@ class IdentificationProblem:
     input_delay_s: input name -> delay [s] of its measurement (a float means
     ``engine_torque``); the input is advanced by it (u(t) := u_meas(t + d), last value
     held), e.g. the ECU's 10 ms engine-torque delay.
+    stability: keep ∂f/∂q Hurwitz at the training data's states by a Routh-Hurwitz
+    penalty of weight ``stability_weight`` with decay margin ``stability_margin`` [1/s]
+    (:mod:`shiftlab.identify.stability`) on the model's ``stability_blocks``.
+    "linear": the blocks with linear dynamics (eq. 4's speed and torque path, where
+    Hurwitz is exactly stability); "all": every block (also eq. 3's converter, whose
+    linearization is only a local test); "none".  "auto" (default): the model's
+    ``stability_default`` for models that declare blocks ("all" for eqs. 3&4, "linear"
+    - nothing to constrain - for eq. 3 alone), "none" for user models; True = "all",
+    False = "none".  Measured on plant shifts (demo seed): the unconstrained 38-θ
+    one-shift fit had torque-path and converter modes at +4.9 and +11.9 1/s and
+    diverged on the held-out shift, and so did the control problem built on it;
+    constraining only eq. 4 still left the converter at +12.7 1/s and the control
+    diverging; eq. 3 alone, driven by measured Υp and Np, validated better
+    unconstrained (58 % vs 36 % engine-speed fit).
+    stability_points: points per shift (evenly spaced samples).
     """
 
     def __init__(self, model, experiments: Sequence[Experiment], *, measured=None,
@@ -94,6 +110,8 @@ class IdentificationProblem:
                  estimate_q0="unmeasured", substeps: int = 1, adjoint=None,
                  savgol_window: int = 11, nuisance="auto", nuisance_weight: float = 1e-3,
                  nuisance_sigma: float = NUISANCE_SIGMA, input_delay_s=None,
+                 stability="auto", stability_weight: float = STABILITY_WEIGHT,
+                 stability_margin: float = 0.0, stability_points: int = 40,
                  backend=None):
         #: where value/gradient run: None (this process) or a shiftlab.distributed backend
         self.backend = backend
@@ -101,7 +119,10 @@ class IdentificationProblem:
                         Rbar=Rbar, theta_ref=theta_ref, free=free, fixed=fixed,
                         bounds=bounds, estimate_q0=estimate_q0, substeps=substeps,
                         adjoint=adjoint, savgol_window=savgol_window,
-                        input_delay_s=input_delay_s)
+                        input_delay_s=input_delay_s, stability=stability,
+                        stability_weight=stability_weight,
+                        stability_margin=stability_margin,
+                        stability_points=stability_points)
         model = base_model(model)
         self.base_model = model
         if isinstance(nuisance, str) and nuisance == "auto":
@@ -228,6 +249,24 @@ class IdentificationProblem:
             qm[:, self.gain_idx] = bool(self.nuisance)
         self.q0_mask = qm
         self.param_names = names
+        mode = {True: "all", False: "none"}.get(stability, stability) if isinstance(
+            stability, bool) else stability
+        if mode not in ("auto", "linear", "all", "none"):
+            raise ConfigError("`stability` must be 'auto', 'linear', 'all', 'none', true or "
+                              f"false, got {stability!r}")
+        if mode == "auto":
+            declared = getattr(self.base_model, "stability_blocks", None) is not None
+            mode = getattr(self.base_model, "stability_default", "linear") if declared \
+                else "none"
+        if not stability_weight >= 0 or not stability_margin >= 0 or stability_points < 1:
+            raise ConfigError("`stability_weight` and `stability_margin` must be >= 0 and "
+                              "`stability_points` >= 1")
+        #: "linear", "all" or "none" (see the class docstring)
+        self.stability_mode = mode if stability_weight > 0 else "none"
+        self.stability_weight = float(stability_weight)
+        self.stability_margin = float(stability_margin)
+        self.stability_points = int(stability_points)
+        self._stability = {}
 
     # --- data -----------------------------------------------------------------------
     def _common_grid(self) -> np.ndarray:
@@ -275,6 +314,48 @@ class IdentificationProblem:
                                      nuisance_weight=self.nuisance_weight,
                                      nuisance_sigma=self.nuisance_sigma, **self._kw)
 
+    # --- stability ----------------------------------------------------------------------
+    @property
+    def stability(self) -> bool:
+        """True when the fit is stability-constrained (``stability_mode`` not "none")."""
+        return self.stability_mode != "none"
+
+    def stability_penalty(self, mode: str | None = None) -> StabilityPenalty | None:
+        """The Routh-Hurwitz penalty at this problem's data points (None when off).
+
+        mode: "linear" / "all" blocks (default: the problem's ``stability_mode``).
+        Points: ``stability_points`` evenly spaced samples of every shift; measured
+        states = the smoothed measurements, unmeasured ones = their fallback start value
+        (the matching measured state for ``<name>_1/_2``, else 0; eq. 4's Jacobian does
+        not depend on them), inputs = the measured inputs (gain 1).
+        """
+        mode = self.stability_mode if mode is None else mode
+        if mode == "none":
+            return None
+        if mode in self._stability:
+            return self._stability[mode]
+        base = self.base_model
+        E, K = self.y.shape[:2]
+        ks = np.unique(np.linspace(0, K - 1, min(self.stability_points, K)).round().astype(int))
+        bi = [i for i in self.unmeas_idx if i not in self.gain_idx]
+        q = np.zeros((E, ks.size, base.n_states))
+        q[..., self.meas_idx] = self.y_smooth[:, ks, :]
+        names = base.state_names
+        for i in bi:
+            stem = names[i].rsplit("_", 1)[0]
+            if stem in names and names.index(stem) in self.meas_idx:
+                q[..., i] = q[..., names.index(stem)]
+        q = q.reshape(-1, base.n_states)
+        u = self.u[:, ks, :].reshape(-1, self.u.shape[-1])
+        blocks = linear_blocks(base, q, u) if mode == "linear" else None
+        if blocks == []:
+            pen = None
+        else:
+            pen = StabilityPenalty(base, q, u, blocks=blocks, weight=self.stability_weight,
+                                   margin=self.stability_margin)
+        self._stability[mode] = pen
+        return pen
+
     # --- costs ------------------------------------------------------------------------
     def cost(self, theta_ref=None, Rbar=None) -> OutputErrorCost:
         """The output-error cost J (θ, q0) of this problem (jit shared between calls)."""
@@ -305,8 +386,10 @@ class IdentificationProblem:
                           self.n_experiments)[0]
 
     def objective(self, theta, q0, **cost_kw) -> float:
-        """What :func:`fit` minimizes and reports as ``cost``: J + the gain prior."""
-        return float(self.cost(**cost_kw).value(theta, q0)) + self.nuisance_prior(q0)
+        """What :func:`fit` minimizes and reports as ``cost``: J + gain prior + stability."""
+        pen = self.stability_penalty()
+        return (float(self.cost(**cost_kw).value(theta, q0)) + self.nuisance_prior(q0)
+                + (pen.value(theta) if pen is not None else 0.0))
 
     def predict(self, theta, q0) -> np.ndarray:
         """Model states (E, K, n) (NaN after leaving the valid region)."""

@@ -78,6 +78,9 @@ class FitResult:
     #: per-shift nuisance gains: {"inputs": [...], "protocol": str, "train": {shift:
     #: {input: gain}}, "validate": {shift: {input: gain}}} (empty without nuisance)
     nuisance: dict = field(default_factory=dict)
+    #: {"constrained": bool, "weight", "margin_1_s", "penalty", "points", "blocks":
+    #: [{"states": [...], "max_real_eig_1_s": float}]} at the fitted θ
+    stability: dict = field(default_factory=dict)
     # arrays (.npz)
     theta_array: np.ndarray | None = None
     q0_array: np.ndarray | None = None

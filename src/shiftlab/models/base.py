@@ -29,6 +29,11 @@ class Model:
     param_names: tuple[str, ...] = ()
     state_units: tuple[str, ...] = ()
     input_units: tuple[str, ...] = ()
+    #: groups of states whose Jacobian blocks carry the spectrum (block-triangular ∂f/∂q);
+    #: None: one block of all states (see :mod:`shiftlab.identify.stability`)
+    stability_blocks: tuple[tuple[str, ...], ...] | None = None
+    #: which blocks an identification constrains by default: "linear" or "all"
+    stability_default: str = "linear"
 
     @property
     def n_states(self) -> int:

@@ -23,6 +23,12 @@ class Combined(Model):
     param_names = tuple(f"theta{i}" for i in range(1, 39))
     state_units = ("1 (N/N_scale)",) * 3 + ("1 (T/T_scale)",) * 3
     input_units = ("1 (T/T_scale)",) * 3
+    # ∂f/∂q is block-triangular: converter (Nf, Nt) | speed Np | torque states (eq. 4)
+    stability_blocks = (("engine_speed", "turbine_speed"), ("propshaft_speed",),
+                        ("propshaft_torque_1", "propshaft_torque_2", "propshaft_torque"))
+    # the converter's Υp, Np are model states here, not measurements: an unstable
+    # converter mode is no longer held by measured inputs (see IdentificationProblem)
+    stability_default = "all"
 
     def rhs(self, q, theta, u):
         nf, nt, np_, yp1, yp2, yp = jnp.unstack(q)
@@ -34,3 +40,4 @@ class Combined(Model):
 
     def nominal_theta(self) -> np.ndarray:
         return np.array(NOMINAL_TC + NOMINAL_TR, dtype=float)
+

@@ -36,6 +36,7 @@ class TorqueConverter(Model):
     param_names = tuple(f"theta{i}" for i in range(1, 19))
     state_units = ("1 (N/N_scale)", "1 (N/N_scale)")
     input_units = ("1 (T/T_scale)", "1 (T/T_scale)", "1 (N/N_scale)")
+    stability_blocks = (("engine_speed", "turbine_speed"),)
 
     def rhs(self, q, theta, u):
         nf, nt = jnp.unstack(q)

@@ -33,6 +33,9 @@ class Transmission(Model):
     param_names = tuple(f"theta{i}" for i in range(19, 39))
     state_units = ("1 (N/N_scale)",) + ("1 (T/T_scale)",) * 3
     input_units = ("1 (T/T_scale)",) * 3
+    # ∂f/∂q is block-triangular: the speed row on its own, the three torque states
+    stability_blocks = (("propshaft_speed",),
+                        ("propshaft_torque_1", "propshaft_torque_2", "propshaft_torque"))
 
     def rhs(self, q, theta, u):
         return jnp.stack(transmission_rhs(*jnp.unstack(q), *jnp.unstack(u),
