@@ -308,9 +308,9 @@ def _stability_info(problem, theta, warn: list) -> dict:
         warn.append("the identified model is unstable at training-data states ("
                     + "; ".join(f"{'/'.join(b['states'])}: max Re λ = "
                                 f"{b['max_real_eig_1_s']:+.2f} 1/s" for b in bad)
-                    + "): it may diverge on other shifts"
+                    + "): it may diverge on other shifts or inputs"
                     + ("" if problem.stability_mode == "all" else
-                       " (constrain it with `stability = \"all\"`)"))
+                       "; `stability = \"all\"` constrains it"))
     return info
 
 
