@@ -129,8 +129,11 @@ def _ensemble_child(E, reps):
     adj = DiscreteAdjoint()
     ma = cm._value_and_grad.lower(adj, cost.spec, T, Q, D, ("theta",)).compile().memory_analysis()
     r = medians({"fwd": lambda: cm._value(cost.spec, T, Q, D),
-                 "grad": lambda: cm._value_and_grad(adj, cost.spec, T, Q, D, ("theta",))}, reps)
+                 "grad": lambda: cost.value_and_grad(th, q0),  # public path (blocked)
+                 "batch": lambda: cm._value_and_grad(adj, cost.spec, T, Q, D, ("theta",))},
+                reps)
     return dict(E=E, forward_ms=1e3 * r["fwd"], grad_ms=1e3 * r["grad"],
+                batch_ms=1e3 * r["batch"], block=cost.block(),
                 temp_MB=ma.temp_size_in_bytes / 2**20,
                 maxrss_MB=peak_rss_MB())
 
@@ -158,15 +161,20 @@ def tables(ctrl, ens) -> str:
     m = [r for r in ctrl if "fd_rel_err" in r]
     if m:
         out.append(f"\nFD vs adjoint DJ/Du at N = {m[0]['N']}: rel. error {m[0]['fd_rel_err']:.1e}")
-    out += ["", "| E | forward [ms] | gradient [ms] | gradient × forward | gradient per shift "
-            "[µs] | XLA temp [MB] | peak RSS [MB] |", "|---:|---:|---:|---:|---:|---:|---:|"]
+    out += ["", "Gradient = `OutputErrorCost.value_and_grad` (blocks of `block` shifts sized to "
+            "the cache, `block_bytes`); one batch = the same jitted gradient on all E at "
+            "once (XLA temp is that batch's).", "",
+            "| E | forward [ms] | gradient [ms] | block | one batch [ms] | gradient × forward "
+            "| gradient per shift [µs] | XLA temp, one batch [MB] | peak RSS [MB] |",
+            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in ens:
         if "error" in r:
-            out.append(f"| {r['E']} | failed: {r['error']} | | | | | |")
+            out.append(f"| {r['E']} | failed: {r['error']} | | | | | | | |")
             continue
-        out.append(f"| {r['E']} | {r['forward_ms']:.2f} | {r['grad_ms']:.2f} | "
-                   f"{r['grad_ms'] / r['forward_ms']:.2f} | {1e3 * r['grad_ms'] / r['E']:.1f} | "
-                   f"{r['temp_MB']:.1f} | {r['maxrss_MB']:.0f} |")
+        out.append(f"| {r['E']} | {r['forward_ms']:.2f} | {r['grad_ms']:.2f} | {r['block']} | "
+                   f"{r['batch_ms']:.2f} | {r['grad_ms'] / r['forward_ms']:.2f} | "
+                   f"{1e3 * r['grad_ms'] / r['E']:.1f} | {r['temp_MB']:.1f} | "
+                   f"{r['maxrss_MB']:.0f} |")
     return "\n".join(out)
 
 
@@ -175,12 +183,14 @@ def main(argv=None):
     ap.add_argument("--plot", default=str(HERE.parent / "docs" / "bench_control_scaling.png"))
     ap.add_argument("--child-ensemble", type=int)
     ap.add_argument("--reps", type=int, default=20)
+    ap.add_argument("--ensemble-only", action="store_true", help="skip the control part")
     a = ap.parse_args(argv)
     if a.child_ensemble:
         print(json.dumps(_ensemble_child(a.child_ensemble, a.reps)))
         return None
-    ctrl = control_scaling(reps=a.reps)
-    plot_control(ctrl, a.plot)
+    ctrl = [] if a.ensemble_only else control_scaling(reps=a.reps)
+    if ctrl:
+        plot_control(ctrl, a.plot)
     ens = ensemble_scaling()
     print(tables(ctrl, ens))
     return ctrl, ens

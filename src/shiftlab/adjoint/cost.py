@@ -126,14 +126,28 @@ class TrajectoryCost:
 
     #: ensembles larger than this are evaluated in blocks of this many experiments: the
     #: same J and gradient (the prior counted once), a cache-sized working set and
-    #: bounded memory (E = 10 000, K = 121 Combined gradient: 1.77 s in blocks of 1 000,
-    #: 1.96 s in blocks of 2 500, 2.06 s in one batch, same loaded run)
-    block_size: int = 1000
+    #: bounded memory.  None (default): as many experiments as keep the stored stage
+    #: points, their adjoints and inputs within ``block_bytes``.
+    block_size: int | None = None
+    #: working-set budget of one block [bytes].  Measured (Combined, E = 10 000, 2-core
+    #: EPYC, 32 MB L3): K = 301 gradient 1.3-1.7 s in blocks of 40-100 (8 MB: 58) vs
+    #: 2.7 s in blocks of 1 000 and 2.7 s at 150; K = 121 0.78 s (blocks of 72-144) vs
+    #: 1.13 s (1 000)
+    block_bytes: int = 8 * 2**20
+
+    def block(self) -> int:
+        """Experiments per block (``block_size``, or from ``block_bytes``)."""
+        if self.block_size is not None:
+            return max(1, int(self.block_size))
+        K, n_in = self.data.u.shape[1:]
+        n = self.spec.model.n_states
+        per = K * 4 * self.spec.substeps * (2 * n + n_in) * 8  # X, κ, U of one shift
+        return int(min(1000, max(8, self.block_bytes // per)))
 
     def _blocks(self, theta, q0, u):
         """(θ, q0, data) per block of experiments; the prior only in the first block."""
         th, q0, d = self._args(theta, q0, u)
-        E, B = int(q0.shape[0]), int(self.block_size)
+        E, B = int(q0.shape[0]), self.block()
         if E <= B:
             return [(th, q0, d)]
         out = []
