@@ -122,6 +122,36 @@ def test_export_formats_parse_back(result, tmp_path):
     assert np.all(cmds.torque_reduction >= 0) and np.all(cmds.oncoming_pressure_cmd_bar >= 0)
 
 
+def test_engine_torque_raise_maps_to_a_capped_request(result):
+    """A fill-in (engine torque above the map) needs a request; a cut only a reduction."""
+    from shiftlab.control import plant_tune as pt
+    from shiftlab.plant.tables import engine_torque
+
+    r = ControlResult.from_dict(result.to_dict())
+    t = np.asarray(r.time)
+    pre = float(np.mean(np.asarray(r.profiles["engine_torque"])[t < 0]))
+    yf = np.where(t >= 0, 0.5 * pre, pre)  # a 50 % cut: below the map all along
+    r.profiles["engine_torque"] = yf
+    c0 = to_commands(r)
+    assert c0.engine_torque_request_Nm is None and c0.torque_reduction.max() > 0.05
+    yf2 = np.where((t > 0.15) & (t < 0.3), 1.6 * pre, pre)  # +60 % fill-in
+    r.profiles["engine_torque"] = yf2
+    c = to_commands(r)
+    req = c.engine_torque_request_Nm
+    assert req is not None and np.all(req <= engine_torque(6000.0, 100.0) + 1e-9)
+    ne = np.interp(c.time, *pt.pre_shift_engine_speed())
+    before = c.time < 0  # the driver's map request along the measured pre-shift speed
+    assert before.sum() > 10
+    assert np.allclose(req[before], engine_torque(ne[before], 30.0))
+    boost = (c.time > 0.15) & (c.time < 0.22)
+    assert np.all(req[boost] > 1.3 * engine_torque(2500.0, 30.0))
+    assert np.allclose(c.torque_reduction[boost], 0.0)
+    # pressures are the ones of the same profile without the raise
+    tt = np.linspace(0, 1.0, 50)
+    assert np.allclose(c.at(tt)["oncoming_pressure_cmd_bar"],
+                       c0.at(tt)["oncoming_pressure_cmd_bar"])
+
+
 def test_plant_evaluation_keys(result):
     ev = evaluate_result(result, n_shifts=2, seed=1)
     for lab in ("baseline", "optimized"):

@@ -16,8 +16,12 @@ Mapping (documented, nominal-plant values; see :class:`CommandMapping`):
   spark-retard path (15 ms delay, 10 ms lag).  The optimized engine-torque state is mapped
   to a reduction relative to the map-scaled pre-shift level: reduction(τ) = clip(1 −
   Ῡf(τ + lead)/(Ῡf_pre·m(N̄f(τ + lead))), 0, ``max_reduction``), with m the map ratio at
-  the model's engine speed and lead = ``reduction_lead_s`` (25 ms).  The request stays the
-  engine map (as in the baseline), so the driver's torque is never exceeded.
+  the model's engine speed and lead = ``reduction_lead_s`` (25 ms).  Where the profile
+  *raises* the torque above the map (fill-in; ``engine_torque_max_frac`` > 1 allows it),
+  a reduction cannot deliver it: the request becomes map(N_e)·Ῡf/(Ῡf_pre·m), capped at
+  the full-load curve and sent ``request_lead_s`` (50 ms) early (before the command the
+  request is the driver's map at the variation's measured speed).  Without a raise the
+  request stays the engine map, as in the baseline.
 * **Off-going pressure**: exogenous in eq. (11) — the baseline command, unchanged.
 * **Invalid model trajectory**: a result whose model states are not finite (status
   ``invalid_model_trajectory``, e.g. an identified model that diverges under the
@@ -59,6 +63,8 @@ class CommandMapping:
     line_pressure_bar: float = 15.0
     throttle_pct: float = 30.0
     speed_scale_rpm: float = 5000.0
+    request_lead_s: float = 0.05  # engine-torque request path lag (plant.md: 50 ms)
+    full_load_throttle_pct: float = 100.0  # cap of a raised request
 
     @classmethod
     def from_scales(cls, scales: dict, **kw) -> CommandMapping:
@@ -126,7 +132,36 @@ def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
     target = yf / (yf_pre * mr)
     red = np.clip(1.0 - np.interp(tau + m.reduction_lead_s, t, target), 0.0, m.max_reduction)
     red[tau <= 0] = 0.0
-    return Commands.from_arrays(tau, b["offgoing_pressure_cmd_bar"], on, None, red)
+    off = b["offgoing_pressure_cmd_bar"]
+    raised = _raised_request(m, tau, t, rpm, target, params)
+    if raised is None:
+        return Commands.from_arrays(tau, off, on, None, red)
+    ta, req = raised  # its grid adds the pre-shift samples (values held there, as before)
+    return Commands.from_arrays(ta, np.interp(ta, tau, off), np.interp(ta, tau, on), req,
+                                np.interp(ta, tau, red))
+
+
+def _raised_request(m: CommandMapping, tau, t, rpm, target, params):
+    """(grid [s], engine-torque request [N*m]) where the profile raises the torque above
+    the map, or None.  A torque *increase* (fill-in) cannot come from a spark-retard reduction: the
+    request is map(N_e) × target, capped at full load, sent ``request_lead_s`` early;
+    N_e = the plant variation's measured pre-shift speed for τ ≤ 0 (the driver's request
+    is unchanged there) and the model's engine speed, shifted to it at τ = 0, after."""
+    from shiftlab.plant.tables import engine_torque
+
+    from .plant_tune import pre_shift_engine_speed
+
+    gain = np.maximum(np.interp(tau + m.request_lead_s, t, target), 1.0)
+    gain[tau <= 0] = 1.0
+    if not np.any(gain > 1.0 + 1e-6):
+        return None
+    tpre, nepre = pre_shift_engine_speed(params)
+    ta = np.unique(np.r_[tpre[tpre < 0], tau])
+    gain = np.interp(ta, tau, gain)
+    off = float(np.interp(0.0, tpre, nepre) - np.interp(0.0, t, rpm))
+    ne = np.where(ta <= 0, np.interp(ta, tpre, nepre), np.interp(ta, t, rpm) + off)
+    return ta, np.minimum(engine_torque(ne, m.throttle_pct) * gain,
+                          engine_torque(ne, m.full_load_throttle_pct))
 
 
 def _metrics(traj, rate=1000.0):
