@@ -25,6 +25,7 @@ shifts do not start at rest (the SVF assumption).  The TC rows stay equation-err
 from __future__ import annotations
 
 import warnings
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -37,10 +38,16 @@ TORQUE_PATH = ("propshaft_torque_1", "propshaft_torque_2", "propshaft_torque")
 TORQUE_INPUTS = ("engine_torque", "offgoing_clutch", "oncoming_clutch")
 
 
+@partial(jax.jit, static_argnums=0)
+def _phi(model, q, theta, u):
+    return jax.vmap(jax.jacfwd(model.rhs, argnums=1), in_axes=(0, None, 0))(q, theta, u)
+
+
 def _regressors(model, q, theta_probe, u):
-    """Φ (N, n, p) at states q (N, n), inputs u (N, n_in)."""
-    phi = jax.vmap(jax.jacfwd(model.rhs, argnums=1), in_axes=(0, None, 0))
-    return np.asarray(phi(jnp.asarray(q), jnp.asarray(theta_probe), jnp.asarray(u)))
+    """Φ (N, n, p) at states q (N, n), inputs u (N, n_in) (jitted: eager vmap(jacfwd)
+    dispatched op by op took 0.9 s per call on the 38-θ model)."""
+    return np.asarray(_phi(model, jnp.asarray(q, jnp.float64),
+                           jnp.asarray(theta_probe, jnp.float64), jnp.asarray(u, jnp.float64)))
 
 
 def _lstsq(A, b, ridge=1e-10):

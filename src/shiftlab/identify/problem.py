@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -398,6 +399,11 @@ class IdentificationProblem:
         return simulate(self.model, theta, q0, self.t, self.u, self.substeps).states
 
 
+@partial(jax.jit, static_argnums=0)
+def _rhs_and_jacobian(model, q, theta, u):
+    return model.rhs(q, theta, u), jax.jacfwd(model.rhs)(q, theta, u)
+
+
 def first_sample_states(model, theta, y_first, u_first, meas_idx, unmeas_idx):
     """q0 (E, n): measured states from ``y_first``, unmeasured ones quasi-steady."""
     E = y_first.shape[0]
@@ -415,10 +421,8 @@ def first_sample_states(model, theta, y_first, u_first, meas_idx, unmeas_idx):
             q[i] = q[mi[base]] if base in mi and mi[base] in meas_idx else 0.0
         fb = q.copy()
         try:
-            f = np.asarray(model.rhs(jnp.asarray(q), th, jnp.asarray(u_first[e])))[unmeas_idx]
-            A = np.asarray(jax.jacfwd(model.rhs)(jnp.asarray(q), th,
-                                                 jnp.asarray(u_first[e])))
-            A = A[np.ix_(unmeas_idx, unmeas_idx)]
+            f, A = _rhs_and_jacobian(model, jnp.asarray(q), th, jnp.asarray(u_first[e]))
+            f, A = np.asarray(f)[unmeas_idx], np.asarray(A)[np.ix_(unmeas_idx, unmeas_idx)]
             if np.linalg.cond(A) < 1e8:
                 q[unmeas_idx] = q[unmeas_idx] - np.linalg.solve(A, f)
             if not np.all(np.isfinite(q)) or np.max(np.abs(q[unmeas_idx])) > 50:
