@@ -1,30 +1,42 @@
-"""Time to fit (wall, including JIT): shiftlab (adjoint/Gauss-Newton on the RK4 grid) vs
-scipy.optimize.least_squares with finite differences on a solve_ivp simulation of the
-same output-error cost.  One run; prints a table with ratios.
+"""Time to fit (wall, JIT included): shiftlab vs scipy.optimize.least_squares with
+finite differences on a solve_ivp simulation of the same output-error cost.
 
-    python benchmarks/bench_identify.py [--quick]
+    python benchmarks/bench_identify.py [--quick] [--budget SECONDS]
 
-Cases: 1. recovery of the 18 torque-converter θ from noise-free model data (3 shifts,
-start θ*·(1 ± 20 %), q0 known); 2. the paper's Fig. 2 fit (10 plant shifts).
+Cases (issue 4 experiment 5 / issue 7 target 3): 1. recovery of the 18 torque-converter
+θ from noise-free model data (3 shifts, start θ*·(1 ± 20 %), q0 known); 2. the paper's
+Fig. 2 fit, TorqueConverter on 10 plant shifts; 3. the paper's Fig. 3 fit, Combined (38 θ
++ the hidden Υp1, Υp2 start values) on one plant shift.  shiftlab runs with its defaults
+(Gauss-Newton on the discrete adjoint's forward-mode Jacobian, equation-error start;
+Combined stability-constrained) and the persistent compilation cache off, so its time
+includes every JIT compile.  SciPy starts from the same θ0 and is stopped when its data
+cost reaches shiftlab's final one ("same or better fit"), when it converges, or at the
+budget; a SciPy run that never gets there gives a lower bound on the ratio (">").
 """
 
 from __future__ import annotations
 
-import sys
-import time
-import warnings
+import os
 
-import numpy as np
-from scipy.integrate import solve_ivp
-from scipy.optimize import least_squares
+os.environ.setdefault("SHIFTLAB_JAX_CACHE", "0")  # cold JIT: time-to-fit includes it
 
-import shiftlab
-from shiftlab.identify import GaussNewton, IdentificationProblem, fit
-from shiftlab.models import TorqueConverter
+import sys  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+
+import numpy as np  # noqa: E402
+from scipy.integrate import solve_ivp  # noqa: E402
+from scipy.optimize import least_squares  # noqa: E402
+
+import shiftlab  # noqa: E402
+from shiftlab.adjoint.terms import trapezoid_weights  # noqa: E402
+from shiftlab.identify import GaussNewton, IdentificationProblem, fit  # noqa: E402
+from shiftlab.models import Combined, TorqueConverter  # noqa: E402
 
 
 def tc_rhs_np(q, th, u):
-    nf, nt = q
+    """Eq. (3) in plain NumPy/Python (what a SciPy user writes)."""
+    nf, nt = q[0], q[1]
     yf, yp, npp = u
     r = nf / max(nt, 1e-3)
     return [(th[0] + th[2] * nf + th[3] * nt) * nf + (th[1] + th[4] * nt) * nt
@@ -33,25 +45,71 @@ def tc_rhs_np(q, th, u):
             + th[14] * npp + th[15] * yp + (th[16] * r + th[17]) * yf]
 
 
-def scipy_fit(prob, theta0, q0, max_nfev):
+def combined_rhs_np(q, th, u):
+    """Eqs. (3) & (4) in plain NumPy/Python."""
+    nf, nt, npp, y1, y2, yp = q
+    yf, c0, c1 = u
+    t = lambda k: th[k - 1]  # noqa: E731
+    dnf, dnt = tc_rhs_np((nf, nt), th, (yf, yp, npp))
+    return [dnf, dnt, t(19) * npp + t(20) * yp,
+            t(21) * y1 + t(22) * y2 + t(23) * yp + t(24) * yf + t(25) * c0 + t(36) * c1,
+            t(26) * y1 + t(27) * y2 + t(28) * yp + t(29) * yf + t(30) * c0 + t(37) * c1,
+            t(31) * y1 + t(32) * y2 + t(33) * yp + t(34) * yf + t(35) * c0 + t(38) * c1]
+
+
+class _Reached(Exception):
+    pass
+
+
+def scipy_fit(prob, rhs, theta0, q0, target, budget_s, free_q0=()):
+    """least_squares (trf, FD Jacobian) on solve_ivp; stops at J <= target or the budget.
+
+    free_q0: state indices whose start values are variables too (per shift).  Returns
+    (wall s, best J, θ, nfev, how it stopped).
+    """
     t, u, y = prob.t, prob.u, prob.y
-    sq = np.sqrt(np.diag(prob.Q))
+    E, n = q0.shape
+    meas = prob.meas_idx
+    sw = np.sqrt(trapezoid_weights(t))[:, None] * np.sqrt(np.diag(prob.Q))[None, :]
+    p = theta0.size
+    fq = list(free_q0)
+    best = {"J": np.inf, "x": None, "n": 0}
+    t_start = time.perf_counter()
 
-    def resid(th):
+    def resid(x):
+        th, qv = x[:p], q0.copy()
+        if fq:
+            qv[:, fq] = x[p:].reshape(E, len(fq))
         out = []
-        for e in range(u.shape[0]):
+        for e in range(E):
             def f(tt, q, e=e):
-                ui = [np.interp(tt, t, u[e, :, j]) for j in range(u.shape[2])]
-                return tc_rhs_np(q, th, ui)
-            s = solve_ivp(f, (t[0], t[-1]), q0[e], t_eval=t, rtol=1e-8, atol=1e-10)
+                return rhs(q, th, [np.interp(tt, t, u[e, :, j]) for j in range(u.shape[2])])
+            s = solve_ivp(f, (t[0], t[-1]), qv[e], t_eval=t, rtol=1e-8, atol=1e-10)
             if not s.success or s.y.shape[1] != t.size:
-                return np.full(y[e].size, 1e3).tolist() + out[:0]
-            out.append(((s.y.T - y[e]) * sq * np.sqrt(prob.dt)).ravel())
-        return np.concatenate(out)
+                return np.full(y.size, 1e3)
+            out.append(((s.y.T[:, meas] - y[e]) * sw).ravel())
+        r = np.concatenate(out)
+        J = 0.5 * float(r @ r)
+        best["n"] += 1
+        if J < best["J"]:
+            best.update(J=J, x=x.copy())
+        if J <= target:
+            raise _Reached
+        if time.perf_counter() - t_start > budget_s:
+            raise TimeoutError
+        return r
 
-    t0 = time.perf_counter()
-    r = least_squares(resid, theta0, method="trf", x_scale=np.abs(theta0), max_nfev=max_nfev)
-    return time.perf_counter() - t0, 0.5 * float(r.fun @ r.fun), r.x, int(r.nfev)
+    x0 = np.concatenate([theta0, q0[:, fq].ravel()]) if fq else theta0.copy()
+    scale = np.maximum(np.abs(x0), 0.05 * np.median(np.abs(theta0)))
+    how = "converged"
+    try:
+        least_squares(resid, x0, method="trf", x_scale=scale, max_nfev=10**6)
+    except _Reached:
+        how = "reached"
+    except TimeoutError:
+        how = "budget"
+    wall = time.perf_counter() - t_start
+    return wall, best["J"], best["x"][:p], best["n"], how
 
 
 def case_recovery():
@@ -83,40 +141,66 @@ def case_recovery():
     return m, th, exps, q0, th_start
 
 
-def main(quick=False):
-    rows = []
-    # 1. recovery
-    m, th, exps, q0, th_start = case_recovery()
+def _ours(prob, **kw):
     t0 = time.perf_counter()
-    prob = IdentificationProblem(m, exps, estimate_q0="none", Q=1e4)
-    r = fit(prob, theta0=th_start, q0=q0, optimizer=GaussNewton(max_iter=60, gtol=1e-13),
-            covariance=False)
-    w_ours = time.perf_counter() - t0
-    e_ours = np.max(np.abs(r.theta_vector() - th) / np.abs(th))
-    w_sp, J_sp, x_sp, nf = scipy_fit(prob, th_start, q0, 200 if quick else 2000)
-    e_sp = np.max(np.abs(x_sp - th) / np.abs(th))
-    rows.append(("1. recovery TC (3 shifts)", w_ours, r.cost, e_ours, w_sp, J_sp, e_sp, nf))
-    # 2. Fig. 2
-    from shiftlab import plant
-    tr = plant.ensemble(10, seed=0)
-    t0 = time.perf_counter()
-    prob = IdentificationProblem(m, tr)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        r = fit(prob, optimizer=GaussNewton(max_iter=200), covariance=False)
-    w_ours = time.perf_counter() - t0
-    th0 = np.array(r.init.get("theta0", r.theta_vector())) if False else None
+        r = fit(prob, covariance=False, **kw)
+    wall = time.perf_counter() - t0
+    th = r.theta_vector()
+    return wall, r, float(prob.cost().value(th, r.q0_array))
+
+
+def main(quick=False, budget_s=None):
+    budget_s = budget_s or (60.0 if quick else 600.0)
+    rows = []
+    from shiftlab import plant
     from shiftlab.identify import start_point
+
+    # 1. recovery: ours with q0 known and a tight tolerance (the recovery test's setting)
+    m, th, exps, q0, th_start = case_recovery()
+    t0 = time.perf_counter()
+    prob = IdentificationProblem(m, exps, estimate_q0="none", Q=1e4, nuisance=())
+    w, r, J = _ours(prob, theta0=th_start, q0=q0, optimizer=GaussNewton(max_iter=60, gtol=1e-13))
+    w = time.perf_counter() - t0
+    warm = _ours(prob, theta0=th_start, q0=q0, optimizer=GaussNewton(max_iter=60, gtol=1e-13))[0]
+    e_ours = np.max(np.abs(r.theta_vector() - th) / np.abs(th))
+    sp = scipy_fit(prob, tc_rhs_np, th_start, q0, J, budget_s)
+    e_sp = np.max(np.abs(sp[2] - th) / np.abs(th))
+    rows.append(("1. recovery TC (3 shifts)", w, warm, J, f"max rel err {e_ours:.1e}", sp,
+                 f"max rel err {e_sp:.1e}"))
+    # 2. Fig. 2: TorqueConverter, 10 plant shifts, plain θ (no per-shift nuisance gain:
+    #    SciPy fits the same cost)
+    tr = plant.ensemble(11, seed=0)
+    t0 = time.perf_counter()
+    prob = IdentificationProblem(TorqueConverter(), tr[:10], nuisance=())
+    w, r, J = _ours(prob)
+    w = time.perf_counter() - t0
+    warm = _ours(prob)[0]
     th0, _ = start_point(prob)
-    w_sp, J_sp, x_sp, nf = scipy_fit(prob, th0, prob.initial_states(th0),
-                                     3 if quick else 20)
-    rows.append(("2. Fig. 2 TC (10 plant shifts)", w_ours, r.cost, float("nan"), w_sp, J_sp,
-                 float("nan"), nf))
-    print(f"{'case':34s} {'shiftlab s':>10s} {'J':>10s} {'max rel err':>11s} | "
-          f"{'scipy FD s':>10s} {'J':>10s} {'max rel err':>11s} {'nfev':>5s} | {'ratio':>6s}")
-    for c, wo, Jo, eo, ws, Js, es, nf in rows:
-        print(f"{c:34s} {wo:10.2f} {Jo:10.3g} {eo:11.2e} | {ws:10.2f} {Js:10.3g} {es:11.2e} "
-              f"{nf:5d} | {ws / wo:6.1f}x")
+    sp = scipy_fit(prob, tc_rhs_np, th0, prob.initial_states(th0), J, budget_s)
+    rows.append(("2. Fig. 2 TC (10 plant shifts)", w, warm, J, f"{r.iterations} it", sp, ""))
+    # 3. Fig. 3: Combined, one plant shift (stability-constrained, the default)
+    t0 = time.perf_counter()
+    prob = IdentificationProblem(Combined(), tr[:1])
+    w, r, J = _ours(prob)
+    w = time.perf_counter() - t0
+    warm = _ours(prob)[0]
+    th0, _ = start_point(prob)
+    sp = scipy_fit(prob, combined_rhs_np, th0, prob.initial_states(th0), J, budget_s,
+                   free_q0=prob.unmeas_idx)
+    rows.append(("3. Fig. 3 Combined (1 plant shift)", w, warm, J, f"{r.iterations} it", sp, ""))
+    print(f"SciPy budget {budget_s:.0f} s per case; shiftlab JIT cold (compile cache off)")
+    print("shiftlab s: first fit in this process (every JIT compile included); warm: the "
+          "same fit again (compiled); stopped: reached = SciPy's cost got down to "
+          "shiftlab's, converged = SciPy stopped at a worse cost, budget = still worse")
+    print(f"{'case':36s} {'shiftlab s':>10s} {'warm s':>7s} {'J':>10s} | {'scipy s':>8s} "
+          f"{'J':>10s} {'nfev':>6s} {'stopped':>9s} | {'ratio':>6s} {'warm':>6s}  notes")
+    for c, wo, ww, Jo, no, (ws, Js, _, nf, how), ns in rows:
+        gt = ">" if how == "budget" else ""
+        print(f"{c:36s} {wo:10.2f} {ww:7.2f} {Jo:10.3g} | {ws:8.1f} {Js:10.3g} {nf:6d} "
+              f"{how:>9s} | {gt}{ws / wo:5.1f}x {gt}{ws / ww:5.0f}x  {no}; {ns}")
+    return rows
 
 
 def experiments(out="docs", max_iter=100):
@@ -180,4 +264,5 @@ if __name__ == "__main__":
     if "--experiments" in sys.argv:
         experiments()
     else:
-        main("--quick" in sys.argv)
+        b = sys.argv[sys.argv.index("--budget") + 1] if "--budget" in sys.argv else None
+        main("--quick" in sys.argv, float(b) if b else None)
