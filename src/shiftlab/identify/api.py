@@ -45,7 +45,7 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
         substeps=o.substeps, savgol_window=o.savgol_window, nuisance=o.nuisance,
         nuisance_weight=o.nuisance_weight, input_delay_s=o.input_delay_s or None,
         stability=o.stability, stability_weight=o.stability_weight,
-        stability_margin=o.stability_margin, backend=backend)
+        stability_margin=o.stability_margin, torque_path=o.torque_path, backend=backend)
     from shiftlab.data.validate import check_excitation
 
     for e, exp in enumerate(prob.experiments):  # a stuck channel: nothing to identify

@@ -196,6 +196,8 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
         th0, init_info = np.asarray(theta0, float), {"method": "given"}
         if init == "equation-error-free":
             th0, init_info = start_point(problem, "equation-error", theta0)
+    if problem.torque_path == "canonical":
+        th0, q0, problem, init_info = _canonical_start(problem, th0, q0, init_info)
     timings["init_s"] = time.perf_counter() - t0
     q0s = problem.initial_states(th0) if q0 is None else np.asarray(q0, float)
     ref = problem.theta_ref if problem.theta_ref is not None else th0
@@ -288,6 +290,35 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
         cost_history=np.array(hist_c), grad_norm_history=np.array(hist_g),
         covariance=cov, correlation=corr, train_states=states, validate_states=vstates,
         t=problem.t)
+
+
+def _canonical_start(problem, th0, q0, info):
+    """θ0 (and q0) in the torque path's canonical form; the problem with its 6 fixed."""
+    import copy
+
+    from shiftlab.errors import ModelError
+    from shiftlab.identify.canonical import CANONICAL_FIXED, to_canonical
+
+    model = problem.base_model
+    try:
+        if q0 is None:
+            th = to_canonical(model, th0)
+        else:
+            th, q0 = to_canonical(model, th0, q0)
+        info = dict(info, torque_path="canonical form (6 entries fixed)")
+    except ModelError as e:  # unobservable start: the nominal θ's torque path instead
+        th = to_canonical(model, np.where(_path_mask(model), model.nominal_theta(), th0))
+        info = dict(info, torque_path=f"canonical form of the nominal torque path ({e})")
+    p = copy.copy(problem)
+    p.free = problem.free & ~_path_mask(model, CANONICAL_FIXED)
+    return th, q0, p, info
+
+
+def _path_mask(model, names=None):
+    from shiftlab.identify.canonical import torque_path_names
+
+    names = torque_path_names() if names is None else names
+    return np.isin(np.array(model.param_names), list(names))
 
 
 def _stability_info(problem, theta, warn: list) -> dict:

@@ -31,7 +31,10 @@ class IdentifyOptions:
     Jacobian Hurwitz at the training states (Routh-Hurwitz penalty of weight
     stability_weight, decay margin stability_margin [1/s];
     :mod:`shiftlab.identify.stability`): auto (= linear for the built-in models: eq. 4's
-    blocks), linear, all (also the converter), none.
+    blocks), linear, all (also the converter), none.  torque_path: auto (= canonical for
+    the combined model: eq. 4's torque path in observability canonical form, the 6
+    unidentifiable entries fixed; :mod:`shiftlab.identify.canonical`), free (all 18, the
+    paper's), canonical.
     """
 
     model: str = "torque-converter"
@@ -60,6 +63,7 @@ class IdentifyOptions:
     stability: str = "auto"
     stability_weight: float = 1e3
     stability_margin: float = 0.0
+    torque_path: str = "auto"
 
     def __post_init__(self):
         if self.model not in MODEL_NAMES:
@@ -74,6 +78,9 @@ class IdentifyOptions:
             raise ConfigError(f"`weighting` must be `variance` or `none`, got `{self.weighting}`")
         if self.max_iter < 0:
             raise ConfigError(f"`max_iter` must be >= 0, got {self.max_iter}")
+        if self.torque_path not in ("auto", "free", "canonical"):
+            raise ConfigError("`torque_path` must be auto, free or canonical, got "
+                              f"`{self.torque_path}`")
         if self.stability not in ("auto", "linear", "all", "none"):
             raise ConfigError("`stability` must be auto, linear, all or none, got "
                               f"`{self.stability}`")

@@ -103,6 +103,10 @@ class IdentificationProblem:
     diverging; eq. 3 alone, driven by measured Υp and Np, validated better
     unconstrained (58 % vs 36 % engine-speed fit).
     stability_points: points per shift (evenly spaced samples).
+    torque_path: "free" (the paper's 18 entries of eq. 4's torque path, 6 of them not
+    identifiable) or "canonical" (its observability canonical form: 6 entries fixed, the
+    12 identifiable ones estimated; :mod:`shiftlab.identify.canonical`).  "auto"
+    (default): canonical for models with the torque path, else free.
     """
 
     def __init__(self, model, experiments: Sequence[Experiment], *, measured=None,
@@ -113,7 +117,7 @@ class IdentificationProblem:
                  nuisance_sigma: float = NUISANCE_SIGMA, input_delay_s=None,
                  stability="auto", stability_weight: float = STABILITY_WEIGHT,
                  stability_margin: float = 0.0, stability_points: int = 40,
-                 backend=None):
+                 torque_path: str = "auto", backend=None):
         #: where value/gradient run: None (this process) or a shiftlab.distributed backend
         self.backend = backend
         self._kw = dict(measured=measured, scales=scales, Q=Q, weights=weights, R0=R0,
@@ -123,7 +127,7 @@ class IdentificationProblem:
                         input_delay_s=input_delay_s, stability=stability,
                         stability_weight=stability_weight,
                         stability_margin=stability_margin,
-                        stability_points=stability_points)
+                        stability_points=stability_points, torque_path=torque_path)
         model = base_model(model)
         self.base_model = model
         if isinstance(nuisance, str) and nuisance == "auto":
@@ -268,6 +272,18 @@ class IdentificationProblem:
         self.stability_margin = float(stability_margin)
         self.stability_points = int(stability_points)
         self._stability = {}
+        from shiftlab.identify.canonical import has_torque_path
+
+        if torque_path not in ("auto", "free", "canonical"):
+            raise ConfigError("`torque_path` must be 'auto', 'free' or 'canonical', got "
+                              f"{torque_path!r}")
+        if torque_path == "canonical" and not has_torque_path(self.base_model):
+            raise ConfigError(f"`torque_path = \"canonical\"` needs eq. (4)'s torque path; "
+                              f"{self.base_model.name} has none")
+        if torque_path == "auto":
+            torque_path = "canonical" if has_torque_path(self.base_model) else "free"
+        #: "free" or "canonical" (see the class docstring)
+        self.torque_path = torque_path
 
     # --- data -----------------------------------------------------------------------
     def _common_grid(self) -> np.ndarray:
