@@ -56,8 +56,11 @@ print(json.dumps(out))
 
 
 def run(cache: str):
+    import os
+
+    env = dict(os.environ, SHIFTLAB_JAX_CACHE="0")  # "no cache" must not find shiftlab's
     p = subprocess.run([sys.executable, "-c", CHILD, cache, str(HERE), str(HERE.parent / "tests")],
-                       capture_output=True, text=True)
+                       capture_output=True, text=True, env=env)
     if p.returncode:
         raise RuntimeError(p.stderr[-2000:])
     return json.loads(p.stdout.strip().splitlines()[-1])

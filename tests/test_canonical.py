@@ -93,3 +93,19 @@ def test_combined_recovery_noise_free_canonical():
     assert len(r.free) == 32
     rel = np.abs(r.theta_vector() - th) / np.abs(np.where(th == 0, 1.0, th))
     assert rel[free].max() < 1e-4, rel[free].max()
+
+
+def test_auto_keeps_the_papers_coordinates_when_the_user_pins_torque_path_entries():
+    m = Combined()
+    t = np.arange(60) * DT
+    ch = {"engine_speed_rpm": 2000 + t, "turbine_speed_rpm": 1800 + t,
+          "propshaft_speed_rpm": 800 + t, "propshaft_torque_Nm": 300 + t,
+          "engine_torque_Nm": 150 + t, "offgoing_pressure_bar": 5 - t,
+          "oncoming_pressure_bar": 1 + t}
+    ex = [Experiment(t, ch, name="x")]
+    assert IdentificationProblem(m, ex, fixed=["theta2"]).torque_path == "canonical"
+    assert IdentificationProblem(m, ex, fixed=["theta27"]).torque_path == "free"
+    assert IdentificationProblem(m, ex, bounds={"theta33": (None, 0.0)}).torque_path == "free"
+    assert IdentificationProblem(m, ex, theta_ref=m.nominal_theta()).torque_path == "free"
+    with pytest.raises(ConfigError, match="theta27"):
+        IdentificationProblem(m, ex, fixed=["theta27"], torque_path="canonical")

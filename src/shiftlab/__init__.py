@@ -11,11 +11,13 @@ jax.config.update("jax_enable_x64", True)
 def _enable_compilation_cache() -> None:
     """Persistent JIT cache: first calls 6-10x faster in a new process (benchmarks/
     bench_startup.py).  ``~/.cache/shiftlab/jax`` or ``SHIFTLAB_JAX_CACHE_DIR``;
-    ``SHIFTLAB_JAX_CACHE=0`` turns it off; a user's own JAX_COMPILATION_CACHE_DIR wins."""
+    ``SHIFTLAB_JAX_CACHE=0`` turns it off; a user's own cache directory wins (the
+    JAX_COMPILATION_CACHE_DIR variable, or ``jax_compilation_cache_dir`` set before the
+    import)."""
     import os
 
     if os.environ.get("SHIFTLAB_JAX_CACHE", "1") == "0" or os.environ.get(
-            "JAX_COMPILATION_CACHE_DIR"):
+            "JAX_COMPILATION_CACHE_DIR") or jax.config.jax_compilation_cache_dir:
         return
     path = os.environ.get("SHIFTLAB_JAX_CACHE_DIR") or os.path.join(
         os.path.expanduser("~"), ".cache", "shiftlab", "jax")

@@ -150,6 +150,7 @@ class TrajectoryCost:
         E, B = int(q0.shape[0]), self.block()
         if E <= B:
             return [(th, q0, d)]
+        B = -(-E // -(-E // B))  # equal blocks (one shape, one compile, except a remainder)
         out = []
         for a in range(0, E, B):
             sl = slice(a, min(a + B, E))

@@ -78,8 +78,8 @@ def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
                 params=None):
     """Plant :class:`~shiftlab.plant.Commands` for a :class:`ControlResult` (mapping above).
 
-    ``throttle_pct``: driver throttle of the map row of a plant-tuned feedforward (None:
-    ``mapping.throttle_pct``, 30 %); ``params``: the plant variation whose measured pre-shift
+    ``throttle_pct``: driver throttle of the map row of a plant-tuned feedforward or of a
+    raised engine-torque request (None: ``mapping.throttle_pct``, 30 %); ``params``: the plant variation whose measured pre-shift
     engine speed the ECU's map lookup uses (None: nominal).  ``model_mapping``: map the
     model profiles even when a plant-tuned feedforward is present.
     """
@@ -133,7 +133,8 @@ def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
     red = np.clip(1.0 - np.interp(tau + m.reduction_lead_s, t, target), 0.0, m.max_reduction)
     red[tau <= 0] = 0.0
     off = b["offgoing_pressure_cmd_bar"]
-    raised = _raised_request(m, tau, t, rpm, target, params)
+    thr = m.throttle_pct if throttle_pct is None else throttle_pct
+    raised = _raised_request(m, tau, t, rpm, target, params, thr)
     if raised is None:
         return Commands.from_arrays(tau, off, on, None, red)
     ta, req = raised  # its grid adds the pre-shift samples (values held there, as before)
@@ -141,7 +142,11 @@ def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
                                 np.interp(ta, tau, red))
 
 
-def _raised_request(m: CommandMapping, tau, t, rpm, target, params):
+#: a profile counts as raising the engine torque above the map from this factor on
+RAISE_THRESHOLD = 1.01
+
+
+def _raised_request(m: CommandMapping, tau, t, rpm, target, params, throttle_pct):
     """(grid [s], engine-torque request [N*m]) where the profile raises the torque above
     the map, or None.  A torque *increase* (fill-in) cannot come from a spark-retard reduction: the
     request is map(N_e) × target, capped at full load, sent ``request_lead_s`` early;
@@ -153,14 +158,16 @@ def _raised_request(m: CommandMapping, tau, t, rpm, target, params):
 
     gain = np.maximum(np.interp(tau + m.request_lead_s, t, target), 1.0)
     gain[tau <= 0] = 1.0
-    if not np.any(gain > 1.0 + 1e-6):
+    if not np.any(gain > RAISE_THRESHOLD):
         return None
     tpre, nepre = pre_shift_engine_speed(params)
     ta = np.unique(np.r_[tpre[tpre < 0], tau])
     gain = np.interp(ta, tau, gain)
     off = float(np.interp(0.0, tpre, nepre) - np.interp(0.0, t, rpm))
-    ne = np.where(ta <= 0, np.interp(ta, tpre, nepre), np.interp(ta, t, rpm) + off)
-    return ta, np.minimum(engine_torque(ne, m.throttle_pct) * gain,
+    # the request at τ is the torque wanted at τ + lead: the map at that time's speed
+    tl = ta + np.where(ta > 0, m.request_lead_s, 0.0)
+    ne = np.where(ta <= 0, np.interp(ta, tpre, nepre), np.interp(tl, t, rpm) + off)
+    return ta, np.minimum(engine_torque(ne, throttle_pct) * gain,
                           engine_torque(ne, m.full_load_throttle_pct))
 
 
@@ -225,11 +232,10 @@ def evaluate_result(result, n_shifts: int = 20, seed: int = 0,
     """{"baseline": ..., "optimized": ..., "change_pct": {metric: %}} on the plant."""
     from shiftlab.plant import Commands
 
-    if getattr(result, "feedforward", None):
-        def optimized(p):
-            return to_commands(result, mapping, throttle_pct=p.throttle_pct, params=p)
-    else:
-        optimized = to_commands(result, mapping)
+    def optimized(p):  # per variation: its driver throttle and pre-shift speed (the
+        # ECU's map lookup) - matters whenever the commands carry a torque request
+        return to_commands(result, mapping, throttle_pct=p.throttle_pct, params=p)
+
     ev = evaluate_commands({"baseline": Commands.nominal(), "optimized": optimized},
                            n_shifts, seed, keep_trajectories)
     ev["change_pct"] = change_pct(ev["baseline"]["mean"], ev["optimized"]["mean"])

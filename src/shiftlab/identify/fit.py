@@ -308,7 +308,10 @@ def _canonical_start(problem, th0, q0, info):
         info = dict(info, torque_path="canonical form (6 entries fixed)")
     except ModelError as e:  # unobservable start: the nominal θ's torque path instead
         th = to_canonical(model, np.where(_path_mask(model), model.nominal_theta(), th0))
-        info = dict(info, torque_path=f"canonical form of the nominal torque path ({e})")
+        q0 = None  # its hidden states belonged to the other torque path
+        msg = f"start's torque path has no canonical form ({e}); started from the nominal one"
+        info = dict(info, torque_path=msg)
+        warnings.warn(msg, stacklevel=3)
     p = copy.copy(problem)
     p.free = problem.free & ~_path_mask(model, CANONICAL_FIXED)
     return th, q0, p, info
@@ -341,7 +344,8 @@ def _stability_info(problem, theta, warn: list) -> dict:
                                 f"{b['max_real_eig_1_s']:+.2f} 1/s" for b in bad)
                     + "): it may diverge on other shifts or inputs"
                     + ("" if problem.stability_mode == "all" else
-                       "; `stability = \"all\"` constrains it"))
+                       " (`stability = \"all\"` constrains it; see IdentificationProblem "
+                       "for when that helped on plant data)"))
     return info
 
 

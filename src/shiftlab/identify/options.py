@@ -30,8 +30,9 @@ class IdentifyOptions:
     [s] compensated by advancing that input (0: none).  stability: keep the model's
     Jacobian Hurwitz at the training states (Routh-Hurwitz penalty of weight
     stability_weight, decay margin stability_margin [1/s];
-    :mod:`shiftlab.identify.stability`): auto (= linear for the built-in models: eq. 4's
-    blocks), linear, all (also the converter), none.  torque_path: auto (= canonical for
+    :mod:`shiftlab.identify.stability`): auto (the model's default: all blocks for the
+    combined model, eq. 4's linear blocks otherwise - nothing for the converter alone),
+    linear, all (also the converter), none.  torque_path: auto (= canonical for
     the combined model: eq. 4's torque path in observability canonical form, the 6
     unidentifiable entries fixed; :mod:`shiftlab.identify.canonical`), free (all 18, the
     paper's), canonical.

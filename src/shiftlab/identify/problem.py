@@ -106,7 +106,9 @@ class IdentificationProblem:
     torque_path: "free" (the paper's 18 entries of eq. 4's torque path, 6 of them not
     identifiable) or "canonical" (its observability canonical form: 6 entries fixed, the
     12 identifiable ones estimated; :mod:`shiftlab.identify.canonical`).  "auto"
-    (default): canonical for models with the torque path, else free.
+    (default): canonical for models with the torque path unless a torque-path entry is
+    fixed or bounded or ``theta_ref`` is given (those are in the paper's coordinates),
+    else free.
     """
 
     def __init__(self, model, experiments: Sequence[Experiment], *, measured=None,
@@ -280,8 +282,24 @@ class IdentificationProblem:
         if torque_path == "canonical" and not has_torque_path(self.base_model):
             raise ConfigError(f"`torque_path = \"canonical\"` needs eq. (4)'s torque path; "
                               f"{self.base_model.name} has none")
-        if torque_path == "auto":
-            torque_path = "canonical" if has_torque_path(self.base_model) else "free"
+        if has_torque_path(self.base_model):
+            from shiftlab.identify.canonical import torque_path_names
+
+            tp = set(torque_path_names())
+            held = [names[i] for i in np.flatnonzero(~mask) if names[i] in tp]
+            held += [k for k in (bounds or {}) if k in tp]
+            if theta_ref is not None:
+                held.append("theta_ref")
+            if held and torque_path == "canonical":
+                raise ConfigError(
+                    f"`torque_path = \"canonical\"` re-parametrizes eq. (4)'s torque path, "
+                    f"so {', '.join(sorted(set(held)))} (fixed, bounded or a reference in "
+                    "the paper's coordinates) would change meaning; use torque_path = "
+                    "\"free\" or drop them")
+            if torque_path == "auto":
+                torque_path = "free" if held else "canonical"
+        elif torque_path == "auto":
+            torque_path = "free"
         #: "free" or "canonical" (see the class docstring)
         self.torque_path = torque_path
 
@@ -349,8 +367,9 @@ class IdentificationProblem:
         mode = self.stability_mode if mode is None else mode
         if mode == "none":
             return None
-        if mode in self._stability:
-            return self._stability[mode]
+        key = (mode, self.stability_weight, self.stability_margin, self.stability_points)
+        if key in self._stability:
+            return self._stability[key]
         base = self.base_model
         E, K = self.y.shape[:2]
         ks = np.unique(np.linspace(0, K - 1, min(self.stability_points, K)).round().astype(int))
@@ -370,7 +389,7 @@ class IdentificationProblem:
         else:
             pen = StabilityPenalty(base, q, u, blocks=blocks, weight=self.stability_weight,
                                    margin=self.stability_margin)
-        self._stability[mode] = pen
+        self._stability[key] = pen
         return pen
 
     # --- costs ------------------------------------------------------------------------

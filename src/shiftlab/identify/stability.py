@@ -1,15 +1,17 @@
 """Stability of an identified model: a Routh-Hurwitz penalty on its Jacobian blocks.
 
 An output-error fit on a few shifts can buy a better fit with an unstable model.  The
-38-θ fit of eqs. (3)&(4) on one plant shift had a transmission torque mode at +5.9 1/s
-and converter modes up to +4.9 1/s: it matched its training shift, then diverged on
-every other shift and under optimized controls.  The plant it stands for is stable.
+38-θ fit of eqs. (3)&(4) on one plant shift had a torque-path mode at +4.9 1/s and
+converter modes up to +11.9 1/s at the data's states: it matched its training shift,
+then diverged on every other shift and under optimized controls.  The plant it stands
+for is stable.
 
 The penalty keeps the model's linearization ∂f/∂q Hurwitz (every eigenvalue with real
 part < −margin) at the states the data visit.  For each block of states (the model's
 ``stability_blocks``; eq. (4) is block-triangular, so its blocks give the exact
 spectrum), at points of every training shift (the smoothed measured states, the
-unmeasured ones at their start values, the measured inputs) the matrix
+unmeasured ones at a fallback value - their measured namesake or 0 -, the measured
+inputs) the matrix
 B = (A + margin·I)/ω (ω = ``rate_scale``, making the conditions dimensionless) must
 satisfy the Liénard-Chipart conditions of its characteristic polynomial
 sⁿ + a1 sⁿ⁻¹ + … + an: every a_k > 0 and the Hurwitz determinants Δ_{n-1}, Δ_{n-3}, …
