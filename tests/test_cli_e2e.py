@@ -92,3 +92,22 @@ def test_config_example_validates_and_bad_config_is_one_line(tmp_path):
     assert r.exit_code == 1
     assert "unknown key `optimiser`" in r.output and "did you mean `optimizer`" in r.output
     assert "Traceback" not in r.output
+
+
+@pytest.mark.slow
+def test_demo_small_config_end_to_end(tmp_path):
+    """`shiftlab demo` on a small configuration: every artefact, warnings as clean lines."""
+    cfg = tmp_path / "small.toml"
+    cfg.write_text("[demo]\ntrain = 2\nvalidate = 1\n[identify]\nmax_iter = 5\n"
+                   "[control]\nmax_iter = 3\nplant_max_evals = 0\n[evaluate]\nshifts = 2\n")
+    out = tmp_path / "demo"
+    r = run("demo", "--out", out, "--config", cfg)
+    for f in ("summary.json", "report.html", "identify_combined/result.json",
+              "identify_torque_converter/result.json", "control/control.json",
+              "control/calibration.dcm", "evaluate/evaluation.json", "data_ensemble.png"):
+        assert (out / f).exists(), f
+    s = json.loads((out / "summary.json").read_text())
+    assert set(s["evaluation"]) == {"baseline", "optimized"}
+    assert "UserWarning" not in r.output  # warnings are printed as `warning: ...` lines
+    res = json.loads((out / "identify_combined" / "result.json").read_text())
+    assert res["stability"]["mode"] == "all" and len(res["free"]) == 32

@@ -30,12 +30,25 @@ def demo(
     out = prepare_out(out, force, names=("summary.json", "report.html"))
     console = Console(stderr=True, quiet=json_out)
     t0 = time.perf_counter()
-    with console.status("starting") as status:
+    import warnings
+
+    with console.status("starting") as status, warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        shown = 0
+
+        def flush():  # the steps' warnings as one clean line each, not Python's format
+            nonlocal shown
+            for w in caught[shown:]:
+                console.log(f"[yellow]warning:[/] {w.message}")
+            shown = len(caught)
+
         def step(name):
+            flush()
             console.log(f"[bold]{name}[/] ...")
             status.update(name)
 
         summary = run_demo(out, cfg, step)
+        flush()
 
     def human():
         t = Table(title=f"shiftlab demo ({time.perf_counter() - t0:.0f} s) -> {out}")

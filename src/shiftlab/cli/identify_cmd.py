@@ -98,9 +98,8 @@ def _print_summary(res, out):
     for split, shift, ch, f, r, unit in summary_rows(res):
         t.add_row(split, Path(shift).name, ch, f"{f:.1f}", f"{r:.3g} {unit}")
     console.print(t)
-    if res.poorly_identifiable:
-        console.print(f"[yellow]warning:[/] poorly identifiable: "
-                      f"{', '.join(res.poorly_identifiable)}")
+    for w in res.warnings:  # poorly identifiable parameters, unstable model, ...
+        console.print(f"[yellow]warning:[/] {w}")
     console.print(f"wrote {Path(out) / 'result.json'}")
 
 
