@@ -225,10 +225,15 @@ def _refine_torque_path(problem: IdentificationProblem, theta, sel):
     names = [problem.model.param_names[j] for j in sel]
     if not set(names) <= set(tm.param_names):
         return None, "skipped (parameters are not eq. (4)'s)"
-    # the outer problem's coordinates (its free entries are copied back) and stability
+    # canonical (no flat directions) only when every torque-path entry is free, so that
+    # copying the free entries back gives the same model; the outer problem's stability
+    from shiftlab.identify.canonical import torque_path_names
+
+    all_free = set(torque_path_names()) <= set(names)
     sub = IP(tm, problem.experiments, measured=["propshaft_speed", "propshaft_torque"],
              scales=problem.scales, free=names, substeps=problem.substeps,
-             savgol_window=problem.savgol_window, torque_path="free",
+             savgol_window=problem.savgol_window,
+             torque_path="canonical" if all_free else "free",
              stability="none" if problem.stability_mode == "none" else "linear")
     th_t = tm.theta_from_dict({k: theta[problem.model.param_names.index(k)]
                                for k in tm.param_names})

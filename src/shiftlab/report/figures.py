@@ -75,17 +75,27 @@ def plot_experiment(exp_or_list, channels=None, ax=None, labels=None, styles=Non
             )
         fig = axes[0].figure
     colors = {c: f"C{i}" for i, c in enumerate(channels)}
+    # up to 4 experiments: one legend entry per channel and experiment; more: per channel
+    # (an ensemble's legend would otherwise outgrow the figure)
+    per_exp = 1 < len(exps) <= 4
     for a, p in zip(axes, used, strict=True):
         for c in [c for c in channels if _panel_of(c) == p]:
+            first = True
             for e, lab, sty in zip(exps, labels, styles, strict=True):
                 if c not in e:
                     continue
-                kw = {"color": colors[c], "linewidth": 1.2, **sty}
-                a.plot(e.time, e[c], label=f"{c} ({lab})" if len(exps) > 1 else c, **kw)
+                kw = {"color": colors[c], "linewidth": 1.2 if per_exp or len(exps) == 1
+                      else 0.8, **sty}
+                label = f"{c} ({lab})" if per_exp else (c if first else "_nolegend_")
+                a.plot(e.time, e[c], label=label, **kw)
+                first = False
         a.set_ylabel(PANELS[p][1] if p < len(PANELS) else "value")
         a.grid(True, alpha=0.3)
         a.legend(fontsize="x-small", loc="best")
     axes[-1].set_xlabel("time [s]")
+    if len(exps) > 4:
+        axes[0].set_title(f"{len(exps)} experiments ({labels[0]} … {labels[-1]})",
+                          fontsize="small")
     return fig
 
 
