@@ -462,6 +462,13 @@ def measure(reps=50, scipy=True, casadi=True, diffrax=True):
         lambda: cost_mod._value_and_grad(AutoDiff(), spec, th, q, d, ("theta",)))
     nb_run, nb_fwd = numba_peer(cost)
     fns["Numba hand-written adjoint"] = lambda: nb_run(theta, q0)
+    from shiftlab.adjoint.numba_kernel import NumbaAdjoint
+
+    na, na1 = NumbaAdjoint(), NumbaAdjoint(parallel=False)
+    fns["shiftlab NumbaAdjoint (generated from the model's jaxpr, 2 cores)"] = (
+        lambda: na.value_and_grad(cost, theta, q0))
+    fns["shiftlab NumbaAdjoint(parallel=False) (generated, 1 core)"] = (
+        lambda: na1.value_and_grad(cost, theta, q0))
     fns["Numba forward cost (reference)"] = lambda: nb_fwd(theta, q0)
     if diffrax:
         for nm in ("recursive", "backsolve"):

@@ -112,7 +112,9 @@ differences (2p+1 = 77 cost evaluations of 10 `solve_ivp` RK45 solves each, rtol
 timed once in full; its error is mostly the RK4-vs-adaptive discretization difference.
 Numba: a hand-written discrete adjoint of the same RK4 step with hand-derived Jacobians
 and θ-regressor of `Combined` (serial, `njit`, preallocated workspaces, no allocation in
-the loops)."""
+the loops).  shiftlab `NumbaAdjoint`: the same discrete adjoint with the model's rhs and
+its VJP traced by JAX and emitted as scalar Numba code (nothing written by hand for the
+model), experiments over the cores with `prange` (2 cores) or serial (1 core)."""
 
 
 if __name__ == "__main__":

@@ -8,8 +8,9 @@ from shiftlab.adjoint.cost import (
     OutputErrorCost,
     TrajectoryCost,
 )
+from shiftlab.adjoint.numba_kernel import NumbaAdjoint
 from shiftlab.adjoint.terms import trapezoid_weights
 
-__all__ = ["AutoDiff", "ContinuousAdjoint", "DiscreteAdjoint", "GradientCheck",
+__all__ = ["AutoDiff", "ContinuousAdjoint", "DiscreteAdjoint", "GradientCheck", "NumbaAdjoint",
            "OutputErrorCost", "TrajectoryCost", "central_difference", "check_gradient",
            "rel_error", "trapezoid_weights"]

@@ -183,6 +183,14 @@ class TrajectoryCost:
         return self.value_and_grad_inputs(theta, q0, u)[2]
 
     def _vg(self, theta, q0, u, wrt):
+        if getattr(self.adjoint, "host_kernel", False):  # NumbaAdjoint: one compiled loop
+            if u is not None or "u" in wrt:
+                from shiftlab.errors import ModelError
+
+                raise ModelError(f"{type(self.adjoint).__name__} gives DJ/Dθ and DJ/Dq0 "
+                                 "only; use DiscreteAdjoint() for input gradients")
+            J, g_th, g_q0 = self.adjoint.value_and_grad(self, theta, q0)
+            return J, g_th, g_q0, np.zeros(self.data.u.shape)
         parts = [_value_and_grad(self.adjoint, self.spec, *b, wrt)
                  for b in self._blocks(theta, q0, u)]
         J = float(sum(p[0] for p in parts))

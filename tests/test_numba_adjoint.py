@@ -1,0 +1,85 @@
+"""NumbaAdjoint: the generated scalar kernel gives the discrete adjoint's gradients."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import shiftlab
+from helpers import initial_states, shift_inputs
+from shiftlab.adjoint import DiscreteAdjoint, NumbaAdjoint, OutputErrorCost
+from shiftlab.errors import ModelError
+from shiftlab.models import Combined, FunctionModel, TorqueConverter, Transmission
+
+K, DT = 121, 0.01
+
+
+def _cost(model, theta, E=3, adjoint=None, R0=0.7, Rbar=1e-3):
+    t = np.arange(K) * DT
+    u = shift_inputs(model, t, E, 0)
+    q0 = initial_states(model, E, 0)
+    meas = [s for s in model.state_names if not s.endswith(("_1", "_2"))]
+    idx = model.state_index(meas)
+    y = shiftlab.simulate(model, theta, q0, t, u).states[..., idx]
+    y = y + 0.01 * np.random.default_rng(0).standard_normal(y.shape)
+    Q = np.diag(np.arange(1.0, len(meas) + 1))
+    Q[0, -1] = Q[-1, 0] = 0.2  # a full (symmetric) weight
+    return OutputErrorCost(model, t, u, y, meas, Q=Q, R0=R0, Rbar=Rbar,
+                           theta_ref=theta * 1.1, adjoint=adjoint), q0
+
+
+@pytest.mark.parametrize(("model", "parallel"), [(TorqueConverter(), True),
+                                                 (Transmission(), True), (Combined(), True),
+                                                 (Combined(), False)],
+                         ids=["torque-converter", "transmission", "combined", "combined-serial"])
+def test_same_value_and_gradients_as_the_discrete_adjoint(model, parallel):
+    th = model.nominal_theta() * 1.03
+    cost, q0 = _cost(model, model.nominal_theta())
+    J0, g0, gq0 = cost.value_and_grad(th, q0)
+    J1, g1, gq1 = cost.with_adjoint(NumbaAdjoint(parallel=parallel)).value_and_grad(th, q0)
+    assert abs(J1 - J0) <= 1e-13 * abs(J0)
+    np.testing.assert_allclose(g1, g0, rtol=1e-11, atol=1e-13 * np.abs(g0).max())
+    np.testing.assert_allclose(gq1, gq0, rtol=1e-11, atol=1e-13 * np.abs(gq0).max())
+
+
+def test_user_model_with_transcendental_functions():
+    m = FunctionModel(lambda q, th, u: jnp.stack([
+        -th[0] * jnp.tanh(q[0]) + th[1] * jnp.exp(-q[1] ** 2) * u[0],
+        th[2] * (q[0] - q[1]) / (1.0 + q[0] ** 2) + jnp.sqrt(1.0 + u[0] ** 2)]),
+        ["x", "v"], ["engine_torque"], ["a", "b", "c"], name="toy", theta0=(2.0, 1.0, 3.0))
+    t = np.arange(K) * DT
+    u = 0.5 + 0.3 * np.sin(3 * t)[None, :, None] * np.ones((2, 1, 1))
+    q0 = np.array([[0.2, 0.1], [0.3, -0.1]])
+    th = np.array([2.0, 1.0, 3.0])
+    y = shiftlab.simulate(m, th, q0, t, u).states
+    cost = OutputErrorCost(m, t, u, y + 0.01, ["x", "v"])
+    a = cost.value_and_grad(th * 1.1, q0)
+    b = cost.with_adjoint(NumbaAdjoint()).value_and_grad(th * 1.1, q0)
+    assert abs(a[0] - b[0]) <= 1e-13 * abs(a[0])
+    np.testing.assert_allclose(b[1], a[1], rtol=1e-11)
+    np.testing.assert_allclose(b[2], a[2], rtol=1e-10, atol=1e-14)
+
+
+def test_invalid_trajectory_is_inf_and_input_gradients_are_refused():
+    m = Combined()
+    cost, q0 = _cost(m, m.nominal_theta(), adjoint=NumbaAdjoint())
+    bad = q0.copy()
+    bad[0, 1] = -0.5  # turbine speed below zero: outside the valid region
+    J, g, gq = cost.value_and_grad(m.nominal_theta(), bad)
+    assert J == np.inf and not np.any(g)
+    assert np.isinf(cost.with_adjoint(DiscreteAdjoint()).value_and_grad(
+        m.nominal_theta(), bad)[0])
+    with pytest.raises(ModelError, match="input gradients"):
+        cost.value_and_grad_inputs(m.nominal_theta(), q0)
+
+
+def test_unsupported_primitive_is_named():
+    m = FunctionModel(lambda q, th, u: jnp.cumsum(q) * th[0] + u[0], ["x", "v"],
+                      ["engine_torque"], ["a"], name="cumsum model")
+    t = np.arange(20) * DT
+    u = np.ones((1, 20, 1))
+    cost = OutputErrorCost(m, t, u, np.zeros((1, 20, 2)), ["x", "v"],
+                           adjoint=NumbaAdjoint())
+    with pytest.raises(ModelError, match="cumsum"):
+        cost.value_and_grad(np.array([0.1]), np.array([[0.1, 0.2]]))
