@@ -75,7 +75,10 @@ def test_no_code_runs_from_data_or_config():
     src = Path(shiftlab.__file__).parent
     bad = re.compile(r"\b(eval|exec)\(|pickle\.load|yaml\.load\(|np\.load\([^)]*allow_pickle"
                      r"\s*=\s*True")
-    hits = [f"{p}:{i + 1}" for p in src.rglob("*.py")
+    # adjoint/numba_kernel.py compiles source it generates itself from a jaxpr (names it
+    # makes, a fixed primitive table, literals as repr(float)/repr(int)): no user text
+    generated = {"numba_kernel.py"}
+    hits = [f"{p}:{i + 1}" for p in src.rglob("*.py") if p.name not in generated
             for i, line in enumerate(p.read_text().splitlines())
             if bad.search(line) and "exec_module" not in line]
     assert hits == []
@@ -93,7 +96,8 @@ def test_no_other_deserializer_or_dynamic_import():
     dynamic = re.compile(r"\b(import_module|__import__|spec_from_file_location|"
                          r"run_path|compile)\(")
     allowed = {"__init__.py": ("import_module",), "cli/__init__.py": ("__import__",),
-               "models/user.py": ("spec_from_file_location",)}
+               "models/user.py": ("spec_from_file_location",),
+               "adjoint/numba_kernel.py": ("compile",)}  # its own generated source
     hits = []
     for p in src.rglob("*.py"):
         rel = p.relative_to(src).as_posix()

@@ -18,6 +18,7 @@ gradients with respect to θ and q0 (not the inputs).
 from __future__ import annotations
 
 import itertools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -327,8 +328,6 @@ def compile_kernel(model, parallel: bool = True):
     key = (model, bool(parallel))
     if key in _CACHE:
         return _CACHE[key]
-    import math  # noqa: F401  (used by generated code)
-
     import numba
 
     n, p, ni = model.n_states, model.n_params, model.n_inputs
@@ -341,8 +340,10 @@ def compile_kernel(model, parallel: bool = True):
         _function_source("rhs", model.rhs, (n, p, ni), None),
         _function_source("vjp", vjp_fn, (n, p, ni, n), [("out_q", "="), ("out_th", "+=")]),
     ])
-    ns = {"np": np, "math": __import__("math"), "prange": numba.prange}
-    exec(compile(src, f"<shiftlab numba kernel: {model.name}>", "exec"), ns)  # noqa: S102
+    # The source is ours: names we generate, primitives from a fixed table, literals
+    # formatted by repr(float) / repr(int) - no user text reaches it.
+    ns = {"np": np, "math": math, "prange": numba.prange}
+    exec(compile(src, "<shiftlab numba kernel>", "exec"), ns)  # noqa: S102
     jit = numba.njit(cache=False, fastmath=False, error_model="numpy")
     ns["rhs"] = jit(ns["rhs"])
     ns["vjp"] = jit(ns["vjp"])
