@@ -83,3 +83,21 @@ def test_unsupported_primitive_is_named():
                            adjoint=NumbaAdjoint())
     with pytest.raises(ModelError, match="cumsum"):
         cost.value_and_grad(np.array([0.1]), np.array([[0.1, 0.2]]))
+
+
+def test_nuisance_gain_model():
+    """The per-shift gain wrapper (extra constant states) compiles and agrees too."""
+    from shiftlab.identify.nuisance import InputGainModel
+
+    m = InputGainModel(TorqueConverter())
+    t = np.arange(K) * DT
+    u = shift_inputs(TorqueConverter(), t, 2, 0)
+    q0 = np.hstack([initial_states(TorqueConverter(), 2, 0), [[1.05], [0.97]]])
+    th = m.nominal_theta()
+    y = shiftlab.simulate(m, th, q0, t, u).states[..., :2]
+    cost = OutputErrorCost(m, t, u, y + 0.01, ["engine_speed", "turbine_speed"])
+    a = cost.value_and_grad(th * 1.02, q0)
+    b = cost.with_adjoint(NumbaAdjoint(parallel=False)).value_and_grad(th * 1.02, q0)
+    assert abs(a[0] - b[0]) <= 1e-13 * abs(a[0])
+    np.testing.assert_allclose(b[1], a[1], rtol=1e-11)
+    np.testing.assert_allclose(b[2], a[2], rtol=1e-10, atol=1e-14)

@@ -149,6 +149,12 @@ class _Emitter:
                 body += [v] + ([pv] * interior if j < len(x) - 1 else [])
             body = [pv] * max(lo, 0) + body[max(-lo, 0):] + [pv] * max(hi, 0)
             return [body[:len(body) + hi] if hi < 0 else body]
+        if name == "split" and isinstance(ins[0], list) and eq.params.get("axis", 0) == 0:
+            out, a = [], 0
+            for size in eq.params["sizes"]:
+                out.append(ins[0][a:a + int(size)])
+                a += int(size)
+            return out
         if name == "squeeze":
             x = ins[0]
             return [x[0] if isinstance(x, list) and len(x) == 1 else x]

@@ -74,10 +74,9 @@ class InputGainModel(Model):
     def rhs(self, q, theta, u):
         nb = self.n_base
         g = q[nb:]
-        mult = jnp.ones_like(u)
-        for k, j in enumerate(self._gi):
-            mult = mult.at[j].set(g[k])
-        u2 = u * mult
+        gain_of = {j: k for k, j in enumerate(self._gi)}  # no scatter: plain products
+        u2 = jnp.stack([u[j] * g[gain_of[j]] if j in gain_of else u[j]
+                        for j in range(u.shape[0])])
         dq = self.base.rhs(q[:nb], theta, u2)
         return jnp.concatenate([dq, jnp.zeros_like(g)])
 
