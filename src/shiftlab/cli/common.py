@@ -82,3 +82,14 @@ def refuse_existing(paths, force: bool) -> None:
                                 "another --out")
 
 
+def resolve_out(out, resume) -> Path:
+    """The output folder of a resumable command: ``--out``, else the ``--resume`` folder,
+    which must hold an interrupted run's checkpoint."""
+    from shiftlab.errors import ConfigError
+
+    if out is None and resume is None:
+        raise ConfigError("pass --out DIR (or --resume DIR to continue a run there)")
+    if resume is not None and not (Path(resume) / "checkpoint.json").is_file():
+        raise ConfigError(f"{resume}: no checkpoint.json there; pass the --out folder of "
+                          "an interrupted run to --resume")
+    return Path(resume if out is None else out)

@@ -7,7 +7,13 @@ from pathlib import Path
 
 import typer
 
-from shiftlab.cli.common import emit, handle_errors, prepare_out, write_json_atomic
+from shiftlab.cli.common import (
+    emit,
+    handle_errors,
+    prepare_out,
+    resolve_out,
+    write_json_atomic,
+)
 from shiftlab.errors import ConfigError, DataError
 
 
@@ -45,13 +51,7 @@ def optimize(
     mean cost over truth-plant variations (what `shiftlab demo` does)."""
     from shiftlab.control.api import optimize_files
 
-    if out is None and resume is None:
-        raise ConfigError("pass --out DIR (or --resume DIR to continue a run there)")
-    out = resume if out is None else out
-    if resume is not None and not (Path(resume) / "checkpoint.json").is_file():
-        raise ConfigError(f"{resume}: no checkpoint.json there; pass the --out folder of "
-                          "an interrupted run to --resume")
-    out = prepare_out(out, force, ("control.json",))
+    out = prepare_out(resolve_out(out, resume), force, ("control.json",))
     res, files = optimize_files(fit, shift, out, config, resume=resume)
     summary = {"cost_initial": res.cost_initial, "cost_final": res.cost_final,
                "iterations": res.iterations, "status": res.status,

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from shiftlab.cli.common import emit, handle_errors
+from shiftlab.cli.common import emit, handle_errors, resolve_out
 
 
 @handle_errors
@@ -48,16 +48,7 @@ def identify(
     if max_iter is not None:
         over["max_iter"] = max_iter
     opts = IdentifyOptions(**{**dataclasses.asdict(opts), **over})
-    if out is None and resume is None:
-        from shiftlab.errors import ConfigError
-
-        raise ConfigError("pass --out DIR (or --resume DIR to continue a run there)")
-    out = resume if out is None else out
-    if resume is not None and not (Path(resume) / "checkpoint.json").is_file():
-        from shiftlab.errors import ConfigError
-
-        raise ConfigError(f"{resume}: no checkpoint.json there; pass the --out folder of "
-                          "an interrupted run to --resume")
+    out = resolve_out(out, resume)
     prepare_out(out, force, ("result.json",))
     with Progress(TextColumn("[bold]identify[/] {task.description}"), BarColumn(),
                   TextColumn("it {task.completed:.0f}/{task.total:.0f}  J={task.fields[J]}"),
