@@ -173,10 +173,11 @@ class StabilityPenalty:
         return out
 
     def report(self, theta) -> dict:
-        """JSON-ready summary: per block its states and largest Re λ [1/s]."""
+        """JSON-ready summary: per block its states and largest Re λ [1/s] (spectra
+        only: a diagnostic of an unconstrained fit compiles no penalty)."""
         names = self.model.state_names
         eig = self.max_real_eigs(theta)
         return {"weight": self.weight, "margin_1_s": self.margin,
-                "penalty": self.value(theta), "points": int(self.states.shape[0]),
+                "points": int(self.states.shape[0]),
                 "blocks": [{"states": [names[i] for i in b], "max_real_eig_1_s": e}
                            for b, e in zip(self.blocks, eig, strict=True)]}
