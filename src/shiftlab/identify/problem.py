@@ -495,10 +495,15 @@ def output_jacobian(problem: IdentificationProblem, theta, q0, q0_free: bool = T
         def single(theta, q0, u, h):  # one experiment
             return f(theta, q0[None], u[None], h)[0]
 
+        def with_aux(theta, q0, u, h):
+            y = single(theta, q0, u, h)
+            return y, y
+
+        # one forward-mode pass for θ and q0 together, the primal outputs as its aux
+        jac = jax.jacfwd(with_aux, argnums=(0, 1), has_aux=True)
+
         def all_(theta, q0, u, h):
-            y = jax.vmap(single, in_axes=(None, 0, 0, None))(theta, q0, u, h)
-            jt = jax.vmap(jax.jacfwd(single, 0), in_axes=(None, 0, 0, None))(theta, q0, u, h)
-            jq = jax.vmap(jax.jacfwd(single, 1), in_axes=(None, 0, 0, None))(theta, q0, u, h)
+            (jt, jq), y = jax.vmap(jac, in_axes=(None, 0, 0, None))(theta, q0, u, h)
             return y, jt, jq
 
         _JAC_CACHE[key] = jax.jit(all_)

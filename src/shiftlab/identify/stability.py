@@ -81,6 +81,21 @@ def model_blocks(model) -> list[list[int]]:
     return [model.state_index(list(b)) for b in blocks]
 
 
+_POINT_JACOBIANS: dict = {}
+
+
+def point_jacobians(model):
+    """Jitted (states (N, n), θ, inputs (N, m)) -> ∂f/∂q (N, n, n) at each point.
+
+    One compile per model, shared by :func:`linear_blocks` and the stability report (run
+    eagerly, the same vmap of jacfwd dispatched some 30 small XLA programs, ≈ 1 s).
+    """
+    if model not in _POINT_JACOBIANS:
+        _POINT_JACOBIANS[model] = jax.jit(
+            jax.vmap(jax.jacfwd(model.rhs), in_axes=(0, None, 0)))
+    return _POINT_JACOBIANS[model]
+
+
 def linear_blocks(model, states, inputs, blocks=None) -> list[list[int]]:
     """The blocks whose Jacobian does not depend on the state (linear dynamics).
 
@@ -94,8 +109,8 @@ def linear_blocks(model, states, inputs, blocks=None) -> list[list[int]]:
     u = jnp.asarray(inputs, jnp.float64)
     rng = np.random.default_rng(0)
     out = []
-    jac = jax.vmap(jax.jacfwd(model.rhs), in_axes=(0, None, 0))
-    As = [np.asarray(jac(q, jnp.asarray(th), u)) for th in
+    jac = point_jacobians(model)
+    As = [np.asarray(jac(q, jnp.asarray(th, jnp.float64), u)) for th in
           (np.ones(model.n_params), 1.0 + rng.random(model.n_params))]
     for b in blocks:
         if all(np.allclose(A[:, b][:, :, b], A[:1, b][:, :, b], rtol=1e-12, atol=1e-12)
@@ -144,11 +159,7 @@ class StabilityPenalty:
         self._res = jax.jit(residuals)
         self._res_jac = jax.jit(jax.jacfwd(residuals))
 
-        def jacobians(theta):  # (N, n, n) ∂f/∂q at the points
-            return jax.vmap(lambda q, u: jax.jacfwd(model.rhs)(q, theta, u))(
-                self.states, self.inputs)
-
-        self._jac = jax.jit(jacobians)
+        self._point_jac = point_jacobians(model)
 
     def residuals(self, theta):
         """(r, ∂r/∂θ): residual rows (½‖r‖² is the penalty) and their Jacobian."""
@@ -165,7 +176,8 @@ class StabilityPenalty:
 
     def max_real_eigs(self, theta) -> list[float]:
         """Largest real part [1/s] of each block's eigenvalues over the points."""
-        A = np.asarray(self._jac(jnp.asarray(theta, jnp.float64)))
+        A = np.asarray(self._point_jac(self.states, jnp.asarray(theta, jnp.float64),
+                                       self.inputs))
         out = []
         for b in self.blocks:
             Ab = A[:, b][:, :, b]
