@@ -101,3 +101,55 @@ def test_nuisance_gain_model():
     assert abs(a[0] - b[0]) <= 1e-13 * abs(a[0])
     np.testing.assert_allclose(b[1], a[1], rtol=1e-11)
     np.testing.assert_allclose(b[2], a[2], rtol=1e-10, atol=1e-14)
+
+
+_CACHE_SCRIPT = """
+import json, sys
+import numpy as np
+sys.path.insert(0, {tests!r})
+from test_numba_adjoint import _cost
+from shiftlab.adjoint import NumbaAdjoint
+from shiftlab.adjoint.numba_kernel import compile_kernel
+from shiftlab.models import TorqueConverter
+m = TorqueConverter()
+cost, q0 = _cost(m, m.nominal_theta())
+J, g, gq = cost.with_adjoint(NumbaAdjoint(parallel=False)).value_and_grad(
+    m.nominal_theta() * 1.03, q0)
+fb = compile_kernel(m, False)[0]
+print(json.dumps(dict(J=float(J), g=np.asarray(g).tolist(), hits=sum(fb.stats.cache_hits.values()),
+                      misses=sum(fb.stats.cache_misses.values()))))
+"""
+
+
+@pytest.mark.slow
+def test_kernel_is_cached_on_disk_checked_and_optional(tmp_path):
+    """A second process loads the machine code (Numba cache hit, no compile); a kernel
+    file that is not the generated text is rewritten before it runs; with the cache off
+    the kernel is compiled in memory and gives the same numbers."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = _CACHE_SCRIPT.format(tests=str(Path(__file__).parent))
+
+    def run(**env):
+        p = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                           env={**os.environ, "SHIFTLAB_NUMBA_CACHE_DIR": str(tmp_path),
+                                **env}, check=True)
+        return json.loads(p.stdout.strip().splitlines()[-1])
+
+    first = run()
+    assert first["hits"] == 0 and first["misses"] == 1
+    (kernel,) = tmp_path.glob("kernel_*.py")
+    text = kernel.read_text()
+    second = run()
+    assert second["hits"] == 1 and second["misses"] == 0
+    assert second["J"] == first["J"] and second["g"] == first["g"]
+    kernel.write_text(text.replace("return 0", "return 1", 1))  # tampered / stale
+    third = run()
+    assert kernel.read_text() == text
+    assert third["J"] == first["J"] and third["g"] == first["g"]
+    off = run(SHIFTLAB_NUMBA_CACHE="0")
+    assert off["hits"] == 0 and off["J"] == first["J"] and off["g"] == first["g"]
