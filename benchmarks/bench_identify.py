@@ -141,65 +141,118 @@ def case_recovery():
     return m, th, exps, q0, th_start
 
 
-def _ours(prob, **kw):
-    t0 = time.perf_counter()
+def _ours(prob, t_case, trace=None, **kw):
+    """One shiftlab fit; trace (list) gets (seconds since t_case, J) per iteration."""
+    def cb(it, J, g):
+        if trace is not None:
+            trace.append((time.perf_counter() - t_case, float(J)))
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        r = fit(prob, covariance=False, **kw)
-    wall = time.perf_counter() - t0
+        r = fit(prob, covariance=False, callback=cb, **kw)
     th = r.theta_vector()
-    return wall, r, float(prob.cost().value(th, r.q0_array))
+    return r, float(prob.cost().value(th, r.q0_array))
+
+
+def ours_cases():
+    """The three cases fitted by shiftlab: per case a dict with the problem, the start,
+    the wall time of the first fit in this process (problem set-up and every JIT compile
+    included), of the same fit again (warm), J and the per-iteration (time, J) trace."""
+    from shiftlab import plant
+    from shiftlab.identify import start_point
+
+    out = []
+    # 1. recovery: q0 known and a tight tolerance (the recovery test's setting)
+    m, th, exps, q0, th_start = case_recovery()
+    t0 = time.perf_counter()
+    prob = IdentificationProblem(m, exps, estimate_q0="none", Q=1e4, nuisance=())
+    kw = dict(theta0=th_start, q0=q0)
+    opt = lambda: GaussNewton(max_iter=60, gtol=1e-13)  # noqa: E731
+    trace = []
+    r, J = _ours(prob, t0, trace, optimizer=opt(), **kw)
+    w = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    _ours(prob, t1, optimizer=opt(), **kw)
+    e_ours = float(np.max(np.abs(r.theta_vector() - th) / np.abs(th)))
+    out.append(dict(case="1. recovery TC (3 shifts)", prob=prob, th0=th_start, q0=q0,
+                    free_q0=(), wall=w, warm=time.perf_counter() - t1, J=J, trace=trace,
+                    it=r.iterations, truth=th, note=f"max rel err {e_ours:.1e}"))
+    # 2. Fig. 2: TorqueConverter, 10 plant shifts, plain θ (no per-shift nuisance gain:
+    #    SciPy fits the same cost);  3. Fig. 3: Combined, one plant shift (stability-
+    #    constrained, the default)
+    shifts = plant.ensemble(11, seed=0)
+    for name, model, n in (("2. Fig. 2 TC (10 plant shifts)", TorqueConverter(), 10),
+                           ("3. Fig. 3 Combined (1 plant shift)", Combined(), 1)):
+        tr = shifts[:n]
+        t0 = time.perf_counter()
+        prob = (IdentificationProblem(model, tr, nuisance=()) if n > 1
+                else IdentificationProblem(model, tr))
+        trace = []
+        r, J = _ours(prob, t0, trace)
+        w = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        _ours(prob, t1)
+        th0, _ = start_point(prob)
+        out.append(dict(case=name, prob=prob, th0=th0, q0=prob.initial_states(th0),
+                        free_q0=prob.unmeas_idx if n == 1 else (), wall=w,
+                        warm=time.perf_counter() - t1, J=J, trace=trace, it=r.iterations,
+                        note=f"{r.iterations} it"))
+    return out
+
+
+def _cache_walls(n_runs=2):
+    """First-fit walls in fresh processes sharing one persistent compilation cache: the
+    last run is a user's second session (compiled programs loaded from disk)."""
+    import json
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        env = {**os.environ, "SHIFTLAB_JAX_CACHE": "1", "SHIFTLAB_JAX_CACHE_DIR": d,
+               "SHIFTLAB_NUMBA_CACHE_DIR": d}
+        walls = None
+        for _ in range(n_runs):
+            p = subprocess.run([sys.executable, __file__, "--ours-only"], env=env,
+                               capture_output=True, text=True)
+            if p.returncode:
+                return None
+            walls = json.loads(p.stdout.strip().splitlines()[-1])
+    return walls
 
 
 def main(quick=False, budget_s=None):
     budget_s = budget_s or (60.0 if quick else 600.0)
+    cases = ours_cases()
+    cached = _cache_walls()
+    rhs = {1: tc_rhs_np, 2: tc_rhs_np, 3: combined_rhs_np}
     rows = []
-    from shiftlab import plant
-    from shiftlab.identify import start_point
-
-    # 1. recovery: ours with q0 known and a tight tolerance (the recovery test's setting)
-    m, th, exps, q0, th_start = case_recovery()
-    t0 = time.perf_counter()
-    prob = IdentificationProblem(m, exps, estimate_q0="none", Q=1e4, nuisance=())
-    w, r, J = _ours(prob, theta0=th_start, q0=q0, optimizer=GaussNewton(max_iter=60, gtol=1e-13))
-    w = time.perf_counter() - t0
-    warm = _ours(prob, theta0=th_start, q0=q0, optimizer=GaussNewton(max_iter=60, gtol=1e-13))[0]
-    e_ours = np.max(np.abs(r.theta_vector() - th) / np.abs(th))
-    sp = scipy_fit(prob, tc_rhs_np, th_start, q0, J, budget_s)
-    e_sp = np.max(np.abs(sp[2] - th) / np.abs(th))
-    rows.append(("1. recovery TC (3 shifts)", w, warm, J, f"max rel err {e_ours:.1e}", sp,
-                 f"max rel err {e_sp:.1e}"))
-    # 2. Fig. 2: TorqueConverter, 10 plant shifts, plain θ (no per-shift nuisance gain:
-    #    SciPy fits the same cost)
-    tr = plant.ensemble(11, seed=0)
-    t0 = time.perf_counter()
-    prob = IdentificationProblem(TorqueConverter(), tr[:10], nuisance=())
-    w, r, J = _ours(prob)
-    w = time.perf_counter() - t0
-    warm = _ours(prob)[0]
-    th0, _ = start_point(prob)
-    sp = scipy_fit(prob, tc_rhs_np, th0, prob.initial_states(th0), J, budget_s)
-    rows.append(("2. Fig. 2 TC (10 plant shifts)", w, warm, J, f"{r.iterations} it", sp, ""))
-    # 3. Fig. 3: Combined, one plant shift (stability-constrained, the default)
-    t0 = time.perf_counter()
-    prob = IdentificationProblem(Combined(), tr[:1])
-    w, r, J = _ours(prob)
-    w = time.perf_counter() - t0
-    warm = _ours(prob)[0]
-    th0, _ = start_point(prob)
-    sp = scipy_fit(prob, combined_rhs_np, th0, prob.initial_states(th0), J, budget_s,
-                   free_q0=prob.unmeas_idx)
-    rows.append(("3. Fig. 3 Combined (1 plant shift)", w, warm, J, f"{r.iterations} it", sp, ""))
+    for k, c in enumerate(cases, 1):
+        sp = scipy_fit(c["prob"], rhs[k], c["th0"], c["q0"], c["J"], budget_s,
+                       free_q0=c["free_q0"])
+        ns = (f"max rel err {np.max(np.abs(sp[2] - c['truth']) / np.abs(c['truth'])):.1e}"
+              if "truth" in c else "")
+        # shiftlab's time (from the case's start, JIT included) to SciPy's final cost
+        reach = next((t for t, J in c["trace"] if J <= sp[1]), None)
+        rows.append((c, sp, ns, reach, None if cached is None else cached[k - 1]))
     print(f"SciPy budget {budget_s:.0f} s per case; shiftlab JIT cold (compile cache off)")
     print("shiftlab s: first fit in this process (every JIT compile included); warm: the "
-          "same fit again (compiled); stopped: reached = SciPy's cost got down to "
-          "shiftlab's, converged = SciPy stopped at a worse cost, budget = still worse")
-    print(f"{'case':36s} {'shiftlab s':>10s} {'warm s':>7s} {'J':>10s} | {'scipy s':>8s} "
-          f"{'J':>10s} {'nfev':>6s} {'stopped':>9s} | {'ratio':>6s} {'warm':>6s}  notes")
-    for c, wo, ww, Jo, no, (ws, Js, _, nf, how), ns in rows:
+          "same fit again (compiled); cache: first fit in a new process whose persistent "
+          "compilation cache a previous process filled (a user's second session); to-SciPy-J:"
+          " seconds until shiftlab's cost (first fit, cold) was at or below SciPy's final one"
+          "; stopped: reached = SciPy's cost got down to shiftlab's, converged = SciPy "
+          "stopped at a worse cost, budget = still worse; ratios = SciPy s / shiftlab s")
+    print(f"{'case':36s} {'shiftlab s':>10s} {'warm s':>7s} {'cache s':>7s} {'J':>10s} | "
+          f"{'scipy s':>8s} {'J':>10s} {'nfev':>6s} {'stopped':>9s} | {'ratio':>6s} "
+          f"{'warm':>6s} {'cache':>6s} {'to-SciPy-J':>10s}  notes")
+    for c, (ws, Js, _, nf, how), ns, reach, wc in rows:
         gt = ">" if how == "budget" else ""
-        print(f"{c:36s} {wo:10.2f} {ww:7.2f} {Jo:10.3g} | {ws:8.1f} {Js:10.3g} {nf:6d} "
-              f"{how:>9s} | {gt}{ws / wo:5.1f}x {gt}{ws / ww:5.0f}x  {no}; {ns}")
+        cs = f"{wc:7.2f}" if wc else f"{'-':>7s}"
+        cr = f"{gt}{ws / wc:5.0f}x" if wc else f"{'-':>6s}"
+        rr = (f"{gt}{ws / reach:5.0f}x ({reach:.2f} s)" if reach and how == "converged"
+              else "-")
+        print(f"{c['case']:36s} {c['wall']:10.2f} {c['warm']:7.2f} {cs} {c['J']:10.3g} | "
+              f"{ws:8.1f} {Js:10.3g} {nf:6d} {how:>9s} | {gt}{ws / c['wall']:5.1f}x "
+              f"{gt}{ws / c['warm']:5.0f}x {cr} {rr:>10s}  {c['note']}; {ns}")
     return rows
 
 
@@ -263,6 +316,10 @@ def experiments(out="docs", max_iter=100):
 if __name__ == "__main__":
     if "--experiments" in sys.argv:
         experiments()
+    elif "--ours-only" in sys.argv:  # child of _cache_walls
+        import json
+
+        print(json.dumps([c["wall"] for c in ours_cases()]))
     else:
         b = sys.argv[sys.argv.index("--budget") + 1] if "--budget" in sys.argv else None
         main("--quick" in sys.argv, float(b) if b else None)

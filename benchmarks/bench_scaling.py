@@ -138,16 +138,40 @@ def _ensemble_child(E, reps):
                 maxrss_MB=peak_rss_MB())
 
 
+def _numba_child(E, reps):
+    """The same gradient by the opt-in NumbaAdjoint (its own process: its own peak RSS)."""
+    from bench_core import standard_problem
+
+    from shiftlab.adjoint import NumbaAdjoint
+
+    cost, th, q0 = standard_problem(E=E)
+    nc = cost.with_adjoint(NumbaAdjoint())
+    t0 = time.perf_counter()
+    nc.value_and_grad(th, q0)
+    first = time.perf_counter() - t0
+    r = medians({"grad": lambda: nc.value_and_grad(th, q0)}, reps)
+    return dict(E=E, numba_ms=1e3 * r["grad"], numba_first_s=first,
+                numba_rss_MB=peak_rss_MB())
+
+
+def _child(flag, E, reps):
+    p = subprocess.run([sys.executable, __file__, flag, str(E), "--reps", str(reps)],
+                       capture_output=True, text=True)
+    if p.returncode:
+        return dict(E=E, error=(p.stderr.strip().splitlines() or ["?"])[-1])
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
 def ensemble_scaling(Es=(1, 10, 100, 1000, 10000)):
     rows = []
     for E in Es:
         reps = 30 if E <= 100 else (7 if E <= 1000 else 3)
-        p = subprocess.run([sys.executable, __file__, "--child-ensemble", str(E), "--reps",
-                            str(reps)], capture_output=True, text=True)
-        if p.returncode:
-            rows.append(dict(E=E, error=(p.stderr.strip().splitlines() or ["?"])[-1]))
-        else:
-            rows.append(json.loads(p.stdout.strip().splitlines()[-1]))
+        row = _child("--child-ensemble", E, reps)
+        if "error" not in row:
+            nb = _child("--child-numba", E, reps)
+            row.update({k: v for k, v in nb.items() if k != "E"} if "error" not in nb
+                       else {"numba_error": nb["error"]})
+        rows.append(row)
     return rows
 
 
@@ -163,18 +187,24 @@ def tables(ctrl, ens) -> str:
         out.append(f"\nFD vs adjoint DJ/Du at N = {m[0]['N']}: rel. error {m[0]['fd_rel_err']:.1e}")
     out += ["", "Gradient = `OutputErrorCost.value_and_grad` (blocks of `block` shifts sized to "
             "the cache, `block_bytes`); one batch = the same jitted gradient on all E at "
-            "once (XLA temp is that batch's).", "",
+            "once (XLA temp is that batch's).  NumbaAdjoint = the same gradient by the opt-in "
+            "generated Numba adjoint (2 cores, prange over shifts), in its own process: its "
+            "time (first call with its compile in brackets) and peak RSS.", "",
             "| E | forward [ms] | gradient [ms] | block | one batch [ms] | gradient × forward "
-            "| gradient per shift [µs] | XLA temp, one batch [MB] | peak RSS [MB] |",
-            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+            "| gradient per shift [µs] | XLA temp, one batch [MB] | peak RSS [MB] "
+            "| NumbaAdjoint gradient [ms] | NumbaAdjoint × forward | NumbaAdjoint peak RSS [MB] |",
+            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in ens:
         if "error" in r:
-            out.append(f"| {r['E']} | failed: {r['error']} | | | | | | | |")
+            out.append(f"| {r['E']} | failed: {r['error']} | | | | | | | | | | |")
             continue
+        nb = (f"{r['numba_ms']:.2f} ({r['numba_first_s']:.1f} s) | "
+              f"{r['numba_ms'] / r['forward_ms']:.2f} | {r['numba_rss_MB']:.0f}"
+              if "numba_ms" in r else f"failed: {r.get('numba_error', '?')} | |")
         out.append(f"| {r['E']} | {r['forward_ms']:.2f} | {r['grad_ms']:.2f} | {r['block']} | "
                    f"{r['batch_ms']:.2f} | {r['grad_ms'] / r['forward_ms']:.2f} | "
                    f"{1e3 * r['grad_ms'] / r['E']:.1f} | {r['temp_MB']:.1f} | "
-                   f"{r['maxrss_MB']:.0f} |")
+                   f"{r['maxrss_MB']:.0f} | {nb} |")
     return "\n".join(out)
 
 
@@ -182,11 +212,15 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--plot", default=str(HERE.parent / "docs" / "bench_control_scaling.png"))
     ap.add_argument("--child-ensemble", type=int)
+    ap.add_argument("--child-numba", type=int)
     ap.add_argument("--reps", type=int, default=20)
     ap.add_argument("--ensemble-only", action="store_true", help="skip the control part")
     a = ap.parse_args(argv)
     if a.child_ensemble:
         print(json.dumps(_ensemble_child(a.child_ensemble, a.reps)))
+        return None
+    if a.child_numba:
+        print(json.dumps(_numba_child(a.child_numba, a.reps)))
         return None
     ctrl = [] if a.ensemble_only else control_scaling(reps=a.reps)
     if ctrl:
