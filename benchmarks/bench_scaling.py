@@ -141,7 +141,6 @@ def _ensemble_child(E, reps):
 def _numba_child(E, reps):
     """The same gradient by the opt-in NumbaAdjoint (its own process: its own peak RSS)."""
     from bench_core import standard_problem
-
     from shiftlab.adjoint import NumbaAdjoint
 
     cost, th, q0 = standard_problem(E=E)

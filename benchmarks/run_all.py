@@ -3,8 +3,9 @@
     python benchmarks/run_all.py [--quick]
 
 Runs bench_core, bench_peers, bench_scaling (and its plot), bench_long, bench_startup and
-bench_identify (time to fit vs SciPy, in its own process), and writes their tables with the machine, date and versions.  ``--quick`` uses fewer
-repetitions and a 6-minute log instead of an hour (for a smoke test, not for the record).
+bench_identify (time to fit vs SciPy, in its own process), and writes their tables with the
+machine, date and versions. ``--quick`` uses fewer repetitions and a 6-minute log instead of
+an hour (for a smoke test, not for the record).
 """
 
 from __future__ import annotations

@@ -18,7 +18,6 @@ gradients with respect to θ and q0 (not the inputs).
 from __future__ import annotations
 
 import itertools
-import math
 
 import jax
 import jax.numpy as jnp

@@ -79,9 +79,10 @@ def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
     """Plant :class:`~shiftlab.plant.Commands` for a :class:`ControlResult` (mapping above).
 
     ``throttle_pct``: driver throttle of the map row of a plant-tuned feedforward or of a
-    raised engine-torque request (None: ``mapping.throttle_pct``, 30 %); ``params``: the plant variation whose measured pre-shift
-    engine speed the ECU's map lookup uses (None: nominal).  ``model_mapping``: map the
-    model profiles even when a plant-tuned feedforward is present.
+    raised engine-torque request (None: ``mapping.throttle_pct``, 30 %); ``params``: the
+    plant variation whose measured pre-shift engine speed the ECU's map lookup uses (None:
+    nominal). ``model_mapping``: map the model profiles even when a plant-tuned feedforward
+    is present.
     """
     from shiftlab.plant import Commands
     from shiftlab.plant.tables import engine_torque
