@@ -109,3 +109,76 @@ def test_auto_keeps_the_papers_coordinates_when_the_user_pins_torque_path_entrie
     assert IdentificationProblem(m, ex, theta_ref=m.nominal_theta()).torque_path == "free"
     with pytest.raises(ConfigError, match="theta27"):
         IdentificationProblem(m, ex, fixed=["theta27"], torque_path="canonical")
+
+
+def _noisy_combined(seed, noise=2e-4):
+    m = Combined()
+    t = np.arange(K) * DT
+    u = shift_inputs(m, t, 3, 0)
+    th, q0 = to_canonical(m, m.nominal_theta(), initial_states(m, 3, 0))
+    st = shiftlab.simulate(m, th, q0, t, u).raise_if_invalid().states
+    rng = np.random.default_rng(100 + seed)
+    sc = Scales()
+    exps = []
+    for e in range(3):
+        ch = {SIGNAL_SOURCES[n][0]: Experiment.denormalize(n, u[e, :, j], sc)
+              for j, n in enumerate(m.input_names)}
+        ch.update({SIGNAL_SOURCES[m.state_names[j]][0]: Experiment.denormalize(
+            m.state_names[j], st[e, :, j] + noise * rng.standard_normal(K), sc) for j in MEAS})
+        exps.append(Experiment(t, ch, name=f"syn_{e}"))
+    free = np.array([k not in CANONICAL_FIXED for k in m.param_names])
+    sign = np.random.default_rng(1).choice([-1.0, 1.0], th.size)
+    return m, th, exps, th * (1 + 0.2 * np.where(free, sign, 0.0))
+
+
+@pytest.mark.slow
+def test_combined_noisy_recovery_ci_coverage():
+    """Issue 4 experiment 1 with noise for Combined (32 free θ, every q0 estimated):
+    θ* inside the 95 % CIs for ≥ 90 % of the parameters over four noise seeds, and the
+    z-scores (θ̂ − θ*)/σ̂ of unit size.  Before the covariance came from the SVD of the
+    |θ|-scaled Jacobian, the torque-path CIs were up to 40× too narrow (|z| up to 80)."""
+    inside, z2 = [], []
+    for seed in range(4):
+        m, th, exps, start = _noisy_combined(seed)
+        prob = IdentificationProblem(m, exps, nuisance=(), stability="none",
+                                     estimate_q0="all")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            r = fit(prob, theta0=start, optimizer=GaussNewton(max_iter=400))
+        for k in r.free:
+            v = th[m.param_names.index(k)]
+            lo, hi = r.ci[k]
+            inside.append(lo <= v <= hi)
+            z2.append(((r.theta[k] - v) / ((hi - lo) / 3.92)) ** 2)
+    assert np.mean(inside) >= 0.9, np.mean(inside)
+    assert 0.5 < np.sqrt(np.mean(z2)) < 1.6, np.sqrt(np.mean(z2))
+
+
+@pytest.mark.slow
+def test_linearized_ci_agrees_with_the_profile_likelihood():
+    """At θ̂_k ± 2σ̂_k (σ̂ from the Gauss-Newton covariance) the profile-t statistic
+    √(2(J_prof − Ĵ)/s²) of Bates & Watts: ≈ 2.2 for θ19; for the torque-path entry θ28
+    1.0-1.3 (the cost is curved there: the profile CI is up to 2× wider than the
+    linearized one) - before the SVD covariance it was 0.03 (65× too narrow)."""
+    m, th, exps, start = _noisy_combined(1)
+    kw = dict(nuisance=(), stability="none", estimate_q0="all")
+    prob = IdentificationProblem(m, exps, **kw)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = fit(prob, theta0=start, optimizer=GaussNewton(max_iter=400))
+    J_hat = r.cost
+    s2 = 2 * J_hat / (prob.y.size - len(r.free) - prob.q0_mask.sum())
+    for k in ("theta28", "theta19"):
+        sd = (r.ci[k][1] - r.ci[k][0]) / 3.92
+        for side in (-2.0, 2.0):
+            th_k = r.theta_vector().copy()
+            th_k[m.param_names.index(k)] = r.theta[k] + side * sd
+            pk = IdentificationProblem(m, exps, fixed=[*CANONICAL_FIXED, k],
+                                       torque_path="free", **kw)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                rk = fit(pk, theta0=th_k, q0=r.q0_array, covariance=False,
+                         optimizer=GaussNewton(max_iter=300, gtol=1e-14))
+            tau = np.sqrt(max(2 * (rk.cost - J_hat), 0.0) / s2)
+            lo = 0.8 if k == "theta28" else 1.6
+            assert lo < tau < 2.6, (k, side, tau)

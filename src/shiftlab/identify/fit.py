@@ -426,14 +426,19 @@ def evaluate(model, theta, experiments, measured=None, scales=None, substeps: in
 
 
 def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables=None,
-                            rel_flat: float = 1e-15) -> dict:
+                            rel_flat: float = 1e-24) -> dict:
     """Parameter covariance (JᵀJ)⁻¹ of per-channel standardized residuals.
 
     Noise variance per channel σ²_c = Σ r²/(N_c − p·N_c/N) from the fit residuals; the
     shifts' free q0 are nuisance parameters (their uncertainty is marginalized, the θ
-    block of the inverse).  Poorly identifiable: 95 % CI half-width > |θ|, or a large
-    share of a near-flat direction (eigenvalue < rel_flat · max of the |θ|-scaled
-    information).
+    block of the inverse).  Computed from the SVD of the whitened Jacobian, its columns
+    scaled by |θ| (1 for q0), never from the normal matrix JᵀJ: that squares the
+    condition number, and on the canonical torque path (information eigenvalues down to
+    1e-15 of the largest) it made CIs up to 40× too narrow (profile likelihood vs
+    linearized, tests/test_canonical.py).  Directions whose information eigenvalue (singular value²)
+    is below ``rel_flat`` of the largest are numerically flat: a θ with a share > 0.1 of
+    them gets an infinite variance.  Poorly identifiable: 95 % CI half-width > |θ| or a
+    share of a flat direction.
     """
     p = problem
     yhat, jt, jq = output_jacobian(p, theta, q0)
@@ -454,33 +459,26 @@ def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables
     jqs = jq * sd[..., None]
     for e in range(E):
         Jq[e * K * m:(e + 1) * K * m, e * n:(e + 1) * n] = jqs[e].reshape(K * m, n)
-    J = np.hstack([Jt, Jq[:, qmask.reshape(-1)]])
-    F = J.T @ J
-    # scale by |θ| (and 1 for q0) for a conditioned inverse
+    # columns scaled by |θ| (relative parameters; 1 for q0): a conditioned decomposition
     sc = np.concatenate([np.maximum(np.abs(theta[fi]), 1e-12), np.ones(nq)])
-    Fs = F / np.outer(sc, sc)
-    w, V = np.linalg.eigh(Fs)
-    wmax = max(w.max(), 1e-300)
-    keep = w > rel_flat * wmax
-    Cs = (V[:, keep] / w[keep]) @ V[:, keep].T
-    C = Cs / np.outer(sc, sc)
-    Ct = C[: fi.size, : fi.size]
-    # flat directions in the θ block (q0 marginalized: Schur complement)
-    Ft = Fs[: fi.size, : fi.size]
-    if nq:
-        Fq = Fs[fi.size:, fi.size:]
-        Ftq = Fs[: fi.size, fi.size:]
-        Ft = Ft - Ftq @ np.linalg.pinv(Fq, rcond=1e-12) @ Ftq.T
-    wt, Vt = np.linalg.eigh(Ft)
-    flat = wt < rel_flat * max(wt.max(), 1e-300)
+    Js = np.hstack([Jt, Jq[:, qmask.reshape(-1)]]) * sc[None, :]
+    _, S, Vt = np.linalg.svd(Js, full_matrices=False)
+    smax = max(S.max(), 1e-300) if S.size else 1.0
+    keep = S > np.sqrt(rel_flat) * smax
+    Cs = (Vt[keep].T / S[keep] ** 2) @ Vt[keep]  # covariance of θ/|θ| (and q0)
+    C = Cs * np.outer(sc, sc)
+    Ct = C[: fi.size, : fi.size].copy()
+    # numerically flat directions (with their null space: rank < number of variables)
+    Vflat = np.vstack([Vt[~keep], _null_rows(Vt)])
+    share = np.sum(Vflat[:, : fi.size] ** 2, axis=0) if Vflat.size else np.zeros(fi.size)
+    flat_theta = share > 0.1
     names = [p.model.param_names[k] for k in fi]
-    poor = set()
-    if np.any(flat):
-        share = np.sum(Vt[:, flat] ** 2, axis=1)
-        poor |= {names[j] for j in np.flatnonzero(share > 0.1)}
-        # a flat direction means an unbounded CI: report infinite std there
-        for j in np.flatnonzero(share > 0.1):
-            Ct[j, j] = np.inf
+    poor = {names[j] for j in np.flatnonzero(flat_theta)}
+    Ct[flat_theta, flat_theta] = np.inf  # unbounded CI along a flat direction
+    # information of θ with q0 marginalized, for the report (eigenvalues, |θ|-scaled)
+    Ctf = Cs[: fi.size, : fi.size]
+    wt = np.linalg.eigvalsh(np.linalg.pinv(Ctf, rcond=1e-14, hermitian=True)) if fi.size \
+        else np.zeros(0)
     sd_t = np.sqrt(np.maximum(np.diag(Ct), 0.0))
     for j in range(fi.size):
         if not np.isfinite(sd_t[j]) or 1.96 * sd_t[j] > abs(theta[fi[j]]):
@@ -488,7 +486,19 @@ def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables
     with np.errstate(invalid="ignore", divide="ignore"):
         dd = np.sqrt(np.abs(np.diag(C[: fi.size, : fi.size])))
         corr = C[: fi.size, : fi.size] / np.outer(dd, dd)
+    flat = Vflat[:, : fi.size] if Vflat.size else np.zeros((0, fi.size))
     return {"covariance": Ct, "correlation": corr,
             "noise_std": {c: float(np.sqrt(sig2[i])) for i, c in enumerate(p.measured)},
             "poorly_identifiable": [k for k in names if k in poor],
-            "flat_directions": int(np.sum(flat)), "information_eigs": wt}
+            "flat_directions": int(np.sum(np.sum(flat ** 2, axis=1) > 0.1)),
+            "information_eigs": wt}
+
+
+def _null_rows(Vt):
+    """Orthonormal rows spanning the complement of Vt's rows (the Jacobian's null space
+    when it has fewer rows than variables)."""
+    r, c = Vt.shape
+    if r >= c:
+        return np.zeros((0, c))
+    _, _, W = np.linalg.svd(np.vstack([Vt, np.zeros((c - r, c))]))
+    return W[r:]
