@@ -182,3 +182,36 @@ def test_linearized_ci_agrees_with_the_profile_likelihood():
             tau = np.sqrt(max(2 * (rk.cost - J_hat), 0.0) / s2)
             lo = 0.8 if k == "theta28" else 1.6
             assert lo < tau < 2.6, (k, side, tau)
+
+
+@pytest.mark.slow
+def test_profile_ci_brackets_the_profile_and_widens_where_the_cost_is_curved():
+    """profile_ci: each bound's τ within 5 % of t(0.975); θ19 (nearly quadratic) within
+    10 % of the linearized interval, θ28 (curved) wider on its lower side, and the truth
+    inside both profile intervals."""
+    from scipy import stats
+
+    from shiftlab.identify import profile_ci
+
+    m, th, exps, start = _noisy_combined(1)
+    prob = IdentificationProblem(m, exps, nuisance=(), stability="none", estimate_q0="all")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = fit(prob, theta0=start, optimizer=GaussNewton(max_iter=400))
+    pc = profile_ci(prob, r, names=["theta19", "theta28"])
+    dof = prob.y.size - len(r.free) - int(prob.q0_mask.sum())
+    t = stats.t.ppf(0.975, dof)
+    for k, v in pc.items():
+        assert v["converged"]
+        lo, hi = v["ci"]
+        taus = dict((round(x, 12), tau) for x, tau in v["points"])
+        assert abs(abs(taus[round(lo, 12)]) - t) <= 0.05 * t
+        assert abs(abs(taus[round(hi, 12)]) - t) <= 0.05 * t
+        assert lo < th[m.param_names.index(k)] < hi
+    lin = pc["theta19"]["linearized"]
+    np.testing.assert_allclose(pc["theta19"]["ci"], lin, rtol=0.1 * abs(lin[1] - lin[0])
+                               / abs(lin[0]))
+    lin = pc["theta28"]["linearized"]
+    assert pc["theta28"]["ci"][0] < lin[0] - 0.2 * (lin[1] - lin[0])
+    with pytest.raises(ConfigError, match="theta21"):  # fixed by the canonical form
+        profile_ci(prob, r, names=["theta21"])

@@ -111,3 +111,49 @@ def test_demo_small_config_end_to_end(tmp_path):
     assert "UserWarning" not in r.output  # warnings are printed as `warning: ...` lines
     res = json.loads((out / "identify_combined" / "result.json").read_text())
     assert res["stability"]["mode"] == "all" and len(res["free"]) == 32
+
+
+def test_identify_profile_ci_through_the_cli(tmp_path):
+    """--profile-ci: result.json's profile_ci per free θ, next to the linearized CI; the
+    summary prints both; a fit stopped before its minimum is said so, not given a CI; a
+    bad option is one clear line."""
+    from shiftlab.data import Experiment, write_experiment
+    from shiftlab.data.experiment import REQUIRED_COLUMNS
+    from shiftlab.models import TorqueConverter
+    from test_identify import model_experiments
+
+    m = TorqueConverter()
+    exps, _ = model_experiments(m, m.nominal_theta(), E=3, noise=2e-4, seed=3)
+    files = []
+    for e in exps:  # the converter's channels; the clutch pressures (unused) at zero
+        ch = {c: (e[c] if c in e else 0.0 * e.time) for c in REQUIRED_COLUMNS}
+        files.append(write_experiment(Experiment(e.time, ch, name=e.name),
+                                      tmp_path / f"{e.name}.csv"))
+    cfg = tmp_path / "id.toml"
+    cfg.write_text('[identify]\nnuisance = []\nestimate_q0 = "all"\n'
+                   'profile_ci = ["theta1", "theta16"]\n')
+    out = tmp_path / "fit"
+    r = run("identify", "--train", *files, "--out", out, "--max-iter", 100, "--config", cfg)
+    assert "profile" in r.output and "linearized" in r.output
+    res = json.loads((out / "result.json").read_text())
+    assert res["status"] == "converged"
+    assert set(res["profile_ci"]) == {"theta1", "theta16"}
+    for k, v in res["profile_ci"].items():
+        lo, hi = v["ci"]
+        assert v["converged"] and lo < res["theta"][k] < hi, v
+        assert lo < m.nominal_theta()[m.param_names.index(k)] < hi  # the truth
+        assert v["linearized"] == list(res["ci"][k])
+        assert len(v["points"]) >= 2
+    # stopped after 2 iterations: the profile finds lower costs and says why
+    r = run("identify", "--train", *files, "--out", tmp_path / "early", "--max-iter", 2,
+            "--profile-ci", "--config", cfg)
+    assert "not at a minimum" in r.output
+    res = json.loads((tmp_path / "early" / "result.json").read_text())
+    assert any("fit to convergence" in v.get("message", "") for v in res["profile_ci"].values())
+    cfg.write_text('[identify]\nprofile_ci = "yes"\n')
+    r = run("identify", "--train", *files, "--out", tmp_path / "x", "--config", cfg, ok=False)
+    assert r.exit_code != 0 and "profile_ci" in r.output and "Traceback" not in r.output
+    cfg.write_text('[identify]\nnuisance = []\nprofile_ci = ["theta99"]\n')
+    r = run("identify", "--train", *files, "--out", tmp_path / "y", "--config", cfg,
+            "--max-iter", 2, ok=False)
+    assert r.exit_code != 0 and "theta99" in r.output and "Traceback" not in r.output

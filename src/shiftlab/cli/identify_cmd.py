@@ -27,6 +27,9 @@ def identify(
                                      "(same --train files and options)"),
     scheduler: str = typer.Option(None, "--scheduler",
                                   help="compute the ensemble cost on Dask: ADDRESS or local:N"),
+    profile: bool = typer.Option(False, "--profile-ci",
+                                 help="also profile-likelihood 95 % CIs of every free θ "
+                                      "(a few refits per bound)"),
     json_out: bool = typer.Option(False, "--json", help="print the result JSON on stdout"),
 ):
     """Identify MODEL's parameters from TRAIN shifts; report fit on VALIDATE shifts."""
@@ -47,6 +50,8 @@ def identify(
         over["optimizer"] = optimizer
     if max_iter is not None:
         over["max_iter"] = max_iter
+    if profile:
+        over["profile_ci"] = True
     opts = IdentifyOptions(**{**dataclasses.asdict(opts), **over})
     out = resolve_out(out, resume)
     prepare_out(out, force, ("result.json",))
@@ -89,6 +94,19 @@ def _print_summary(res, out):
     for split, shift, ch, f, r, unit in summary_rows(res):
         t.add_row(split, Path(shift).name, ch, f"{f:.1f}", f"{r:.3g} {unit}")
     console.print(t)
+    if res.profile_ci:
+        pt = Table(title="95 % confidence intervals: Gauss-Newton (linearized) and profile "
+                         "likelihood")
+        for c in ("parameter", "value", "linearized", "profile"):
+            pt.add_column(c, justify="left" if c == "parameter" else "right")
+        for k, v in res.profile_ci.items():
+            lin = v["linearized"]
+            lo, hi = v["ci"]
+            prof = ("the fit is not at a minimum" if "message" in v
+                    else f"[{lo:.4g}, {hi:.4g}]" + ("" if v["converged"] else " (approx.)"))
+            pt.add_row(k, f"{res.theta[k]:.4g}",
+                       f"[{lin[0]:.4g}, {lin[1]:.4g}]" if len(lin) == 2 else "-", prof)
+        console.print(pt)
     for w in res.warnings:  # poorly identifiable parameters, unstable model, ...
         console.print(f"[yellow]warning:[/] {w}")
     console.print(f"wrote {Path(out) / 'result.json'}")

@@ -28,6 +28,7 @@ from shiftlab.identify.optimizers import (
 )
 from shiftlab.identify.options import IdentifyOptions
 from shiftlab.identify.problem import IdentificationProblem, Roles, first_sample_states
+from shiftlab.identify.profile import profile_ci
 from shiftlab.identify.result import FitResult
 
 __all__ = [
@@ -35,5 +36,6 @@ __all__ = [
     "NonlinearCG", "OptimizeResult", "Roles", "Status", "SteepestDescent", "Variables",
     "autocorrelation", "brent_line_search", "channel_metrics", "equation_error", "evaluate",
     "first_sample_states", "fit", "gauss_newton_covariance", "make_optimizer", "nrmse_fit",
-    "rmse_physical", "start_point", "validation", "InputGainModel", "calibrate_pre_window",
+    "profile_ci", "rmse_physical", "start_point", "validation", "InputGainModel",
+    "calibrate_pre_window",
 ]

@@ -63,6 +63,13 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
             f"{', '.join(prob.names)}: {start} simulates outside the model's valid region, "
             "so nothing was fitted; check the data's units and channel mapping, or set "
             "`init`, `bounds` or `fixed` in [identify]")
+    if o.profile_ci:
+        from shiftlab.identify.profile import profile_ci
+
+        names = None if o.profile_ci is True else list(o.profile_ci)
+        res.profile_ci = {k: {**v, "ci": list(v["ci"]), "linearized": list(v["linearized"])}
+                          for k, v in profile_ci(prob, res, names).items()}
+        res.warnings += [v["message"] for v in res.profile_ci.values() if "message" in v][:1]
     return res
 
 

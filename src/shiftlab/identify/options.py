@@ -35,7 +35,8 @@ class IdentifyOptions:
     linear, all (also the converter), none.  torque_path: auto (= canonical for
     the combined model: eq. 4's torque path in observability canonical form, the 6
     unidentifiable entries fixed; :mod:`shiftlab.identify.canonical`), free (all 18, the
-    paper's), canonical.
+    paper's), canonical.  profile_ci: also profile-likelihood CIs (true: every free θ, or
+    a list of names; :func:`shiftlab.identify.profile_ci`), in result.json ``profile_ci``.
     """
 
     model: str = "torque-converter"
@@ -65,6 +66,7 @@ class IdentifyOptions:
     stability_weight: float = 1e3
     stability_margin: float = 0.0
     torque_path: str = "auto"
+    profile_ci: bool | list[str] = False
 
     def __post_init__(self):
         if self.model not in MODEL_NAMES:
@@ -88,6 +90,11 @@ class IdentifyOptions:
         for k in ("gtol", "ftol", "R0", "Rbar", "stability_weight", "stability_margin"):
             if getattr(self, k) < 0:
                 raise ConfigError(f"`{k}` must be >= 0, got {getattr(self, k)}")
+        pc = self.profile_ci
+        if not (isinstance(pc, bool) or isinstance(pc, list)
+                and all(isinstance(k, str) for k in pc)):
+            raise ConfigError("`profile_ci` must be true, false or a list of parameter "
+                              f"names, got {pc!r}")
         if self.substeps < 1:
             raise ConfigError(f"`substeps` must be >= 1, got {self.substeps}")
         if self.savgol_window < 5 or self.savgol_window % 2 == 0:

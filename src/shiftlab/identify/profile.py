@@ -1,0 +1,134 @@
+"""Profile-likelihood confidence intervals (Bates & Watts profile t).
+
+The Gauss-Newton CI of :func:`shiftlab.identify.fit` is a linearization: exact for a
+cost that is quadratic in θ, too narrow or too wide where it is not.  On the canonical
+torque path of ``Combined`` the profile is up to 2× flatter than the quadratic model on
+one side (tests/test_canonical.py).  Here each bound is where the profile-t statistic
+
+    τ(θ_k) = sign(θ_k − θ̂_k) · √((S(θ_k) − Ŝ) / s²),   S = 2J,  s² = Ŝ / (N − p),
+
+reaches ± t_{N−p}(½ + level/2); S(θ_k) is the cost refitted over every other free θ and
+every free q0 with θ_k held (a warm-started Gauss-Newton fit per point).  Cost: a few
+fits per bound, so it is opt-in (``profile_ci``; ``[identify] profile_ci``).
+"""
+
+from __future__ import annotations
+
+import copy
+import warnings
+
+import numpy as np
+
+from shiftlab.errors import ConfigError
+
+
+def _constrained_fit(problem, theta, q0, k_index, max_iter):
+    """Cost of ``problem`` refitted with θ_k held at theta[k_index]; (J, θ, q0)."""
+    from shiftlab.identify.fit import fit
+    from shiftlab.identify.optimizers import GaussNewton
+
+    p = copy.copy(problem)
+    p.free = problem.free.copy()
+    p.free[k_index] = False
+    p.torque_path = "free"  # θ is already in the coordinates it was fitted in
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = fit(p, theta0=theta, q0=q0, covariance=False,
+                optimizer=GaussNewton(max_iter=max_iter))
+    return r.cost, r.theta_vector(), r.q0_array
+
+
+def _bound(problem, th_hat, q_hat, j, sign, sd, J_hat, s2, target, max_steps, rtol,
+           max_iter, limit):
+    """θ_k where |τ| = target on one side; ±inf if τ stays below it out to ``limit``
+    linearized standard deviations.  Returns (bound, [(θ_k, τ), ...], converged)."""
+    pts = [(0.0, 0.0)]  # (distance from θ̂_k, τ)
+    th, q0 = th_hat, q_hat
+    d = target * sd
+    for _ in range(max_steps):
+        trial = th.copy()
+        trial[j] = th_hat[j] + sign * d
+        J, th_new, q_new = _constrained_fit(problem, trial, q0, j, max_iter)
+        if not np.isfinite(J):
+            d = 0.5 * (d + pts[-1][0])  # simulation left its valid region: come back
+            continue
+        if 2.0 * (J_hat - J) / s2 > 0.05 * target ** 2:  # the fit was not at a minimum
+            pts.append((d, -np.inf))
+            return np.nan, pts, False
+        tau = np.sqrt(max(2.0 * (J - J_hat), 0.0) / s2)
+        pts.append((d, tau))
+        th, q0 = th_new, q_new  # warm start of the next point
+        if abs(tau - target) <= rtol * target:
+            return th_hat[j] + sign * d, pts, True
+        lo = max((p for p in pts if p[1] < target), key=lambda p: p[0])
+        hi = [p for p in pts if p[1] > target]
+        if hi:  # bracketed: secant between the nearest points on both sides
+            h = min(hi, key=lambda p: p[0])
+            d = lo[0] + (target - lo[1]) * (h[0] - lo[0]) / (h[1] - lo[1])
+        else:  # τ ≈ c·d: scale up, at most 10× per step
+            d = min(d * target / max(tau, 1e-12), 10.0 * d)
+            if d > limit * sd:
+                return sign * np.inf, pts, True
+    best = min(pts[1:], key=lambda p: abs(p[1] - target), default=(np.inf, 0.0))
+    return th_hat[j] + sign * best[0], pts, False
+
+
+def profile_ci(problem, result, names=None, level: float = 0.95, *, max_steps: int = 8,
+               rtol: float = 0.05, max_iter: int = 100, limit: float = 1e3) -> dict:
+    """Profile-likelihood CIs of ``result`` (a :class:`FitResult` of ``problem``).
+
+    names: parameters (default: every free one).  level: confidence level.  A bound is
+    found to |τ − t| ≤ rtol·t within ``max_steps`` constrained fits (each ≤ ``max_iter``
+    Gauss-Newton steps); ±inf when τ stays below t out to ``limit`` linearized standard
+    deviations.  Returns name -> {"ci": (lo, hi), "linearized": (lo, hi), "points":
+    [[θ_k, τ], ...], "converged": bool}, plus "message" (and NaN bounds) when a refit
+    found a cost lower than the fit's by more than 5 % of the bound's τ² (the fit had not
+    converged; smaller decreases count as τ = 0).
+    """
+    from scipy import stats
+
+    model = problem.model
+    names = list(result.free) if names is None else list(names)
+    bad = [k for k in names if k not in result.free]
+    if bad:
+        raise ConfigError(f"profile_ci: {', '.join(bad)} not free in this fit; choose from "
+                          f"{', '.join(result.free)}")
+    if np.any(np.asarray(problem.Rbar) != 0) and (problem.theta_ref is None
+                                                 or np.ndim(problem.Rbar) == 0):
+        raise ConfigError("profile_ci: this fit's R̄ prior is centred on (or scaled by) "
+                          "its start θ, which every constrained refit would move; give "
+                          "the problem theta_ref and a matrix Rbar to profile it")
+    if not 0 < level < 1:
+        raise ConfigError(f"profile_ci: level must be in (0, 1), got {level}")
+    th_hat = result.theta_vector()
+    q_hat = np.asarray(result.q0_array, float)
+    free = np.isin(np.array(model.param_names), result.free)
+    base = copy.copy(problem)
+    base.free = free  # the fit's free set (canonical form: 6 torque-path entries fixed)
+    n_var = int(free.sum()) + int(problem.q0_mask.sum())
+    dof = max(problem.y.size - n_var, 1)
+    J_hat = float(result.cost)
+    s2 = 2.0 * J_hat / dof
+    target = float(stats.t.ppf(0.5 + level / 2, dof))
+    out = {}
+    for k in names:
+        j = model.param_names.index(k)
+        sd = result.std.get(k, np.nan)
+        if not np.isfinite(sd) or sd <= 0:
+            sd = 0.1 * max(abs(th_hat[j]), 1e-6)
+        sides, pts, ok = [], [], True
+        for sign in (-1.0, 1.0):
+            b, p, conv = _bound(base, th_hat, q_hat, j, sign, sd, J_hat, s2, target,
+                                max_steps, rtol, max_iter, limit)
+            sides.append(float(b))
+            pts += [[float(th_hat[j] + sign * d), float(sign * t)] for d, t in p[1:]
+                    if np.isfinite(t)]
+            ok &= conv
+        entry = {"ci": (sides[0], sides[1]), "linearized": tuple(result.ci.get(k, ())),
+                 "points": sorted(pts), "converged": bool(ok)}
+        if np.isnan(sides).any():
+            entry["message"] = (f"a refit with {k} held reached a lower cost than the fit "
+                                f"(J = {J_hat:.6g}): the fit is not at a minimum "
+                                f"(status {result.status}); fit to convergence first")
+        out[k] = entry
+    return out
