@@ -174,15 +174,16 @@ def ours_cases():
     t1 = time.perf_counter()
     _ours(prob, t1, optimizer=opt(), **kw)
     e_ours = float(np.max(np.abs(r.theta_vector() - th) / np.abs(th)))
-    out.append(dict(case="1. recovery TC (3 shifts)", prob=prob, th0=th_start, q0=q0,
-                    free_q0=(), wall=w, warm=time.perf_counter() - t1, J=J, trace=trace,
+    out.append(dict(case="1. recovery TC (3 shifts)", prob=prob, rhs=tc_rhs_np, th0=th_start,
+                    q0=q0, free_q0=(), wall=w, warm=time.perf_counter() - t1, J=J, trace=trace,
                     it=r.iterations, truth=th, note=f"max rel err {e_ours:.1e}"))
     # 2. Fig. 2: TorqueConverter, 10 plant shifts, plain θ (no per-shift nuisance gain:
     #    SciPy fits the same cost);  3. Fig. 3: Combined, one plant shift (stability-
     #    constrained, the default)
     shifts = plant.ensemble(11, seed=0)
-    for name, model, n in (("2. Fig. 2 TC (10 plant shifts)", TorqueConverter(), 10),
-                           ("3. Fig. 3 Combined (1 plant shift)", Combined(), 1)):
+    for name, model, n, rhs in (
+            ("2. Fig. 2 TC (10 plant shifts)", TorqueConverter(), 10, tc_rhs_np),
+            ("3. Fig. 3 Combined (1 plant shift)", Combined(), 1, combined_rhs_np)):
         tr = shifts[:n]
         t0 = time.perf_counter()
         prob = (IdentificationProblem(model, tr, nuisance=()) if n > 1
@@ -193,7 +194,7 @@ def ours_cases():
         t1 = time.perf_counter()
         _ours(prob, t1)
         th0, _ = start_point(prob)
-        out.append(dict(case=name, prob=prob, th0=th0, q0=prob.initial_states(th0),
+        out.append(dict(case=name, prob=prob, rhs=rhs, th0=th0, q0=prob.initial_states(th0),
                         free_q0=prob.unmeas_idx if n == 1 else (), wall=w,
                         warm=time.perf_counter() - t1, J=J, trace=trace, it=r.iterations,
                         note=f"{r.iterations} it"))
@@ -212,9 +213,15 @@ def _cache_walls(n_runs=2):
                "SHIFTLAB_NUMBA_CACHE_DIR": d}
         walls = None
         for _ in range(n_runs):
-            p = subprocess.run([sys.executable, __file__, "--ours-only"], env=env,
-                               capture_output=True, text=True)
+            try:
+                p = subprocess.run([sys.executable, __file__, "--ours-only"], env=env,
+                                   capture_output=True, text=True, timeout=1800)
+            except subprocess.TimeoutExpired:
+                print("cache column: child timed out after 1800 s", file=sys.stderr)
+                return None
             if p.returncode:
+                tail = "\n".join(p.stderr.strip().splitlines()[-5:])
+                print(f"cache column: child failed:\n{tail}", file=sys.stderr)
                 return None
             walls = json.loads(p.stdout.strip().splitlines()[-1])
     return walls
@@ -224,10 +231,9 @@ def main(quick=False, budget_s=None):
     budget_s = budget_s or (60.0 if quick else 600.0)
     cases = ours_cases()
     cached = _cache_walls()
-    rhs = {1: tc_rhs_np, 2: tc_rhs_np, 3: combined_rhs_np}
     rows = []
     for k, c in enumerate(cases, 1):
-        sp = scipy_fit(c["prob"], rhs[k], c["th0"], c["q0"], c["J"], budget_s,
+        sp = scipy_fit(c["prob"], c["rhs"], c["th0"], c["q0"], c["J"], budget_s,
                        free_q0=c["free_q0"])
         ns = (f"max rel err {np.max(np.abs(sp[2] - c['truth']) / np.abs(c['truth'])):.1e}"
               if "truth" in c else "")
@@ -238,7 +244,8 @@ def main(quick=False, budget_s=None):
     print("shiftlab s: first fit in this process (every JIT compile included); warm: the "
           "same fit again (compiled); cache: first fit in a new process whose persistent "
           "compilation cache a previous process filled (a user's second session); to-SciPy-J:"
-          " seconds until shiftlab's cost (first fit, cold) was at or below SciPy's final one"
+          " seconds until shiftlab's objective (first fit, cold; for 3. it includes the "
+          "stability penalty, so an upper bound on its cost) was at or below SciPy's final cost"
           "; stopped: reached = SciPy's cost got down to shiftlab's, converged = SciPy "
           "stopped at a worse cost, budget = still worse; ratios = SciPy s / shiftlab s")
     print(f"{'case':36s} {'shiftlab s':>10s} {'warm s':>7s} {'cache s':>7s} {'J':>10s} | "

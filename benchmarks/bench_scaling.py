@@ -149,29 +149,43 @@ def _numba_child(E, reps):
     nc.value_and_grad(th, q0)
     first = time.perf_counter() - t0
     r = medians({"grad": lambda: nc.value_and_grad(th, q0)}, reps)
+    import numba
+
     return dict(E=E, numba_ms=1e3 * r["grad"], numba_first_s=first,
-                numba_rss_MB=peak_rss_MB())
+                numba_rss_MB=peak_rss_MB(), numba_threads=numba.get_num_threads())
 
 
-def _child(flag, E, reps):
+def _child(flag, E, reps, env=None):
     p = subprocess.run([sys.executable, __file__, flag, str(E), "--reps", str(reps)],
-                       capture_output=True, text=True)
+                       capture_output=True, text=True, env=env)
     if p.returncode:
         return dict(E=E, error=(p.stderr.strip().splitlines() or ["?"])[-1])
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
 def ensemble_scaling(Es=(1, 10, 100, 1000, 10000)):
+    """Rows per E; the NumbaAdjoint children share one fresh kernel cache folder: the
+    first compiles into it, the others are new processes that load it."""
+    import os
+    import tempfile
+
     rows = []
-    for E in Es:
-        reps = 30 if E <= 100 else (7 if E <= 1000 else 3)
-        row = _child("--child-ensemble", E, reps)
-        if "error" not in row:
-            nb = _child("--child-numba", E, reps)
-            row.update({k: v for k, v in nb.items() if k != "E"} if "error" not in nb
-                       else {"numba_error": nb["error"]})
-        rows.append(row)
+    with tempfile.TemporaryDirectory() as d:
+        env = {**os.environ, "SHIFTLAB_NUMBA_CACHE_DIR": d}
+        for E in Es:
+            reps = 30 if E <= 100 else (7 if E <= 1000 else 3)
+            row = _child("--child-ensemble", E, reps)
+            if "error" not in row:
+                nb = _child("--child-numba", E, reps, env)
+                row.update({k: v for k, v in nb.items() if k != "E"} if "error" not in nb
+                           else {"numba_error": nb["error"]})
+            rows.append(row)
     return rows
+
+
+def _threads(ens) -> str:
+    t = {r["numba_threads"] for r in ens if "numba_threads" in r}
+    return "/".join(map(str, sorted(t))) or "?"
 
 
 def tables(ctrl, ens) -> str:
@@ -187,8 +201,9 @@ def tables(ctrl, ens) -> str:
     out += ["", "Gradient = `OutputErrorCost.value_and_grad` (blocks of `block` shifts sized to "
             "the cache, `block_bytes`); one batch = the same jitted gradient on all E at "
             "once (XLA temp is that batch's).  NumbaAdjoint = the same gradient by the opt-in "
-            "generated Numba adjoint (2 cores, prange over shifts), in its own process: its "
-            "time (first call with its compile in brackets) and peak RSS.", "",
+            f"generated Numba adjoint ({_threads(ens)} threads, prange over shifts), in its "
+            "own process: its time, in brackets its first call (first row: compiled into an "
+            "empty kernel cache; later rows: a new process loading it), and peak RSS.", "",
             "| E | forward [ms] | gradient [ms] | block | one batch [ms] | gradient × forward "
             "| gradient per shift [µs] | XLA temp, one batch [MB] | peak RSS [MB] "
             "| NumbaAdjoint gradient [ms] | NumbaAdjoint × forward | NumbaAdjoint peak RSS [MB] |",

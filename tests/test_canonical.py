@@ -209,9 +209,14 @@ def test_profile_ci_brackets_the_profile_and_widens_where_the_cost_is_curved():
         assert abs(abs(taus[round(hi, 12)]) - t) <= 0.05 * t
         assert lo < th[m.param_names.index(k)] < hi
     lin = pc["theta19"]["linearized"]
-    np.testing.assert_allclose(pc["theta19"]["ci"], lin, rtol=0.1 * abs(lin[1] - lin[0])
-                               / abs(lin[0]))
+    np.testing.assert_allclose(pc["theta19"]["ci"], lin, rtol=0, atol=0.1 * (lin[1] - lin[0]))
     lin = pc["theta28"]["linearized"]
     assert pc["theta28"]["ci"][0] < lin[0] - 0.2 * (lin[1] - lin[0])
     with pytest.raises(ConfigError, match="theta21"):  # fixed by the canonical form
         profile_ci(prob, r, names=["theta21"])
+    from shiftlab.identify.profile import profile_names
+
+    with pytest.raises(ConfigError, match="theta21 not free"):  # checked before a fit
+        profile_names(prob, ["theta19", "theta21"])
+    with pytest.raises(ConfigError, match="theta99 not parameters of"):
+        profile_names(prob, ["theta99"])

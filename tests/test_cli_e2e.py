@@ -155,5 +155,9 @@ def test_identify_profile_ci_through_the_cli(tmp_path):
     assert r.exit_code != 0 and "profile_ci" in r.output and "Traceback" not in r.output
     cfg.write_text('[identify]\nnuisance = []\nprofile_ci = ["theta99"]\n')
     r = run("identify", "--train", *files, "--out", tmp_path / "y", "--config", cfg,
-            "--max-iter", 2, ok=False)
+            ok=False)  # refused before the fit, which would be lost otherwise
     assert r.exit_code != 0 and "theta99" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "y" / "checkpoint.json").exists()  # no iteration ran
+    cfg.write_text('[identify]\nRbar = 0.1\nprofile_ci = true\n')
+    r = run("identify", "--train", *files, "--out", tmp_path / "z", "--config", cfg, ok=False)
+    assert r.exit_code != 0 and "Rbar" in r.output and "Traceback" not in r.output

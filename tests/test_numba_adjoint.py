@@ -124,8 +124,9 @@ print(json.dumps(dict(J=float(J), g=np.asarray(g).tolist(), hits=sum(fb.stats.ca
 @pytest.mark.slow
 def test_kernel_is_cached_on_disk_checked_and_optional(tmp_path):
     """A second process loads the machine code (Numba cache hit, no compile); a kernel
-    file that is not the generated text is rewritten before it runs; with the cache off
-    the kernel is compiled in memory and gives the same numbers."""
+    file that is not the generated text is rewritten (what runs is always compiled from
+    the generated text); a read-only cache folder or the cache off: compiled in memory,
+    the same numbers."""
     import json
     import os
     import subprocess
@@ -147,9 +148,30 @@ def test_kernel_is_cached_on_disk_checked_and_optional(tmp_path):
     second = run()
     assert second["hits"] == 1 and second["misses"] == 0
     assert second["J"] == first["J"] and second["g"] == first["g"]
-    kernel.write_text(text.replace("return 0", "return 1", 1))  # tampered / stale
-    third = run()
+    tampered = text.replace("return 0", "return 1", 1)
+    assert tampered != text
+    kernel.write_text(tampered)  # tampered / stale: rewritten (Numba's cache is keyed
+    third = run()  # by the file's content, so the original machine code is valid again)
     assert kernel.read_text() == text
     assert third["J"] == first["J"] and third["g"] == first["g"]
     off = run(SHIFTLAB_NUMBA_CACHE="0")
     assert off["hits"] == 0 and off["J"] == first["J"] and off["g"] == first["g"]
+    blocked = tmp_path / "blocked"
+    blocked.mkdir(mode=0o700)
+    (blocked / kernel.name).mkdir()  # its file name taken by a folder: cannot be written
+    frozen = run(SHIFTLAB_NUMBA_CACHE_DIR=str(blocked))
+    assert frozen["J"] == first["J"] and frozen["hits"] == 0
+    assert [p.name for p in blocked.iterdir()] == [kernel.name]  # no temp file left
+
+
+def test_cache_folder_others_can_write_is_refused(tmp_path, monkeypatch):
+    from shiftlab.adjoint.numba_kernel import kernel_cache_dir
+
+    d = tmp_path / "shared"
+    d.mkdir()
+    d.chmod(0o777)
+    monkeypatch.setenv("SHIFTLAB_NUMBA_CACHE_DIR", str(d))
+    with pytest.warns(UserWarning, match="not private"):
+        assert kernel_cache_dir() is None
+    d.chmod(0o700)
+    assert kernel_cache_dir() == str(d)

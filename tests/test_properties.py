@@ -97,8 +97,8 @@ def test_no_other_deserializer_or_dynamic_import():
                          r"run_path|compile)\(")
     allowed = {"__init__.py": ("import_module",), "cli/__init__.py": ("__import__",),
                "models/user.py": ("spec_from_file_location",),
-               "adjoint/numba_kernel.py": ("compile", "spec_from_file_location")}  # its own
-    # generated source, executed in memory or loaded from its cache file (checked text)
+               "adjoint/numba_kernel.py": ("compile",)}  # its own
+    # generated source, compiled from the text it generated (the cache file only names it)
     hits = []
     for p in src.rglob("*.py"):
         rel = p.relative_to(src).as_posix()

@@ -17,6 +17,7 @@ gradients with respect to θ and q0 (not the inputs).
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 
 import jax
@@ -347,53 +348,79 @@ forward_backward = njit(cache={cache}, fastmath=False, error_model="numpy",
 
 def kernel_cache_dir():
     """Folder of the generated kernel modules and Numba's machine-code cache beside them:
-    ``~/.cache/shiftlab/numba`` or ``SHIFTLAB_NUMBA_CACHE_DIR``; None when
-    ``SHIFTLAB_NUMBA_CACHE=0`` or the folder cannot be made (then every process compiles,
-    1-10 s)."""
+    ``~/.cache/shiftlab/numba`` or ``SHIFTLAB_NUMBA_CACHE_DIR``; None (every process
+    compiles, 5-13 s) when ``SHIFTLAB_NUMBA_CACHE=0``, when it cannot be made, or when
+    another user could write it.
+
+    The folder is a trust boundary: what is in it runs (Numba's cache index is a pickle,
+    as JAX's compilation cache holds executables), so it is made private (0o700) and
+    refused, with a warning, when it is not owned by this user or is group/world
+    writable.
+    """
     import os
+    import stat
 
     if os.environ.get("SHIFTLAB_NUMBA_CACHE", "1") == "0":
         return None
     path = os.environ.get("SHIFTLAB_NUMBA_CACHE_DIR") or os.path.join(
         os.path.expanduser("~"), ".cache", "shiftlab", "numba")
     try:
-        os.makedirs(path, exist_ok=True)
+        os.makedirs(path, mode=0o700, exist_ok=True)
+        st = os.stat(path)
     except OSError:
+        return None
+    if hasattr(os, "getuid") and (st.st_uid != os.getuid()
+                                  or st.st_mode & (stat.S_IWGRP | stat.S_IWOTH)):
+        import warnings
+
+        warnings.warn(f"{path}: not private to this user (owner or group/world write "
+                      "bits), so the Numba kernel cache is off; chmod 700 it or set "
+                      "SHIFTLAB_NUMBA_CACHE_DIR", stacklevel=3)
         return None
     return path
 
 
-def _load_module(text: str, digest: str, folder):
-    """The generated module, from ``folder`` (so Numba can cache its machine code next to
-    it) or, without a folder, executed in memory.  A file whose text is not exactly the
-    generated one (edited, truncated, another version) is rewritten before it is loaded:
-    only source we generated runs."""
-    import importlib.util
+def _write_if_changed(path: str, text: str) -> bool:
+    """Make ``path`` hold exactly ``text`` (atomic replace); False if it cannot."""
     import os
-    import sys
     import tempfile
-    import types
 
-    if folder is None:
-        mod = types.ModuleType(f"shiftlab_numba_{digest}")
-        exec(compile(text, f"<shiftlab numba kernel {digest}>", "exec"), mod.__dict__)  # noqa: S102
-        return mod
-    path = os.path.join(folder, f"kernel_{digest}.py")
     try:
         with open(path, encoding="utf-8") as f:
-            same = f.read() == text
+            if f.read() == text:
+                return True
     except OSError:
-        same = False
-    if not same:  # write atomically: a concurrent process sees the old file or the new one
-        fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
+        pass
+    tmp = None
+    try:  # atomic: a concurrent process sees the old file or the new one
+        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp")
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)
         os.replace(tmp, path)
+        tmp = None
+        return True
+    except OSError:
+        return False
+    finally:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+
+
+def _load_module(text: str, digest: str, path: str | None):
+    """The generated module, its code compiled from ``text`` itself (never re-read from
+    disk, no .pyc).  With ``path`` (a file that holds exactly ``text``) its functions
+    carry that file name, so Numba can cache their machine code beside it."""
+    import sys
+    import types
+
     name = f"shiftlab_numba_{digest}"
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod  # Numba's cache rebuilds environments by module name
-    spec.loader.exec_module(mod)
+    mod = types.ModuleType(name)
+    if path is not None:
+        mod.__file__ = path
+        sys.modules[name] = mod  # Numba's cache rebuilds environments by module name
+    code = compile(text, path or f"<shiftlab numba kernel {digest}>", "exec")
+    exec(code, mod.__dict__)  # noqa: S102 - our generated source (see compile_kernel)
     return mod
 
 
@@ -403,12 +430,14 @@ def compile_kernel(model, parallel: bool = True):
 
     The generated module is written to :func:`kernel_cache_dir` under the hash of its
     text, with Numba's ``cache=True``: a new process loads the machine code instead of
-    compiling again (measured in benchmarks/bench_scaling.py and test_numba_adjoint.py).
+    compiling again (about 0.5 s instead of 5-13 s here; benchmarks/bench_scaling.py,
+    tests/test_numba_adjoint.py).  Without a usable folder it compiles in memory.
     """
     key = (model, bool(parallel))
     if key in _CACHE:
         return _CACHE[key]
     import hashlib
+    import os
     import sys
 
     import numba
@@ -421,16 +450,23 @@ def compile_kernel(model, parallel: bool = True):
 
     # The source is ours: names we generate, primitives from a fixed table, literals
     # formatted by repr(float) / repr(int) - no user text reaches it.
-    folder = kernel_cache_dir()
-    flags = dict(cache=folder is not None, parallel=bool(parallel))
-    text = "\n\n".join([
-        _MODULE_HEAD.format(**flags),
-        _function_source("rhs", model.rhs, (n, p, ni), None),
-        _function_source("vjp", vjp_fn, (n, p, ni, n), [("out_q", "="), ("out_th", "+=")]),
-        _DRIVER, _MODULE_TAIL.format(**flags)])
+    body = [_function_source("rhs", model.rhs, (n, p, ni), None),
+            _function_source("vjp", vjp_fn, (n, p, ni, n),
+                             [("out_q", "="), ("out_th", "+=")]), _DRIVER]
+
+    def module_text(cache: bool) -> str:
+        flags = dict(cache=cache, parallel=bool(parallel))
+        return "\n\n".join([_MODULE_HEAD.format(**flags), *body,
+                             _MODULE_TAIL.format(**flags)])
+
     stamp = f"{numba.__version__} {np.__version__} {sys.version}\n"
+    folder = kernel_cache_dir()
+    text = module_text(cache=folder is not None)
     digest = hashlib.sha256((stamp + text).encode()).hexdigest()[:20]
-    mod = _load_module(text, digest, folder)
+    path = None if folder is None else os.path.join(folder, f"kernel_{digest}.py")
+    if path is not None and not _write_if_changed(path, text):  # read-only folder
+        path, text = None, module_text(cache=False)
+    mod = _load_module(text, digest, path)
     _CACHE[key] = (mod.forward_backward, mod.ic_and_prior)
     return _CACHE[key]
 
@@ -443,7 +479,7 @@ class NumbaAdjoint:
     DJ/Dq0) as :class:`DiscreteAdjoint` (to rounding); ``value`` stays the JAX forward.
     The first call for a model compiles (5-13 s here, most of it Numba's parallel loop);
     the machine code is cached on disk (:func:`kernel_cache_dir`), so later processes
-    load it in about 0.6 s.  Measured on the standard problem
+    load it in about 0.5 s.  Measured on the standard problem
     (docs/benchmarks.md): 0.88-0.91× the JAX forward cost, 0.78-0.88× the hand-written
     Numba adjoint's time with 2 cores, on par with it on one.
     """

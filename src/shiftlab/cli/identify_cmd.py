@@ -50,7 +50,7 @@ def identify(
         over["optimizer"] = optimizer
     if max_iter is not None:
         over["max_iter"] = max_iter
-    if profile:
+    if profile and not opts.profile_ci:  # a config's name list stays as it is
         over["profile_ci"] = True
     opts = IdentifyOptions(**{**dataclasses.asdict(opts), **over})
     out = resolve_out(out, resume)

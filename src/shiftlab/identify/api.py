@@ -50,6 +50,10 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
 
     for e, exp in enumerate(prob.experiments):  # a stuck channel: nothing to identify
         check_excitation(prob.y[e], prob.measured, exp.metadata.get("source", exp.name))
+    if isinstance(o.profile_ci, list):  # before the fit: a typo must not cost the fit
+        from shiftlab.identify.profile import profile_names
+
+        profile_names(prob, o.profile_ci)
     opt = make_optimizer(o.optimizer, max_iter=o.max_iter, gtol=o.gtol, ftol=o.ftol)
     opt.checkpoint, opt.resume = checkpoint, resume
     res = fit(prob, theta0=theta0, optimizer=opt, init=o.init, validate=list(validate),
@@ -67,9 +71,15 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
         from shiftlab.identify.profile import profile_ci
 
         names = None if o.profile_ci is True else list(o.profile_ci)
-        res.profile_ci = {k: {**v, "ci": list(v["ci"]), "linearized": list(v["linearized"])}
-                          for k, v in profile_ci(prob, res, names).items()}
-        res.warnings += [v["message"] for v in res.profile_ci.values() if "message" in v][:1]
+        try:
+            pc = profile_ci(prob, res, names)
+        except ConfigError as e:  # keep the fit; say why there is no profile
+            res.warnings.append(f"profile_ci not computed: {e}")
+        else:
+            res.profile_ci = {k: {**v, "ci": list(v["ci"]),
+                                  "linearized": list(v["linearized"])} for k, v in pc.items()}
+            res.warnings += [f"profile_ci: {v['message']}" for v in pc.values()
+                             if "message" in v][:1]
     return res
 
 
@@ -106,6 +116,7 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
 
         o = dataclasses.asdict(options or IdentifyOptions())
         o.pop("max_iter")  # resuming with a higher limit is fine
+        o.pop("profile_ci")  # computed after the fit: does not change it
         fp = fingerprint("identify", train, o)
         if resume is not None:
             state = Checkpoint(resume, fp).load()

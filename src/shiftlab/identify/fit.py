@@ -429,69 +429,70 @@ def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables
                             rel_flat: float = 1e-24) -> dict:
     """Parameter covariance (JᵀJ)⁻¹ of per-channel standardized residuals.
 
-    Noise variance per channel σ²_c = Σ r²/(N_c − p·N_c/N) from the fit residuals; the
-    shifts' free q0 are nuisance parameters (their uncertainty is marginalized, the θ
-    block of the inverse).  Computed from the SVD of the whitened Jacobian, its columns
-    scaled by |θ| (1 for q0), never from the normal matrix JᵀJ: that squares the
-    condition number, and on the canonical torque path (information eigenvalues down to
-    1e-15 of the largest) it made CIs up to 40× too narrow (profile likelihood vs
-    linearized, tests/test_canonical.py).  Directions whose information eigenvalue (singular value²)
-    is below ``rel_flat`` of the largest are numerically flat: a θ with a share > 0.1 of
-    them gets an infinite variance.  Poorly identifiable: 95 % CI half-width > |θ| or a
-    share of a flat direction.
+    Noise variance per channel σ²_c = Σ r²/(N_c − p·N_c/N) from the fit residuals.  The
+    shifts' free q0 are nuisance parameters, marginalized: each shift's rows are
+    projected off its own q0 columns, J⊥ = (I − P_q) J_θ, so that J⊥ᵀJ⊥ is the Schur
+    complement and its inverse the θ block of the full inverse.  J⊥ (columns scaled by
+    the fit's θ scale, ``variables.s_theta``, else max(|θ|, 5 % of the median)) is
+    decomposed by SVD, never through the normal matrix: that squares the condition
+    number, and on the canonical torque path (information eigenvalues down to 1e-15 of
+    the largest) it made CIs up to 40× too narrow (tests/test_canonical.py).  Directions
+    whose information eigenvalue (singular value²) is below ``rel_flat`` of the largest
+    are flat: a θ with a share > 0.1 of one gets an infinite variance.  Poorly
+    identifiable: 95 % CI half-width > |θ| or such a share.  The gain, stability and R̄
+    prior rows are left out (a covariance of the data alone).
     """
     p = problem
     yhat, jt, jq = output_jacobian(p, theta, q0)
     E, K, m = p.y.shape
-    n = p.model.n_states
     fi = np.flatnonzero(p.free)
     qmask = p.q0_mask
     nq = int(qmask.sum())
     res = yhat - p.y
     N = res.size
-    ptot = fi.size + nq
-    dof = max(N - ptot, 1)
+    dof = max(N - fi.size - nq, 1)
     sig2 = np.array([np.sum(res[..., c] ** 2) / max(dof * (1.0 / m), 1.0) for c in range(m)])
     sig2 = np.maximum(sig2, 1e-30)
     sd = 1.0 / np.sqrt(sig2)[None, None, :]
-    Jt = (jt[..., fi] * sd[..., None]).reshape(-1, fi.size)
-    Jq = np.zeros((E * K * m, E * n))
-    jqs = jq * sd[..., None]
-    for e in range(E):
-        Jq[e * K * m:(e + 1) * K * m, e * n:(e + 1) * n] = jqs[e].reshape(K * m, n)
-    # columns scaled by |θ| (relative parameters; 1 for q0): a conditioned decomposition
-    sc = np.concatenate([np.maximum(np.abs(theta[fi]), 1e-12), np.ones(nq)])
-    Js = np.hstack([Jt, Jq[:, qmask.reshape(-1)]]) * sc[None, :]
-    _, S, Vt = np.linalg.svd(Js, full_matrices=False)
-    smax = max(S.max(), 1e-300) if S.size else 1.0
-    keep = S > np.sqrt(rel_flat) * smax
-    Cs = (Vt[keep].T / S[keep] ** 2) @ Vt[keep]  # covariance of θ/|θ| (and q0)
-    C = Cs * np.outer(sc, sc)
-    Ct = C[: fi.size, : fi.size].copy()
-    # numerically flat directions (with their null space: rank < number of variables)
-    Vflat = np.vstack([Vt[~keep], _null_rows(Vt)])
-    share = np.sum(Vflat[:, : fi.size] ** 2, axis=0) if Vflat.size else np.zeros(fi.size)
-    flat_theta = share > 0.1
+    if variables is not None:
+        sc = np.asarray(variables.s_theta, float)[fi]
+    else:
+        a = np.abs(np.asarray(theta, float))
+        floor = 0.05 * np.median(a[a > 0]) if np.any(a > 0) else 1.0
+        sc = np.maximum(a, floor)[fi]
+    rows = []
+    for e in range(E):  # q0 of shift e enters only shift e's rows
+        Jte = (jt[e][..., fi] * sd[0, 0, :, None]).reshape(K * m, fi.size) * sc
+        Jqe = (jq[e][..., qmask[e]] * sd[0, 0, :, None]).reshape(K * m, -1)
+        if Jqe.shape[1]:
+            U, Sq, _ = np.linalg.svd(Jqe, full_matrices=False)
+            B = U[:, Sq > 1e-12 * max(Sq.max(), 1e-300)]
+            Jte = Jte - B @ (B.T @ Jte)
+        rows.append(Jte)
+    _, S, Vt = np.linalg.svd(np.vstack(rows), full_matrices=False)
+    keep = S > np.sqrt(rel_flat) * max(S.max() if S.size else 0.0, 1e-300)
+    Cs = (Vt[keep].T / S[keep] ** 2) @ Vt[keep]  # covariance of θ/s_θ, q0 marginalized
+    Ct = Cs * np.outer(sc, sc)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        dd = np.sqrt(np.abs(np.diag(Ct)))
+        corr = Ct / np.outer(dd, dd)
+    Vflat = np.vstack([Vt[~keep], _null_rows(Vt)])  # flat: small or no singular value
+    share = np.sum(Vflat ** 2, axis=0) if Vflat.size else np.zeros(fi.size)
+    flat_theta = np.flatnonzero(share > 0.1)
     names = [p.model.param_names[k] for k in fi]
-    poor = {names[j] for j in np.flatnonzero(flat_theta)}
+    poor = {names[j] for j in flat_theta}
     Ct[flat_theta, flat_theta] = np.inf  # unbounded CI along a flat direction
-    # information of θ with q0 marginalized, for the report (eigenvalues, |θ|-scaled)
-    Ctf = Cs[: fi.size, : fi.size]
-    wt = np.linalg.eigvalsh(np.linalg.pinv(Ctf, rcond=1e-14, hermitian=True)) if fi.size \
-        else np.zeros(0)
     sd_t = np.sqrt(np.maximum(np.diag(Ct), 0.0))
     for j in range(fi.size):
         if not np.isfinite(sd_t[j]) or 1.96 * sd_t[j] > abs(theta[fi[j]]):
             poor.add(names[j])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        dd = np.sqrt(np.abs(np.diag(C[: fi.size, : fi.size])))
-        corr = C[: fi.size, : fi.size] / np.outer(dd, dd)
-    flat = Vflat[:, : fi.size] if Vflat.size else np.zeros((0, fi.size))
+    info = np.sort(np.concatenate([S ** 2, np.zeros(max(fi.size - S.size, 0))]))
     return {"covariance": Ct, "correlation": corr,
             "noise_std": {c: float(np.sqrt(sig2[i])) for i, c in enumerate(p.measured)},
             "poorly_identifiable": [k for k in names if k in poor],
-            "flat_directions": int(np.sum(np.sum(flat ** 2, axis=1) > 0.1)),
-            "information_eigs": wt}
+            "flat_directions": int(np.sum(np.sum(Vflat ** 2, axis=1) > 0.1)) if Vflat.size
+            else 0,
+            "information_eigs": info}
 
 
 def _null_rows(Vt):

@@ -95,6 +95,10 @@ class IdentifyOptions:
                 and all(isinstance(k, str) for k in pc)):
             raise ConfigError("`profile_ci` must be true, false or a list of parameter "
                               f"names, got {pc!r}")
+        if pc and self.Rbar > 0:
+            raise ConfigError("`profile_ci` with `Rbar` > 0: the R̄ prior is centred on "
+                              "the start θ, which every profile refit would move; set "
+                              "Rbar = 0 or drop profile_ci")
         if self.substeps < 1:
             raise ConfigError(f"`substeps` must be >= 1, got {self.substeps}")
         if self.savgol_window < 5 or self.savgol_window % 2 == 0:

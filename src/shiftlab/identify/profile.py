@@ -40,26 +40,36 @@ def _constrained_fit(problem, theta, q0, k_index, max_iter):
 
 def _bound(problem, th_hat, q_hat, j, sign, sd, J_hat, s2, target, max_steps, rtol,
            max_iter, limit):
-    """θ_k where |τ| = target on one side; ±inf if τ stays below it out to ``limit``
-    linearized standard deviations.  Returns (bound, [(θ_k, τ), ...], converged)."""
+    """θ_k where |τ| = target on one side.
+
+    Returns (bound, [(distance, τ), ...], why): why None (found), "unbounded" (τ stays
+    below target out to ``limit`` linearized standard deviations: ±inf), "bound" (the
+    parameter's bound reached first), "invalid" (no displaced θ simulates), "lower" (a
+    refit beat the fit: it was not at a minimum; NaN), "steps" (``max_steps`` used up:
+    the nearest point)."""
+    edge = problem.lower[j] if sign < 0 else problem.upper[j]
+    room = abs(edge - th_hat[j])  # inf without a bound
     pts = [(0.0, 0.0)]  # (distance from θ̂_k, τ)
     th, q0 = th_hat, q_hat
-    d = target * sd
+    d = min(target * sd, room)
     for _ in range(max_steps):
         trial = th.copy()
         trial[j] = th_hat[j] + sign * d
         J, th_new, q_new = _constrained_fit(problem, trial, q0, j, max_iter)
         if not np.isfinite(J):
+            if len(pts) == 1 and d < 1e-6 * sd:
+                return np.nan, pts, "invalid"
             d = 0.5 * (d + pts[-1][0])  # simulation left its valid region: come back
             continue
         if 2.0 * (J_hat - J) / s2 > 0.05 * target ** 2:  # the fit was not at a minimum
-            pts.append((d, -np.inf))
-            return np.nan, pts, False
+            return np.nan, pts, "lower"
         tau = np.sqrt(max(2.0 * (J - J_hat), 0.0) / s2)
         pts.append((d, tau))
         th, q0 = th_new, q_new  # warm start of the next point
         if abs(tau - target) <= rtol * target:
-            return th_hat[j] + sign * d, pts, True
+            return th_hat[j] + sign * d, pts, None
+        if tau < target and d >= room:
+            return edge, pts, "bound"
         lo = max((p for p in pts if p[1] < target), key=lambda p: p[0])
         hi = [p for p in pts if p[1] > target]
         if hi:  # bracketed: secant between the nearest points on both sides
@@ -68,9 +78,40 @@ def _bound(problem, th_hat, q_hat, j, sign, sd, J_hat, s2, target, max_steps, rt
         else:  # τ ≈ c·d: scale up, at most 10× per step
             d = min(d * target / max(tau, 1e-12), 10.0 * d)
             if d > limit * sd:
-                return sign * np.inf, pts, True
-    best = min(pts[1:], key=lambda p: abs(p[1] - target), default=(np.inf, 0.0))
-    return th_hat[j] + sign * best[0], pts, False
+                return sign * np.inf, pts, "unbounded"
+            d = min(d, room)
+    if len(pts) == 1:
+        return np.nan, pts, "invalid"
+    best = min(pts[1:], key=lambda p: abs(p[1] - target))
+    return th_hat[j] + sign * best[0], pts, "steps"
+
+
+_WHY = {"lower": "a refit with {k} held reached a lower cost than the fit (J = {J:.6g}): "
+                 "the fit is not at a minimum (status {status}); fit to convergence first",
+        "invalid": "no fit with {k} displaced simulates inside the model's valid region",
+        "bound": "{k}'s bound was reached before the profile crossed t: the interval ends "
+                 "at the bound",
+        "steps": "{k}: max_steps refits did not reach |τ - t| <= rtol·t; the bound is the "
+                 "nearest point"}
+
+
+def profile_names(problem, names) -> list[str]:
+    """``names`` checked against the parameters a fit of ``problem`` estimates (free, and
+    for a canonical torque path not among its 6 fixed entries); ConfigError naming the
+    bad ones and the choices."""
+    from shiftlab.identify.canonical import CANONICAL_FIXED
+
+    model = problem.model
+    canonical = CANONICAL_FIXED if problem.torque_path == "canonical" else {}
+    free = [k for k, f in zip(model.param_names, problem.free, strict=True)
+            if f and k not in canonical]
+    bad = [k for k in names if k not in free]
+    if bad:
+        unknown = [k for k in bad if k not in model.param_names]
+        why = ("not parameters of " + model.name) if unknown else "not free in this fit"
+        raise ConfigError(f"profile_ci: {', '.join(bad)} {why}; choose from "
+                          f"{', '.join(free)}")
+    return list(names)
 
 
 def profile_ci(problem, result, names=None, level: float = 0.95, *, max_steps: int = 8,
@@ -80,10 +121,19 @@ def profile_ci(problem, result, names=None, level: float = 0.95, *, max_steps: i
     names: parameters (default: every free one).  level: confidence level.  A bound is
     found to |τ − t| ≤ rtol·t within ``max_steps`` constrained fits (each ≤ ``max_iter``
     Gauss-Newton steps); ±inf when τ stays below t out to ``limit`` linearized standard
-    deviations.  Returns name -> {"ci": (lo, hi), "linearized": (lo, hi), "points":
-    [[θ_k, τ], ...], "converged": bool}, plus "message" (and NaN bounds) when a refit
-    found a cost lower than the fit's by more than 5 % of the bound's τ² (the fit had not
-    converged; smaller decreases count as τ = 0).
+    deviations (``unbounded``; in JSON an infinite bound is null, like a NaN one).  A
+    held parameter stays within its bounds.  Returns name -> {"ci": (lo, hi),
+    "linearized": (lo, hi), "points": [[θ_k, τ], ...], "converged": bool, "unbounded":
+    [bool, bool]}, plus "message" when a bound is not a crossing of t: NaN when a refit
+    beat the fit by more than 5 % of t² in τ² (it was not at a minimum; smaller decreases
+    count as τ = 0) or nothing displaced simulates, the bound or the nearest point
+    otherwise.
+
+    The profile uses the fit's own cost (weights Q) with one estimated variance factor
+    s²; the linearized CI whitens each channel by its own estimated noise σ̂_c.  They
+    agree for a quadratic cost when Q ∝ 1/σ_c²; with ``weighting = "variance"`` (Q =
+    1/variance of each signal) that holds only roughly, so part of a difference between
+    the two can be weighting, not curvature.
     """
     from scipy import stats
 
@@ -92,7 +142,7 @@ def profile_ci(problem, result, names=None, level: float = 0.95, *, max_steps: i
     bad = [k for k in names if k not in result.free]
     if bad:
         raise ConfigError(f"profile_ci: {', '.join(bad)} not free in this fit; choose from "
-                          f"{', '.join(result.free)}")
+                          f"{', '.join(result.free)}")  # (profile_names checks before a fit)
     if np.any(np.asarray(problem.Rbar) != 0) and (problem.theta_ref is None
                                                  or np.ndim(problem.Rbar) == 0):
         raise ConfigError("profile_ci: this fit's R̄ prior is centred on (or scaled by) "
@@ -116,19 +166,23 @@ def profile_ci(problem, result, names=None, level: float = 0.95, *, max_steps: i
         sd = result.std.get(k, np.nan)
         if not np.isfinite(sd) or sd <= 0:
             sd = 0.1 * max(abs(th_hat[j]), 1e-6)
-        sides, pts, ok = [], [], True
+        sides, pts, whys = [], [], []
         for sign in (-1.0, 1.0):
-            b, p, conv = _bound(base, th_hat, q_hat, j, sign, sd, J_hat, s2, target,
-                                max_steps, rtol, max_iter, limit)
+            b, p, why = _bound(base, th_hat, q_hat, j, sign, sd, J_hat, s2, target,
+                               max_steps, rtol, max_iter, limit)
             sides.append(float(b))
-            pts += [[float(th_hat[j] + sign * d), float(sign * t)] for d, t in p[1:]
-                    if np.isfinite(t)]
-            ok &= conv
+            whys.append(why)
+            pts += [[float(th_hat[j] + sign * d), float(sign * t)] for d, t in p[1:]]
         entry = {"ci": (sides[0], sides[1]), "linearized": tuple(result.ci.get(k, ())),
-                 "points": sorted(pts), "converged": bool(ok)}
-        if np.isnan(sides).any():
-            entry["message"] = (f"a refit with {k} held reached a lower cost than the fit "
-                                f"(J = {J_hat:.6g}): the fit is not at a minimum "
-                                f"(status {result.status}); fit to convergence first")
+                 "points": sorted(pts), "converged": all(w in (None, "unbounded")
+                                                         for w in whys),
+                 "unbounded": [w == "unbounded" for w in whys]}
+        msgs = [_WHY[w].format(k=k, J=J_hat, status=result.status) for w in dict.fromkeys(whys)
+                if w in _WHY]
+        if not result.success:
+            msgs.append(f"the fit stopped with status {result.status}, not at a converged "
+                        "minimum: the profile is approximate")
+        if msgs:
+            entry["message"] = "; ".join(msgs)
         out[k] = entry
     return out
