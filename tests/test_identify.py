@@ -292,3 +292,26 @@ def test_nuisance_training_gains_normalized_and_tracked():
     ratio = gains / np.exp(np.mean(np.log(gains)))  # truth, normalized the same way
     np.testing.assert_allclose(g, ratio, rtol=2e-3)
     assert set(r.nuisance["train"]) == {e.name for e in exps}
+
+
+def test_residual_form_is_the_cost_and_its_gradient():
+    """Gauss-Newton takes J and its gradient as ½‖r‖² and Jᵀr of the weighted residuals
+    (no adjoint program): they equal the cost and adjoint gradient (data, per-shift gain
+    prior, stability penalty, R0 and R̄ terms) to rounding."""
+    from shiftlab import plant
+    from shiftlab.identify.fit import Variables
+    from shiftlab.models import Combined
+
+    shifts = plant.ensemble(3, seed=0)
+    for model in (Combined(), TorqueConverter()):
+        prob = IdentificationProblem(model, shifts, R0=0.5)
+        th0 = model.nominal_theta()
+        q0 = prob.initial_states(th0)
+        Rbar = np.diag(1e-2 / np.maximum(np.abs(th0), 1e-3) ** 2)
+        v = Variables(prob, th0, q0, prob.cost(theta_ref=1.1 * th0, Rbar=Rbar))
+        assert v.stability is not None or model.name != "combined"
+        z = v.pack(th0, q0) + 0.01 * np.random.default_rng(0).standard_normal(v.size)
+        f, g = v.fun_grad(z)
+        f2, g2 = v.residual_fun_grad(z)
+        assert abs(f2 - f) <= 1e-13 * abs(f)
+        np.testing.assert_allclose(g2, g, rtol=0, atol=1e-12 * np.abs(g).max())

@@ -93,8 +93,26 @@ class Variables:
         return J + Jp, np.concatenate([gt[self.fi] * self.s_theta[self.fi],
                                        (gq * Q0_SCALE)[self.qmask] + gp])
 
+    def residual_fun_grad(self, z):
+        """(½‖r‖², Jᵀr): the same J and gradient as :meth:`fun_grad` (to rounding, tested)
+        from the residuals' forward-mode Jacobian, which Gauss-Newton computes anyway: it
+        then needs no adjoint program (one compile less, one solve less per iteration).
+        The residuals of the last z are kept, so the next step reuses them."""
+        r, Jr = self.residuals(z)
+        return 0.5 * float(r @ r), Jr.T @ r
+
     def residuals(self, z):
-        """Weighted residual vector r (½‖r‖² = J) and its Jacobian wrt z."""
+        """Weighted residual vector r (½‖r‖² = J) and its Jacobian wrt z (the last z's
+        are kept: Gauss-Newton asks for them twice)."""
+        z = np.asarray(z, float)
+        last = getattr(self, "_last_residuals", None)
+        if last is not None and np.array_equal(last[0], z):
+            return last[1], last[2]
+        r, Jr = self._residuals(z)
+        self._last_residuals = (z.copy(), r, Jr)
+        return r, Jr
+
+    def _residuals(self, z):
         p = self.problem
         th, q0 = self.unpack(z)
         yhat, jt, jq = output_jacobian(p, th, q0)
@@ -209,16 +227,19 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
     cost = problem.cost(theta_ref=ref, Rbar=Rbar)
     v = Variables(problem, th0, q0s, cost)
     z0 = v.pack(th0, q0s)
+    # Gauss-Newton's gradient is Jᵀr from the Jacobian it forms anyway; the line-search
+    # optimizers use the adjoint
+    fun_grad = v.residual_fun_grad if isinstance(optimizer, GaussNewton) else v.fun_grad
     t0 = time.perf_counter()
-    J0 = v.fun_grad(z0)[0]  # compiles forward + adjoint once
+    J0 = fun_grad(z0)[0]  # compiles the forward and the gradient's program once
     timings["jit_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    res: OptimizeResult = optimizer.minimize(v.fun, v.fun_grad, z0, bounds=v.bounds(),
+    res: OptimizeResult = optimizer.minimize(v.fun, fun_grad, z0, bounds=v.bounds(),
                                              callback=callback, residuals=v.residuals)
     hist_c, hist_g = list(res.cost_history), list(res.grad_norm_history)
     if polish and res.status != Status.INVALID_START and not isinstance(optimizer, GaussNewton):
         r2 = GaussNewton(max_iter=30, gtol=getattr(optimizer, "gtol", 1e-9)).minimize(
-            v.fun, v.fun_grad, res.x, bounds=v.bounds(), residuals=v.residuals)
+            v.fun, v.residual_fun_grad, res.x, bounds=v.bounds(), residuals=v.residuals)
         if np.isfinite(r2.fun) and r2.fun <= res.fun:
             hist_c += r2.cost_history[1:]
             hist_g += r2.grad_norm_history[1:]
