@@ -119,6 +119,41 @@ def linear_blocks(model, states, inputs, blocks=None) -> list[list[int]]:
     return out
 
 
+_PENALTY_PROGRAMS: dict = {}
+
+
+def _penalty_programs(model, blocks, margin, rate_scale, eps):
+    """Jitted (conditions, residuals, (residuals, Jacobian)) of (θ, states, inputs, √w/N)
+    for one model, block set, margin and scale: a new penalty of the same kind (the
+    equation-error start's inner fit builds one per fit) reuses the compiled programs."""
+
+    def conditions(theta, states, inputs):  # (N, n_conditions)
+        def one(q, u):
+            A = jax.jacfwd(model.rhs)(q, theta, u)
+            cs = []
+            for b in blocks:
+                Ab = A[jnp.ix_(jnp.array(b), jnp.array(b))]
+                cs.append(hurwitz_conditions((Ab + margin * jnp.eye(len(b))) / rate_scale))
+            return jnp.concatenate(cs)
+
+        return jax.vmap(one)(states, inputs)
+
+    def residuals(theta, states, inputs, sw):
+        return (sw * jnp.maximum(eps - conditions(theta, states, inputs), 0.0)).reshape(-1)
+
+    def with_aux(theta, states, inputs, sw):
+        r = residuals(theta, states, inputs, sw)
+        return r, r
+
+    jac = jax.jacfwd(with_aux, has_aux=True)
+
+    def res_and_jac(theta, states, inputs, sw):
+        Jr, r = jac(theta, states, inputs, sw)
+        return r, Jr
+
+    return jax.jit(conditions), jax.jit(residuals), jax.jit(res_and_jac)
+
+
 class StabilityPenalty:
     """½·w/N·Σ (ε − c)₊² over the Hurwitz conditions c of the Jacobian blocks at points.
 
@@ -138,36 +173,23 @@ class StabilityPenalty:
         self.rate_scale, self.epsilon = float(rate_scale), float(epsilon)
         self.blocks = model_blocks(model) if blocks is None else [list(b) for b in blocks]
         n_pts = self.states.shape[0]
-        blocks, margin, w = self.blocks, self.margin, self.rate_scale
-        eps, sw = self.epsilon, np.sqrt(self.weight / max(n_pts, 1))
-
-        def conditions(theta):  # (N, n_conditions)
-            def one(q, u):
-                A = jax.jacfwd(model.rhs)(q, theta, u)
-                cs = []
-                for b in blocks:
-                    Ab = A[jnp.ix_(jnp.array(b), jnp.array(b))]
-                    cs.append(hurwitz_conditions((Ab + margin * jnp.eye(len(b))) / w))
-                return jnp.concatenate(cs)
-
-            return jax.vmap(one)(self.states, self.inputs)
-
-        def residuals(theta):
-            return (sw * jnp.maximum(eps - conditions(theta), 0.0)).reshape(-1)
-
-        self._conditions = jax.jit(conditions)
-        self._res = jax.jit(residuals)
-        self._res_jac = jax.jit(jax.jacfwd(residuals))
-
+        self._sw = float(np.sqrt(self.weight / max(n_pts, 1)))
+        key = (model, tuple(tuple(b) for b in self.blocks), self.margin, self.rate_scale,
+               self.epsilon)
+        if key not in _PENALTY_PROGRAMS:  # shared by every penalty of this shape
+            _PENALTY_PROGRAMS[key] = _penalty_programs(*key)
+        self._conditions, self._res, self._res_and_jac = _PENALTY_PROGRAMS[key]
         self._point_jac = point_jacobians(model)
 
     def residuals(self, theta):
         """(r, ∂r/∂θ): residual rows (½‖r‖² is the penalty) and their Jacobian."""
         th = jnp.asarray(theta, jnp.float64)
-        return np.asarray(self._res(th)), np.asarray(self._res_jac(th))
+        r, Jr = self._res_and_jac(th, self.states, self.inputs, self._sw)
+        return np.asarray(r), np.asarray(Jr)
 
     def value(self, theta) -> float:
-        r = np.asarray(self._res(jnp.asarray(theta, jnp.float64)))
+        th = jnp.asarray(theta, jnp.float64)
+        r = np.asarray(self._res(th, self.states, self.inputs, self._sw))
         return 0.5 * float(r @ r)
 
     def value_and_grad(self, theta):
