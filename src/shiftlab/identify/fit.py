@@ -448,21 +448,27 @@ def evaluate(model, theta, experiments, measured=None, scales=None, substeps: in
 
 def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables=None,
                             rel_flat: float = 1e-24) -> dict:
-    """Parameter covariance (JᵀJ)⁻¹ of per-channel standardized residuals.
+    """Parameter covariance of the fitted θ (the fit's weighted least squares).
 
     Noise variance per channel σ²_c = Σ r²/(N_c − p·N_c/N) from the fit residuals.  The
-    shifts' free q0 are nuisance parameters, marginalized: each shift's rows are
-    projected off its own q0 columns, J⊥ = (I − P_q) J_θ, so that J⊥ᵀJ⊥ is the Schur
-    complement and its inverse the θ block of the full inverse.  J⊥ (columns scaled by
-    the fit's θ scale, ``variables.s_theta``, else max(|θ|, 5 % of the median)) is
-    decomposed by SVD, never through the normal matrix: that squares the condition
-    number, and on the canonical torque path (information eigenvalues down to 1e-15 of
-    the largest) it made CIs up to 40× too narrow (tests/test_canonical.py).  Directions
-    whose information eigenvalue (singular value²) is below ``rel_flat`` of the largest
+    fit weights its residuals by √(w_k Q_c) (trapezoid × channel weight), which need not
+    be 1/σ_c (``weighting = "variance"`` uses the signals' variances), so the covariance
+    is the sandwich (JᵀWJ)⁻¹ JᵀWΣWJ (JᵀWJ)⁻¹; it is (JᵀΣ⁻¹J)⁻¹ when W ∝ Σ⁻¹.  The
+    shifts' free q0 are nuisance parameters, marginalized: each shift's weighted rows are
+    projected off its own q0 columns, J⊥ = (I − P_q) W^½ J_θ (the Schur complement).
+    J⊥ (columns scaled by the fit's θ scale, ``variables.s_theta``, else max(|θ|, 5 % of
+    the median)) is decomposed by SVD, never through the normal matrix: that squares the
+    condition number, and on the canonical torque path (information eigenvalues down to
+    1e-15 of the largest) it made CIs up to 40× too narrow (tests/test_canonical.py).
+    Directions whose eigenvalue (singular value²) is below ``rel_flat`` of the largest
     are flat: a θ with a share > 0.1 of one gets an infinite variance.  Poorly
-    identifiable: 95 % CI half-width > |θ| or such a share.  The gain, stability and R̄
-    prior rows are left out (a covariance of the data alone).
+    identifiable: 95 % CI half-width > |θ| or such a share.  ``information_eigs``: the
+    singular values² of J⊥ over the weighted residuals' variance (the Fisher information
+    of θ/s_θ when W ∝ Σ⁻¹).  The gain, stability and R̄ prior rows are left out (a
+    covariance of the data alone).
     """
+    from shiftlab.adjoint.terms import trapezoid_weights
+
     p = problem
     yhat, jt, jq = output_jacobian(p, theta, q0)
     E, K, m = p.y.shape
@@ -474,7 +480,10 @@ def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables
     dof = max(N - fi.size - nq, 1)
     sig2 = np.array([np.sum(res[..., c] ** 2) / max(dof * (1.0 / m), 1.0) for c in range(m)])
     sig2 = np.maximum(sig2, 1e-30)
-    sd = 1.0 / np.sqrt(sig2)[None, None, :]
+    w = (np.asarray(variables.cost.data.w, float) if variables is not None
+         else np.asarray(trapezoid_weights(p.t), float))
+    ww = np.sqrt(w)[:, None] * np.sqrt(np.diag(p.Q))[None, :]  # (K, m) row weights
+    var_rows = np.tile((ww ** 2 * sig2[None, :]).reshape(-1), E)  # var of weighted rows
     if variables is not None:
         sc = np.asarray(variables.s_theta, float)[fi]
     else:
@@ -483,16 +492,18 @@ def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables
         sc = np.maximum(a, floor)[fi]
     rows = []
     for e in range(E):  # q0 of shift e enters only shift e's rows
-        Jte = (jt[e][..., fi] * sd[0, 0, :, None]).reshape(K * m, fi.size) * sc
-        Jqe = (jq[e][..., qmask[e]] * sd[0, 0, :, None]).reshape(K * m, -1)
+        Jte = (jt[e][..., fi] * ww[..., None]).reshape(K * m, fi.size) * sc
+        Jqe = (jq[e][..., qmask[e]] * ww[..., None]).reshape(K * m, -1)
         if Jqe.shape[1]:
             U, Sq, _ = np.linalg.svd(Jqe, full_matrices=False)
             B = U[:, Sq > 1e-12 * max(Sq.max(), 1e-300)]
             Jte = Jte - B @ (B.T @ Jte)
         rows.append(Jte)
-    _, S, Vt = np.linalg.svd(np.vstack(rows), full_matrices=False)
+    U, S, Vt = np.linalg.svd(np.vstack(rows), full_matrices=False)
     keep = S > np.sqrt(rel_flat) * max(S.max() if S.size else 0.0, 1e-300)
-    Cs = (Vt[keep].T / S[keep] ** 2) @ Vt[keep]  # covariance of θ/s_θ, q0 marginalized
+    Uk, Sk, Vk = U[:, keep], S[keep], Vt[keep]
+    meat = (Uk * var_rows[:, None]).T @ Uk  # Uᵀ Σ_W U
+    Cs = (Vk.T / Sk) @ meat @ (Vk / Sk[:, None])  # covariance of θ/s_θ, q0 marginalized
     Ct = Cs * np.outer(sc, sc)
     with np.errstate(invalid="ignore", divide="ignore"):
         dd = np.sqrt(np.abs(np.diag(Ct)))
@@ -507,7 +518,8 @@ def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables
     for j in range(fi.size):
         if not np.isfinite(sd_t[j]) or 1.96 * sd_t[j] > abs(theta[fi[j]]):
             poor.add(names[j])
-    info = np.sort(np.concatenate([S ** 2, np.zeros(max(fi.size - S.size, 0))]))
+    s2w = float(np.sum((res * ww[None]) ** 2) / dof)
+    info = np.sort(np.concatenate([S ** 2, np.zeros(max(fi.size - S.size, 0))])) / s2w
     return {"covariance": Ct, "correlation": corr,
             "noise_std": {c: float(np.sqrt(sig2[i])) for i, c in enumerate(p.measured)},
             "poorly_identifiable": [k for k in names if k in poor],
