@@ -130,10 +130,10 @@ def profile_ci(problem, result, names=None, level: float = 0.95, *, max_steps: i
     otherwise.
 
     The profile uses the fit's own cost (weights Q) with one estimated variance factor
-    s²; the linearized CI whitens each channel by its own estimated noise σ̂_c.  They
-    agree for a quadratic cost when Q ∝ 1/σ_c²; with ``weighting = "variance"`` (Q =
-    1/variance of each signal) that holds only roughly, so part of a difference between
-    the two can be weighting, not curvature.
+    s², so it takes Q as the inverse noise variances up to that factor; the linearized
+    CI (a sandwich covariance with per-channel noise) does not.  With ``weighting =
+    "variance"`` (Q = 1/variance of each signal) that holds only roughly, so part of a
+    difference between the two can be weighting, not curvature.
     """
     from scipy import stats
 
