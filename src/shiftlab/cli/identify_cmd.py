@@ -95,21 +95,33 @@ def _print_summary(res, out):
         t.add_row(split, Path(shift).name, ch, f"{f:.1f}", f"{r:.3g} {unit}")
     console.print(t)
     if res.profile_ci:
+        from rich.markup import escape
+
         pt = Table(title="95 % confidence intervals: Gauss-Newton (linearized) and profile "
                          "likelihood")
         for c in ("parameter", "value", "linearized", "profile"):
             pt.add_column(c, justify="left" if c == "parameter" else "right")
         for k, v in res.profile_ci.items():
             lin = v["linearized"]
-            lo, hi = v["ci"]
-            prof = ("the fit is not at a minimum" if "message" in v
-                    else f"[{lo:.4g}, {hi:.4g}]" + ("" if v["converged"] else " (approx.)"))
+            why = v.get("why", [None, None])
+            ends = [_profile_end(b, w) for b, w in zip(v["ci"], why, strict=True)]
+            prof = escape(f"[{ends[0]}, {ends[1]}]")  # brackets are not rich markup
             pt.add_row(k, f"{res.theta[k]:.4g}",
-                       f"[{lin[0]:.4g}, {lin[1]:.4g}]" if len(lin) == 2 else "-", prof)
+                       escape(f"[{lin[0]:.4g}, {lin[1]:.4g}]") if len(lin) == 2 else "-",
+                       prof)
         console.print(pt)
     for w in res.warnings:  # poorly identifiable parameters, unstable model, ...
         console.print(f"[yellow]warning:[/] {w}")
     console.print(f"wrote {Path(out) / 'result.json'}")
+
+
+def _profile_end(bound, why) -> str:
+    """One end of a profile interval for the summary table."""
+    label = {"lower": "not at a minimum", "invalid": "no valid refit"}
+    if why in label:
+        return label[why]
+    text = f"{bound:.4g}"
+    return text + {"bound": " (bound)", "steps": " (approx.)"}.get(why, "")
 
 
 def register(app):

@@ -124,10 +124,11 @@ def profile_ci(problem, result, names=None, level: float = 0.95, *, max_steps: i
     deviations (``unbounded``; in JSON an infinite bound is null, like a NaN one).  A
     held parameter stays within its bounds.  Returns name -> {"ci": (lo, hi),
     "linearized": (lo, hi), "points": [[θ_k, τ], ...], "converged": bool, "unbounded":
-    [bool, bool]}, plus "message" when a bound is not a crossing of t: NaN when a refit
-    beat the fit by more than 5 % of t² in τ² (it was not at a minimum; smaller decreases
-    count as τ = 0) or nothing displaced simulates, the bound or the nearest point
-    otherwise.
+    [bool, bool], "why": [lower side, upper side]: None or unbounded / bound / invalid /
+    lower / steps (see ``_bound``)}, plus "message" when a bound is not a crossing of
+    t: NaN when a refit beat the fit by more than 5 % of t² in τ² (it was not at a
+    minimum; smaller decreases count as τ = 0) or nothing displaced simulates, the bound
+    or the nearest point otherwise.
 
     The profile uses the fit's own cost (weights Q) with one estimated variance factor
     s², so it takes Q as the inverse noise variances up to that factor; the linearized
@@ -176,7 +177,8 @@ def profile_ci(problem, result, names=None, level: float = 0.95, *, max_steps: i
         entry = {"ci": (sides[0], sides[1]), "linearized": tuple(result.ci.get(k, ())),
                  "points": sorted(pts), "converged": all(w in (None, "unbounded")
                                                          for w in whys),
-                 "unbounded": [w == "unbounded" for w in whys]}
+                 "unbounded": [w == "unbounded" for w in whys],
+                 "why": whys}  # per side: None (found), or what ended the search
         msgs = [_WHY[w].format(k=k, J=J_hat, status=result.status) for w in dict.fromkeys(whys)
                 if w in _WHY]
         if not result.success:
