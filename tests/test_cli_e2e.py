@@ -161,3 +161,24 @@ def test_identify_profile_ci_through_the_cli(tmp_path):
     cfg.write_text('[identify]\nRbar = 0.1\nprofile_ci = true\n')
     r = run("identify", "--train", *files, "--out", tmp_path / "z", "--config", cfg, ok=False)
     assert r.exit_code != 0 and "Rbar" in r.output and "Traceback" not in r.output
+
+
+def test_summary_keeps_bracketed_text(tmp_path):
+    """Rich reads "[...]" as markup: file names and warnings such as "... in [identify]"
+    must reach the terminal whole."""
+    from shiftlab.cli.common import console
+    from shiftlab.cli.identify_cmd import _print_summary
+    from shiftlab.identify import FitResult
+
+    m = {"fit": 90.0, "rmse": 3.0, "unit": "rpm"}
+    res = FitResult(model="torque-converter", param_names=["theta1"], theta={"theta1": 1.0},
+                    free=["theta1"], state_names=[], measured=["engine_speed"], q0={},
+                    cost=1.0, cost_start=2.0, grad_norm=0.0, iterations=1, nfev=1,
+                    status="converged", message="", optimizer="gauss-newton", scales={},
+                    fit={}, metrics={"train": {"[run 1].csv": {"engine_speed": m}}},
+                    warnings=["set `init` in [identify]"])
+    with console.capture() as cap:
+        _print_summary(res, tmp_path / "[out]")
+    text = cap.get()
+    for part in ("[run 1].csv", "in [identify]", "[out]"):
+        assert part in text, (part, text)

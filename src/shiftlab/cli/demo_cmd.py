@@ -21,6 +21,7 @@ def demo(
     import time
 
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     from shiftlab.config import load_config
@@ -39,19 +40,19 @@ def demo(
         def flush():  # the steps' warnings as one clean line each, not Python's format
             nonlocal shown
             for w in caught[shown:]:
-                console.log(f"[yellow]warning:[/] {w.message}")
+                console.log(f"[yellow]warning:[/] {escape(str(w.message))}")
             shown = len(caught)
 
         def step(name):
             flush()
-            console.log(f"[bold]{name}[/] ...")
+            console.log(f"[bold]{escape(name)}[/] ...")
             status.update(name)
 
         summary = run_demo(out, cfg, step)
         flush()
 
     def human():
-        t = Table(title=f"shiftlab demo ({time.perf_counter() - t0:.0f} s) -> {out}")
+        t = Table(title=escape(f"shiftlab demo ({time.perf_counter() - t0:.0f} s) -> {out}"))
         t.add_column("step")
         t.add_column("s", justify="right")
         for k, v in summary["timings_s"].items():

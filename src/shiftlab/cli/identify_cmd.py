@@ -81,22 +81,24 @@ def identify(
 
 
 def _print_summary(res, out):
+    """Tables and warnings; every text not ours is escaped (rich reads "[...]" as
+    markup: a file name or a message with "[identify]" in it would lose that part)."""
+    from rich.markup import escape
     from rich.table import Table
 
     from shiftlab.cli.common import console
 
-    t = Table(title=f"{res.model}: {res.status} after {res.iterations} iterations, "
-                    f"J {res.cost_start:.4g} -> {res.cost:.4g}")
+    t = Table(title=escape(f"{res.model}: {res.status} after {res.iterations} iterations, "
+                           f"J {res.cost_start:.4g} -> {res.cost:.4g}"))
     for c in ("split", "shift", "channel", "fit %", "RMSE"):
         t.add_column(c, justify="right" if c in ("fit %", "RMSE") else "left")
     from shiftlab.identify.api import summary_rows
 
     for split, shift, ch, f, r, unit in summary_rows(res):
-        t.add_row(split, Path(shift).name, ch, f"{f:.1f}", f"{r:.3g} {unit}")
+        t.add_row(split, escape(Path(shift).name), escape(ch), f"{f:.1f}",
+                  escape(f"{r:.3g} {unit}"))
     console.print(t)
     if res.profile_ci:
-        from rich.markup import escape
-
         pt = Table(title="95 % confidence intervals: Gauss-Newton (linearized) and profile "
                          "likelihood")
         for c in ("parameter", "value", "linearized", "profile"):
@@ -105,14 +107,14 @@ def _print_summary(res, out):
             lin = v["linearized"]
             why = v.get("why", [None, None])
             ends = [_profile_end(b, w) for b, w in zip(v["ci"], why, strict=True)]
-            prof = escape(f"[{ends[0]}, {ends[1]}]")  # brackets are not rich markup
-            pt.add_row(k, f"{res.theta[k]:.4g}",
+            prof = escape(f"[{ends[0]}, {ends[1]}]")
+            pt.add_row(escape(k), f"{res.theta[k]:.4g}",
                        escape(f"[{lin[0]:.4g}, {lin[1]:.4g}]") if len(lin) == 2 else "-",
                        prof)
         console.print(pt)
     for w in res.warnings:  # poorly identifiable parameters, unstable model, ...
-        console.print(f"[yellow]warning:[/] {w}")
-    console.print(f"wrote {Path(out) / 'result.json'}")
+        console.print(f"[yellow]warning:[/] {escape(w)}")
+    console.print(f"wrote {escape(str(Path(out) / 'result.json'))}")
 
 
 def _profile_end(bound, why) -> str:
