@@ -303,8 +303,11 @@ def test_residual_form_is_the_cost_and_its_gradient():
     from shiftlab.models import Combined
 
     shifts = plant.ensemble(3, seed=0)
-    for model in (Combined(), TorqueConverter()):
-        prob = IdentificationProblem(model, shifts, R0=0.5)
+    tc = TorqueConverter()
+    cases = [(Combined(), {}), (tc, {}), (tc, {"Q": np.array([[1.0, 0.5], [0.5, 1.0]])}),
+             (tc, {"estimate_q0": "all"})]
+    for model, kw in cases:
+        prob = IdentificationProblem(model, shifts, R0=0.5, **kw)
         th0 = model.nominal_theta()
         q0 = prob.initial_states(th0)
         Rbar = np.diag(1e-2 / np.maximum(np.abs(th0), 1e-3) ** 2)
@@ -313,5 +316,14 @@ def test_residual_form_is_the_cost_and_its_gradient():
         z = v.pack(th0, q0) + 0.01 * np.random.default_rng(0).standard_normal(v.size)
         f, g = v.fun_grad(z)
         f2, g2 = v.residual_fun_grad(z)
-        assert abs(f2 - f) <= 1e-13 * abs(f)
+        r, _ = v.residuals(z)
+        assert abs(f2 - f) <= 1e-13 * abs(f) and abs(0.5 * r @ r - f) <= 1e-13 * abs(f)
         np.testing.assert_allclose(g2, g, rtol=0, atol=1e-12 * np.abs(g).max())
+    # outside the valid region (turbine speed < 0 at the start): refused as the cost is
+    prob = IdentificationProblem(tc, shifts, estimate_q0="none", nuisance=())
+    q0 = prob.initial_states(tc.nominal_theta())
+    q0[:, 1] = -0.05
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = fit(prob, theta0=tc.nominal_theta(), q0=q0, covariance=False)
+    assert r.status == "invalid_start" and not np.isfinite(r.cost)

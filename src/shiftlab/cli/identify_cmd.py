@@ -123,7 +123,8 @@ def _profile_end(bound, why) -> str:
     if why in label:
         return label[why]
     text = f"{bound:.4g}"
-    return text + {"bound": " (bound)", "steps": " (approx.)"}.get(why, "")
+    return text + {"bound": " (bound)", "steps": " (approx.)",
+                   "unbounded": " (unbounded)"}.get(why, "")
 
 
 def register(app):

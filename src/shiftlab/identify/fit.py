@@ -94,12 +94,16 @@ class Variables:
                                        (gq * Q0_SCALE)[self.qmask] + gp])
 
     def residual_fun_grad(self, z):
-        """(½‖r‖², Jᵀr): the same J and gradient as :meth:`fun_grad` (to rounding, tested)
-        from the residuals' forward-mode Jacobian, which Gauss-Newton computes anyway: it
-        then needs no adjoint program (one compile less, one solve less per iteration).
-        The residuals of the last z are kept, so the next step reuses them."""
+        """(J, Jᵀr): J from :meth:`fun` (inf outside the model's valid region or for a
+        gain ≤ 0) and the gradient as Jᵀr of the residuals' forward-mode Jacobian, which
+        Gauss-Newton computes anyway (equal to :meth:`fun_grad`'s to rounding, tested): it
+        needs no adjoint program (one compile less, one solve less per iteration).  The
+        residuals of the last z are kept, so the next step reuses them."""
+        f = self.fun(z)
+        if not np.isfinite(f):
+            return np.inf, np.full(self.size, np.nan)
         r, Jr = self.residuals(z)
-        return 0.5 * float(r @ r), Jr.T @ r
+        return float(f), Jr.T @ r
 
     def residuals(self, z):
         """Weighted residual vector r (½‖r‖² = J) and its Jacobian wrt z (the last z's
@@ -116,15 +120,15 @@ class Variables:
         p = self.problem
         th, q0 = self.unpack(z)
         yhat, jt, jq = output_jacobian(p, th, q0)
-        w = np.asarray(self.cost.data.w)  # (K,)
-        Qd = np.diag(p.Q)
-        sw = np.sqrt(w)[None, :, None] * np.sqrt(Qd)[None, None, :]
-        r = (sw * (yhat - p.y)).reshape(-1)
+        sw = np.sqrt(np.asarray(self.cost.data.w))[None, :, None]  # (1, K, 1)
+        Lq = psd_factor(self.cost.data.Q)  # Q = Lq Lqᵀ: rows √w_k Lqᵀ(ŷ_k − y_k)
+        r = (sw * ((yhat - p.y) @ Lq)).reshape(-1)
         E, K, m = p.y.shape
         n = p.model.n_states
-        Jt = (sw[..., None] * jt[..., self.fi] * self.s_theta[self.fi]).reshape(-1, self.fi.size)
+        jtL = np.einsum("ekmp,mj->ekjp", jt[..., self.fi], Lq)
+        Jt = (sw[..., None] * jtL * self.s_theta[self.fi]).reshape(-1, self.fi.size)
         Jq = np.zeros((E * K * m, E * n))
-        jqs = sw[..., None] * jq * Q0_SCALE  # (E,K,m,n)
+        jqs = sw[..., None] * np.einsum("ekmn,mj->ekjn", jq, Lq) * Q0_SCALE  # (E,K,m,n)
         for e in range(E):
             Jq[e * K * m:(e + 1) * K * m, e * n:(e + 1) * n] = jqs[e].reshape(K * m, n)
         Jr = np.hstack([Jt, Jq[:, self.qmask.reshape(-1)]])
@@ -145,7 +149,7 @@ class Variables:
             rows_J.append(Jsz)
         Rbar = np.asarray(self.cost.data.Rbar)
         if np.any(Rbar):
-            L = np.linalg.cholesky(Rbar + 1e-300 * np.eye(Rbar.shape[0]))
+            L = psd_factor(Rbar)
             ref = np.asarray(self.cost.data.theta_ref)
             rows_r.append(L.T @ (th - ref))
             Jp = np.zeros((Rbar.shape[0], Jr.shape[1]))
@@ -153,7 +157,7 @@ class Variables:
             rows_J.append(Jp)
         R0 = np.asarray(self.cost.data.R0)
         if np.any(R0):
-            L0 = np.linalg.cholesky(R0)
+            L0 = psd_factor(R0)
             idx = p.meas_idx
             y0 = np.asarray(self.cost.data.y0)
             for e in range(E):
@@ -163,6 +167,18 @@ class Variables:
                 rows_J.append(np.hstack([np.zeros((len(idx), self.fi.size)),
                                          Je.reshape(len(idx), -1)[:, self.qmask.reshape(-1)]]))
         return np.concatenate(rows_r), np.vstack(rows_J)
+
+
+def psd_factor(M) -> np.ndarray:
+    """L with M = L Lᵀ for a symmetric positive semi-definite weight (a channel weighted
+    0, a singular R0): sqrt of a diagonal, else from eigh with eigenvalues clipped at 0
+    (Cholesky refuses singular weights)."""
+    M = np.atleast_2d(np.asarray(M, float))
+    d = np.diag(M)
+    if np.array_equal(M, np.diag(d)):
+        return np.diag(np.sqrt(np.maximum(d, 0.0)))
+    lam, V = np.linalg.eigh(0.5 * (M + M.T))
+    return V * np.sqrt(np.maximum(lam, 0.0))
 
 
 def start_point(problem: IdentificationProblem, init: str = "equation-error", theta0=None):
@@ -482,8 +498,9 @@ def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables
     sig2 = np.maximum(sig2, 1e-30)
     w = (np.asarray(variables.cost.data.w, float) if variables is not None
          else np.asarray(trapezoid_weights(p.t), float))
-    ww = np.sqrt(w)[:, None] * np.sqrt(np.diag(p.Q))[None, :]  # (K, m) row weights
-    var_rows = np.tile((ww ** 2 * sig2[None, :]).reshape(-1), E)  # var of weighted rows
+    Lq = psd_factor(variables.cost.data.Q if variables is not None else p.Q)
+    sw = np.sqrt(w)[:, None, None]  # rows √w_k Lqᵀ(ŷ_k − y_k), as the fit weights them
+    block = Lq.T @ np.diag(sig2) @ Lq  # covariance of Lqᵀ ε_k (m × m)
     if variables is not None:
         sc = np.asarray(variables.s_theta, float)[fi]
     else:
@@ -492,8 +509,8 @@ def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables
         sc = np.maximum(a, floor)[fi]
     rows = []
     for e in range(E):  # q0 of shift e enters only shift e's rows
-        Jte = (jt[e][..., fi] * ww[..., None]).reshape(K * m, fi.size) * sc
-        Jqe = (jq[e][..., qmask[e]] * ww[..., None]).reshape(K * m, -1)
+        Jte = (sw * np.einsum("kmp,mj->kjp", jt[e][..., fi], Lq)).reshape(K * m, fi.size) * sc
+        Jqe = (sw * np.einsum("kmn,mj->kjn", jq[e][..., qmask[e]], Lq)).reshape(K * m, -1)
         if Jqe.shape[1]:
             U, Sq, _ = np.linalg.svd(Jqe, full_matrices=False)
             B = U[:, Sq > 1e-12 * max(Sq.max(), 1e-300)]
@@ -502,7 +519,9 @@ def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables
     U, S, Vt = np.linalg.svd(np.vstack(rows), full_matrices=False)
     keep = S > np.sqrt(rel_flat) * max(S.max() if S.size else 0.0, 1e-300)
     Uk, Sk, Vk = U[:, keep], S[keep], Vt[keep]
-    meat = (Uk * var_rows[:, None]).T @ Uk  # Uᵀ Σ_W U
+    Ub = Uk.reshape(E * K, m, -1)  # per sample: its m weighted rows
+    wn = np.tile(w, E)
+    meat = np.einsum("n,nai,ab,nbj->ij", wn, Ub, block, Ub)  # Uᵀ Σ_W U
     Cs = (Vk.T / Sk) @ meat @ (Vk / Sk[:, None])  # covariance of θ/s_θ, q0 marginalized
     Ct = Cs * np.outer(sc, sc)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -518,7 +537,7 @@ def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables
     for j in range(fi.size):
         if not np.isfinite(sd_t[j]) or 1.96 * sd_t[j] > abs(theta[fi[j]]):
             poor.add(names[j])
-    s2w = float(np.sum((res * ww[None]) ** 2) / dof)
+    s2w = float(np.sum((np.sqrt(w)[None, :, None] * (res @ Lq)) ** 2) / dof)
     info = np.sort(np.concatenate([S ** 2, np.zeros(max(fi.size - S.size, 0))])) / s2w
     return {"covariance": Ct, "correlation": corr,
             "noise_std": {c: float(np.sqrt(sig2[i])) for i, c in enumerate(p.measured)},

@@ -77,9 +77,9 @@ def _bound(problem, th_hat, q_hat, j, sign, sd, J_hat, s2, target, max_steps, rt
             d = lo[0] + (target - lo[1]) * (h[0] - lo[0]) / (h[1] - lo[1])
         else:  # τ ≈ c·d: scale up, at most 10× per step
             d = min(d * target / max(tau, 1e-12), 10.0 * d)
-            if d > limit * sd:
+            if d > limit * sd and not np.isfinite(room):
                 return sign * np.inf, pts, "unbounded"
-            d = min(d, room)
+            d = min(d, room)  # a finite bound: step to it (then "bound")
     if len(pts) == 1:
         return np.nan, pts, "invalid"
     best = min(pts[1:], key=lambda p: abs(p[1] - target))
