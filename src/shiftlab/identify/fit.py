@@ -79,9 +79,17 @@ class Variables:
         return lb, ub
 
     def fun(self, z):
+        """J(z) (the last z's value is kept: Gauss-Newton asks again for an accepted
+        trial point)."""
+        z = np.asarray(z, float)
+        last = getattr(self, "_last_fun", None)
+        if last is not None and np.array_equal(last[0], z):
+            return last[1]
         th, q0 = self.unpack(z)
         s = self.stability.value(th) if self.stability is not None else 0.0
-        return self.cost.value(th, q0) + self.prior(q0)[0] + s
+        f = self.cost.value(th, q0) + self.prior(q0)[0] + s
+        self._last_fun = (z.copy(), f)
+        return f
 
     def fun_grad(self, z):
         th, q0 = self.unpack(z)
@@ -122,13 +130,13 @@ class Variables:
         yhat, jt, jq = output_jacobian(p, th, q0)
         sw = np.sqrt(np.asarray(self.cost.data.w))[None, :, None]  # (1, K, 1)
         Lq = psd_factor(self.cost.data.Q)  # Q = Lq Lqᵀ: rows √w_k Lqᵀ(ŷ_k − y_k)
-        r = (sw * ((yhat - p.y) @ Lq)).reshape(-1)
+        r = (sw * _weigh(yhat - p.y, Lq)).reshape(-1)
         E, K, m = p.y.shape
         n = p.model.n_states
-        jtL = np.einsum("ekmp,mj->ekjp", jt[..., self.fi], Lq)
+        jtL = _weigh(jt[..., self.fi], Lq, axis=-2)
         Jt = (sw[..., None] * jtL * self.s_theta[self.fi]).reshape(-1, self.fi.size)
         Jq = np.zeros((E * K * m, E * n))
-        jqs = sw[..., None] * np.einsum("ekmn,mj->ekjn", jq, Lq) * Q0_SCALE  # (E,K,m,n)
+        jqs = sw[..., None] * _weigh(jq, Lq, axis=-2) * Q0_SCALE  # (E,K,m,n)
         for e in range(E):
             Jq[e * K * m:(e + 1) * K * m, e * n:(e + 1) * n] = jqs[e].reshape(K * m, n)
         Jr = np.hstack([Jt, Jq[:, self.qmask.reshape(-1)]])
@@ -167,6 +175,14 @@ class Variables:
                 rows_J.append(np.hstack([np.zeros((len(idx), self.fi.size)),
                                          Je.reshape(len(idx), -1)[:, self.qmask.reshape(-1)]]))
         return np.concatenate(rows_r), np.vstack(rows_J)
+
+
+def _weigh(a, L, axis=-1):
+    """a with its channel axis mapped by Lᵀ (x -> Lᵀx); a diagonal L scales."""
+    a = np.moveaxis(np.asarray(a, float), axis, -1)
+    d = np.diag(L)
+    out = a * d if np.array_equal(L, np.diag(d)) else a @ L
+    return np.moveaxis(out, -1, axis)
 
 
 def psd_factor(M) -> np.ndarray:
@@ -509,8 +525,8 @@ def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables
         sc = np.maximum(a, floor)[fi]
     rows = []
     for e in range(E):  # q0 of shift e enters only shift e's rows
-        Jte = (sw * np.einsum("kmp,mj->kjp", jt[e][..., fi], Lq)).reshape(K * m, fi.size) * sc
-        Jqe = (sw * np.einsum("kmn,mj->kjn", jq[e][..., qmask[e]], Lq)).reshape(K * m, -1)
+        Jte = (sw * _weigh(jt[e][..., fi], Lq, axis=-2)).reshape(K * m, fi.size) * sc
+        Jqe = (sw * _weigh(jq[e][..., qmask[e]], Lq, axis=-2)).reshape(K * m, -1)
         if Jqe.shape[1]:
             U, Sq, _ = np.linalg.svd(Jqe, full_matrices=False)
             B = U[:, Sq > 1e-12 * max(Sq.max(), 1e-300)]
@@ -537,7 +553,7 @@ def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables
     for j in range(fi.size):
         if not np.isfinite(sd_t[j]) or 1.96 * sd_t[j] > abs(theta[fi[j]]):
             poor.add(names[j])
-    s2w = float(np.sum((np.sqrt(w)[None, :, None] * (res @ Lq)) ** 2) / dof)
+    s2w = float(np.sum((np.sqrt(w)[None, :, None] * _weigh(res, Lq)) ** 2) / dof)
     info = np.sort(np.concatenate([S ** 2, np.zeros(max(fi.size - S.size, 0))])) / s2w
     return {"covariance": Ct, "correlation": corr,
             "noise_std": {c: float(np.sqrt(sig2[i])) for i, c in enumerate(p.measured)},
