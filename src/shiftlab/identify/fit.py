@@ -15,6 +15,15 @@ from shiftlab.identify.result import FitResult
 Q0_SCALE = 0.05  # normalized-state scale of the q0 variables (5 % of full scale)
 
 
+def theta_scale(theta) -> np.ndarray:
+    """Per-parameter scale s_θ = max(|θ|, 5 % of the median nonzero |θ|) (1 if all 0):
+    the optimization variables θ/s_θ, the scalar R̄ prior's relative deviation, the
+    covariance's column scaling."""
+    a = np.abs(np.asarray(theta, float))
+    floor = 0.05 * np.median(a[a > 0]) if np.any(a > 0) else 1.0
+    return np.maximum(a, floor)
+
+
 class Variables:
     """Map between normalized optimization variables z and (θ, q0).
 
@@ -26,9 +35,7 @@ class Variables:
         self.theta0 = np.asarray(theta0, float).copy()
         self.q0s = np.asarray(q0_start, float).copy()
         self.fi = np.flatnonzero(problem.free)
-        a = np.abs(self.theta0)
-        floor = 0.05 * np.median(a[a > 0]) if np.any(a > 0) else 1.0
-        self.s_theta = np.maximum(a, floor)
+        self.s_theta = theta_scale(self.theta0)
         self.qmask = problem.q0_mask.copy()
         self.nq = int(self.qmask.sum())
         # per-shift gains (nuisance): log-prior on their q0 entries (if estimated)
@@ -252,10 +259,8 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
     q0s = problem.initial_states(th0) if q0 is None else np.asarray(q0, float)
     ref = problem.theta_ref if problem.theta_ref is not None else th0
     Rbar = problem.Rbar
-    a = np.abs(th0)
-    floor = 0.05 * np.median(a[a > 0]) if np.any(a > 0) else 1.0
     if np.ndim(Rbar) == 0:
-        Rbar = float(Rbar) * np.diag(1.0 / np.maximum(a, floor) ** 2)
+        Rbar = float(Rbar) * np.diag(1.0 / theta_scale(th0) ** 2)
     cost = problem.cost(theta_ref=ref, Rbar=Rbar)
     v = Variables(problem, th0, q0s, cost)
     z0 = v.pack(th0, q0s)
@@ -517,12 +522,7 @@ def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables
     Lq = psd_factor(variables.cost.data.Q if variables is not None else p.Q)
     sw = np.sqrt(w)[:, None, None]  # rows √w_k Lqᵀ(ŷ_k − y_k), as the fit weights them
     block = Lq.T @ np.diag(sig2) @ Lq  # covariance of Lqᵀ ε_k (m × m)
-    if variables is not None:
-        sc = np.asarray(variables.s_theta, float)[fi]
-    else:
-        a = np.abs(np.asarray(theta, float))
-        floor = 0.05 * np.median(a[a > 0]) if np.any(a > 0) else 1.0
-        sc = np.maximum(a, floor)[fi]
+    sc = (variables.s_theta if variables is not None else theta_scale(theta))[fi]
     rows = []
     for e in range(E):  # q0 of shift e enters only shift e's rows
         Jte = (sw * _weigh(jt[e][..., fi], Lq, axis=-2)).reshape(K * m, fi.size) * sc
