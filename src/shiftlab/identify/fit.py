@@ -47,6 +47,11 @@ class Variables:
                     / problem.nuisance_sigma ** 2)
         #: Routh-Hurwitz penalty on θ (None when the problem's stability is off)
         self.stability = problem.stability_penalty()
+        # factors L Lᵀ of the cost's weights, once (the residuals use them every step)
+        d = cost.data
+        self._Lq = psd_factor(d.Q)
+        self._Lbar = psd_factor(d.Rbar) if np.any(np.asarray(d.Rbar)) else None
+        self._L0 = psd_factor(d.R0) if np.any(np.asarray(d.R0)) else None
 
     def prior(self, q0):
         """(½·c·Σ (log g)², d/d zq) of the gain prior (zeros without nuisance)."""
@@ -136,7 +141,7 @@ class Variables:
         th, q0 = self.unpack(z)
         yhat, jt, jq = output_jacobian(p, th, q0)
         sw = np.sqrt(np.asarray(self.cost.data.w))[None, :, None]  # (1, K, 1)
-        Lq = psd_factor(self.cost.data.Q)  # Q = Lq Lqᵀ: rows √w_k Lqᵀ(ŷ_k − y_k)
+        Lq = self._Lq  # Q = Lq Lqᵀ: rows √w_k Lqᵀ(ŷ_k − y_k)
         r = (sw * _weigh(yhat - p.y, Lq)).reshape(-1)
         E, K, m = p.y.shape
         n = p.model.n_states
@@ -162,17 +167,15 @@ class Variables:
             Jsz = np.zeros((rs.size, Jr.shape[1]))
             Jsz[:, : self.fi.size] = Js[:, self.fi] * self.s_theta[self.fi]
             rows_J.append(Jsz)
-        Rbar = np.asarray(self.cost.data.Rbar)
-        if np.any(Rbar):
-            L = psd_factor(Rbar)
+        L = self._Lbar
+        if L is not None:
             ref = np.asarray(self.cost.data.theta_ref)
             rows_r.append(L.T @ (th - ref))
-            Jp = np.zeros((Rbar.shape[0], Jr.shape[1]))
+            Jp = np.zeros((L.shape[1], Jr.shape[1]))
             Jp[:, : self.fi.size] = (L.T)[:, self.fi] * self.s_theta[self.fi]
             rows_J.append(Jp)
-        R0 = np.asarray(self.cost.data.R0)
-        if np.any(R0):
-            L0 = psd_factor(R0)
+        L0 = self._L0
+        if L0 is not None:
             idx = p.meas_idx
             y0 = np.asarray(self.cost.data.y0)
             for e in range(E):
@@ -519,7 +522,7 @@ def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables
     sig2 = np.maximum(sig2, 1e-30)
     w = (np.asarray(variables.cost.data.w, float) if variables is not None
          else np.asarray(trapezoid_weights(p.t), float))
-    Lq = psd_factor(variables.cost.data.Q if variables is not None else p.Q)
+    Lq = variables._Lq if variables is not None else psd_factor(p.Q)
     sw = np.sqrt(w)[:, None, None]  # rows √w_k Lqᵀ(ŷ_k − y_k), as the fit weights them
     block = Lq.T @ np.diag(sig2) @ Lq  # covariance of Lqᵀ ε_k (m × m)
     sc = (variables.s_theta if variables is not None else theta_scale(theta))[fi]
