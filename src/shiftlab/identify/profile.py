@@ -56,10 +56,8 @@ def _bound(problem, th_hat, q_hat, j, sign, sd, J_hat, s2, target, max_steps, rt
         trial = th.copy()
         trial[j] = th_hat[j] + sign * d
         J, th_new, q_new = _constrained_fit(problem, trial, q0, j, max_iter)
-        if not np.isfinite(J):
-            if len(pts) == 1 and d < 1e-6 * sd:
-                return np.nan, pts, "invalid"
-            d = 0.5 * (d + pts[-1][0])  # simulation left its valid region: come back
+        if not np.isfinite(J):  # simulation left its valid region: come back halfway
+            d = 0.5 * (d + pts[-1][0])
             continue
         if 2.0 * (J_hat - J) / s2 > 0.05 * target ** 2:  # the fit was not at a minimum
             return np.nan, pts, "lower"

@@ -82,7 +82,7 @@ class FitResult:
     #: [{"states": [...], "max_real_eig_1_s": float}]} at the fitted θ
     stability: dict = field(default_factory=dict)
     #: profile-likelihood CIs (``profile_ci`` option): name -> {ci, linearized, points,
-    #: converged}; see :func:`shiftlab.identify.profile_ci`
+    #: converged, unbounded, why[, message]}; see :func:`shiftlab.identify.profile_ci`
     profile_ci: dict = field(default_factory=dict)
     # arrays (.npz)
     theta_array: np.ndarray | None = None

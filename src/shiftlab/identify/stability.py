@@ -123,7 +123,7 @@ _PENALTY_PROGRAMS: dict = {}
 
 
 def _penalty_programs(model, blocks, margin, rate_scale, eps):
-    """Jitted (conditions, residuals, (residuals, Jacobian)) of (θ, states, inputs, √w/N)
+    """Jitted (residuals, (residuals, Jacobian)) of (θ, states, inputs, √w/N)
     for one model, block set, margin and scale: a new penalty of the same kind (the
     equation-error start's inner fit builds one per fit) reuses the compiled programs."""
 
@@ -151,7 +151,7 @@ def _penalty_programs(model, blocks, margin, rate_scale, eps):
         Jr, r = jac(theta, states, inputs, sw)
         return r, Jr
 
-    return jax.jit(conditions), jax.jit(residuals), jax.jit(res_and_jac)
+    return jax.jit(residuals), jax.jit(res_and_jac)
 
 
 class StabilityPenalty:
@@ -178,7 +178,7 @@ class StabilityPenalty:
                self.epsilon)
         if key not in _PENALTY_PROGRAMS:  # shared by every penalty of this shape
             _PENALTY_PROGRAMS[key] = _penalty_programs(*key)
-        self._conditions, self._res, self._res_and_jac = _PENALTY_PROGRAMS[key]
+        self._res, self._res_and_jac = _PENALTY_PROGRAMS[key]
         self._point_jac = point_jacobians(model)
 
     def residuals(self, theta):
