@@ -355,8 +355,6 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
 
 def _canonical_start(problem, th0, q0, info):
     """θ0 (and q0) in the torque path's canonical form; the problem with its 6 fixed."""
-    import copy
-
     from shiftlab.errors import ModelError
     from shiftlab.identify.canonical import CANONICAL_FIXED, to_canonical
 
@@ -373,9 +371,7 @@ def _canonical_start(problem, th0, q0, info):
         msg = f"start's torque path has no canonical form ({e}); started from the nominal one"
         info = dict(info, torque_path=msg)
         warnings.warn(msg, stacklevel=3)
-    p = copy.copy(problem)
-    p.free = problem.free & ~_path_mask(model, CANONICAL_FIXED)
-    return th, q0, p, info
+    return th, q0, problem.with_free(problem.free & ~_path_mask(model, CANONICAL_FIXED)), info
 
 
 def _path_mask(model, names=None):

@@ -343,6 +343,18 @@ class IdentificationProblem:
         return IdentificationProblem(self.base_model, self.experiments, nuisance=(),
                                      **self._kw)
 
+    def with_free(self, free, torque_path: str | None = None) -> IdentificationProblem:
+        """The same problem (data, weights, its stability penalty and compiled programs
+        shared) with the free mask ``free``; ``torque_path``: the coordinates θ is already
+        in ("free" keeps a fit from converting it again)."""
+        import copy
+
+        p = copy.copy(self)
+        p.free = np.array(free, bool)
+        if torque_path is not None:
+            p.torque_path = torque_path
+        return p
+
     def with_experiments(self, experiments) -> IdentificationProblem:
         """Same settings (model, nuisance, delays, weights rule) on other shifts."""
         return IdentificationProblem(self.model, experiments, nuisance=self.nuisance,

@@ -14,7 +14,6 @@ fits per bound, so it is opt-in (``profile_ci``; ``[identify] profile_ci``).
 
 from __future__ import annotations
 
-import copy
 import warnings
 
 import numpy as np
@@ -27,10 +26,9 @@ def _constrained_fit(problem, theta, q0, k_index, max_iter):
     from shiftlab.identify.fit import fit
     from shiftlab.identify.optimizers import GaussNewton
 
-    p = copy.copy(problem)
-    p.free = problem.free.copy()
-    p.free[k_index] = False
-    p.torque_path = "free"  # θ is already in the coordinates it was fitted in
+    free = problem.free.copy()
+    free[k_index] = False
+    p = problem.with_free(free)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         r = fit(p, theta0=theta, q0=q0, covariance=False,
@@ -152,8 +150,9 @@ def profile_ci(problem, result, names=None, level: float = 0.95, *, max_steps: i
     th_hat = result.theta_vector()
     q_hat = np.asarray(result.q0_array, float)
     free = np.isin(np.array(model.param_names), result.free)
-    base = copy.copy(problem)
-    base.free = free  # the fit's free set (canonical form: 6 torque-path entries fixed)
+    # the fit's free set (canonical form: 6 torque-path entries fixed), θ already in the
+    # coordinates it was fitted in
+    base = problem.with_free(free, torque_path="free")
     n_var = int(free.sum()) + int(problem.q0_mask.sum())
     dof = max(problem.y.size - n_var, 1)
     J_hat = float(result.cost)
