@@ -158,7 +158,8 @@ def shift(tmp_path_factory):
     return write_experiment(ensemble(1, seed=3)[0], d / "shift.csv")
 
 
-N_ITER = 8
+N_ITER = 30  # far more than the 2 checkpoints the kill waits for: it lands mid-run even
+#             when the iterations are fast (with 8 the kill lost that race once)
 
 
 def _wait_checkpoint(folder: Path, proc, at_least: int, timeout: float = 240.0) -> int:
