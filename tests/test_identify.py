@@ -138,6 +138,19 @@ def test_bounds_respected(tc_clean):
     assert -4.5 - 1e-12 <= r.theta["theta1"] <= -4.2 + 1e-12
 
 
+def test_shifts_with_one_name_are_refused(tc_clean):
+    """fit() keys its metrics by Experiment name: a second shift of the same name would
+    silently overwrite the first's numbers."""
+    from shiftlab.errors import ConfigError
+
+    m, th, exps, _ = tc_clean
+    prob = IdentificationProblem(m, exps[:2])
+    with pytest.raises(ConfigError, match="named `syn_2`"):
+        fit(prob, theta0=th, validate=[exps[2], exps[2]], covariance=False)
+    with pytest.raises(ConfigError, match="named `syn_0` .a training and a validation"):
+        fit(prob, theta0=th, validate=[exps[0]], covariance=False)
+
+
 def test_fitresult_json_roundtrip(tc_clean, tmp_path):
     m, th, exps, _ = tc_clean
     prob = IdentificationProblem(m, exps)  # same shapes as the other tests: no recompile

@@ -1,7 +1,7 @@
 """Adjoint-based system identification from an ensemble of shifts (paper §3).
 
 >>> prob = IdentificationProblem(TorqueConverter(), train_experiments)
->>> res = fit(prob, validate=[held_out])          # equation-error start, L-BFGS-B
+>>> res = fit(prob, validate=[held_out])          # equation-error start, Gauss-Newton (LM)
 >>> res.theta, res.fit["validate"], res.ci
 """
 

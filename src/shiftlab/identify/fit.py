@@ -7,6 +7,7 @@ import warnings
 
 import numpy as np
 
+from shiftlab.errors import ConfigError
 from shiftlab.identify.metrics import channel_metrics
 from shiftlab.identify.optimizers import GaussNewton, OptimizeResult, Status
 from shiftlab.identify.problem import IdentificationProblem, output_jacobian, sensitivities
@@ -212,6 +213,18 @@ class Variables:
         return np.concatenate(rows_r), np.vstack(rows_J), bool(np.all(valid)), states
 
 
+def _check_unique_names(train, validate):
+    """The fit metrics are keyed by Experiment name: two shifts of one name would lose
+    one's numbers, so refuse them."""
+    seen = {}
+    for split, exps in (("training", train), ("validation", validate)):
+        for e in exps:
+            if e.name in seen:
+                raise ConfigError(f"two shifts are named `{e.name}` (a {seen[e.name]} and a "
+                                  f"{split} shift); give each Experiment its own `name`")
+            seen[e.name] = split
+
+
 def _weigh(a, L, axis=-1):
     """a with its channel axis mapped by Lᵀ (x -> Lᵀx); a diagonal L scales."""
     a = np.moveaxis(np.asarray(a, float), axis, -1)
@@ -284,6 +297,7 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
     held-out Experiments simulated from their first samples.  callback(it, J, |g|) is
     called once per iteration.  polish: finish with a few Gauss-Newton steps.
     """
+    _check_unique_names(problem.experiments, validate)
     timings = {}
     t_all = time.perf_counter()
     if optimizer is None:
