@@ -182,3 +182,21 @@ def test_summary_keeps_bracketed_text(tmp_path):
     text = cap.get()
     for part in ("[run 1].csv", "in [identify]", "[out]"):
         assert part in text, (part, text)
+
+
+def test_plant_excite_varies_the_calibration(tmp_path):
+    """`shiftlab plant --excite S`: shift 0 the baseline, the others their own calibration,
+    recorded in each file's metadata; an out-of-range spread is a one-line error."""
+    from shiftlab.data import read_experiment
+
+    r = run("plant", "--shifts", 2, "--seed", 3, "--excite", 0.5, "--out", tmp_path / "d",
+            "--json")
+    out = json.loads(r.stdout)
+    assert out["excite"] == 0.5
+    a, b = (read_experiment(f) for f in out["files"])
+    assert a.metadata["excitation"]["boost"] == 0.0
+    assert b.metadata["excitation"]["spread"] == 0.5
+    assert a.metadata["commands"] != b.metadata["commands"]
+    r = run("plant", "--shifts", 2, "--excite", 2, "--out", tmp_path / "e", ok=False)
+    assert r.exit_code != 0 and "--excite must lie in [0, 1]" in r.output
+    assert "Traceback" not in r.output

@@ -294,3 +294,118 @@ def test_robust_feedforward_beats_baseline_on_held_out_plant(result):
     assert ev["optimized"]["n_ok"] == 20
     assert ch["torque_dip_Nm"] <= -25 and ch["peak_jerk_m_s3"] <= -25
     assert ch["shift_time_s"] <= 10
+
+
+def test_ensemble_takes_per_shift_commands():
+    """plant.ensemble(commands=callable): shift i runs the callable's Commands for its own
+    drawn params; a callable returning the nominal equals the default; bad returns are
+    refused by shift index."""
+    from shiftlab.errors import ConfigError
+    from shiftlab.plant import Commands
+
+    seen = []
+
+    def cmds(params, i):
+        seen.append((i, params.throttle_pct))
+        return Commands.nominal()
+
+    a = plant.ensemble_trajectories(2, seed=4, commands=cmds, t_after=0.3, dt=5e-4)
+    b = plant.ensemble_trajectories(2, seed=4, t_after=0.3, dt=5e-4)
+    assert [i for i, _ in seen] == [0, 1] and seen[0][1] != seen[1][1]
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(x["propshaft_torque_Nm"], y["propshaft_torque_Nm"])
+    with pytest.raises(ConfigError, match="shift 0"):
+        plant.ensemble_trajectories(1, commands=lambda p, i: None)
+    with pytest.raises(ConfigError, match="must be a Commands"):
+        plant.ensemble_trajectories(1, commands=3.0)
+
+
+def test_excitation_designs_span_the_box():
+    from shiftlab.control import plant_tune as pt
+    from shiftlab.control.excitation import excitation_designs
+    from shiftlab.errors import ConfigError
+
+    d = excitation_designs(9, seed=2, spread=0.5)
+    assert d[0] == pt.FeedforwardParams()  # the baseline calibration stays in the data
+    lo, hi = pt.bounds()
+    base = pt.FeedforwardParams().vector()
+    X = np.array([v.vector() for v in d[1:]])
+    assert np.all(X >= base - 0.5 * (base - lo) - 1e-12)
+    assert np.all(X <= base + 0.5 * (hi - base) + 1e-12)
+    # Latin hypercube: each parameter's 8 draws fall in 8 different strata
+    span = np.where(X > base, (X - base) / (hi - base + 1e-300),
+                    (X - base) / (base - lo + 1e-300)) / 0.5  # in [-1, 1]
+    strata = np.floor((span + 1) / 2 * 8).clip(0, 7)
+    assert all(np.unique(strata[:, k]).size == 8 for k in range(X.shape[1])
+               if hi[k] > base[k] > lo[k])
+    assert [v.vector().tolist() for v in excitation_designs(9, seed=2, spread=0.5)] == \
+        [v.vector().tolist() for v in d]
+    assert all(v == pt.FeedforwardParams() for v in excitation_designs(4, spread=0.0))
+    with pytest.raises(ConfigError, match="spread"):
+        excitation_designs(3, spread=1.5)
+    with pytest.raises(ConfigError, match="positive integer"):
+        excitation_designs(0)
+
+
+def test_excited_ensemble_records_its_calibrations():
+    from shiftlab.control.excitation import excited_ensemble
+
+    ex = excited_ensemble(3, seed=5, spread=0.5, t_after=0.5)
+    assert [e.name for e in ex] == ["shift_000", "shift_001", "shift_002"]
+    assert ex[0].metadata["excitation"]["boost"] == 0.0
+    assert ex[1].metadata["excitation"]["spread"] == 0.5
+    on = [np.asarray(e.metadata["commands"]["oncoming_pressure_cmd_bar"]) for e in ex]
+    assert not np.array_equal(on[1], on[2])
+    req = ex[1].metadata["commands"]["engine_torque_request_Nm"]
+    assert req is not None and np.all(np.isfinite(req))
+
+
+def test_engine_setpoint_calibration(shift):
+    from shiftlab.errors import ConfigError
+
+    th = Combined().nominal_theta()
+    drv = ShiftControlProblem(th, shift, ControlOptions(knot_spacing_s=0.05))
+    cal = ShiftControlProblem(th, shift, ControlOptions(knot_spacing_s=0.05,
+                                                        engine_setpoint="calibration"))
+    assert np.ptp(drv.setpoints[:, 1]) == 0.0  # the driver's pre-shift level throughout
+    assert np.allclose(cal.setpoints[:, 1], cal.measured_output_mean[:, 1])
+    assert np.array_equal(cal.setpoints[:, [0, 2, 3, 4]], drv.setpoints[:, [0, 2, 3, 4]])
+    with pytest.raises(ConfigError, match="engine_setpoint"):
+        ControlOptions(engine_setpoint="map")
+
+
+@pytest.mark.slow
+def test_model_optimum_from_excited_identification_transfers_for_the_dip():
+    """Issue 5, the model-based path: 4 quick fits, each on 16 shifts of varied calibrations
+    (control.excitation), the mean eq. (12) cost over them with the calibration's engine
+    setpoint; mapped to plant commands, on 20 held-out variations (seed 99) the dip is
+    >= 25 % lower and the shift no longer (measured -34.0 %, peak jerk -15.3 %, shift time
+    -5.4 %; the jerk goal of -25 % is not met by this path)."""
+    from shiftlab.control.excitation import excited_ensemble
+    from shiftlab.control.fitting import quick_fit
+    from shiftlab.control.plant_eval import change_pct, evaluate_commands
+    from shiftlab.control.problem import RobustControlProblem
+    from shiftlab.plant import Commands
+
+    fits = [quick_fit(excited_ensemble(16, 1000 + s, 0.5), max_iter=400) for s in (8, 9, 10, 11)]
+    opt = ControlOptions(clutch_window_start_s=0.15, engine_window_start_s=0.1,
+                         Q=[3.0, 0.3, 6.0, 0.0, 0.0], engine_setpoint="calibration")
+    nominal = plant.ensemble(1, seed=11)[0]
+    r = optimize_control(RobustControlProblem([ShiftControlProblem(f, nominal, opt)
+                                               for f in fits]))
+    assert r.cost_final < 0.7 * r.cost_initial
+    ev = evaluate_commands({"baseline": Commands.nominal(),
+                            "optimized": to_commands(r, model_mapping=True)}, 20, 99)
+    ch = change_pct(ev["baseline"]["mean"], ev["optimized"]["mean"])
+    assert ev["optimized"]["n_ok"] == 20
+    assert ch["torque_dip_Nm"] <= -25 and ch["peak_jerk_m_s3"] <= 0
+    assert ch["shift_time_s"] <= 0
+
+
+def test_fit_result_with_theta_by_name_is_accepted(shift):
+    """A FitResult carries θ by name (a dict): the control problem takes it as is."""
+    th = Combined().nominal_theta()
+    fr = types.SimpleNamespace(theta=Combined().theta_to_dict(th), model="combined",
+                               scales=None)
+    P = ShiftControlProblem(fr, shift, ControlOptions(knot_spacing_s=0.05))
+    assert np.array_equal(P.theta, th)

@@ -17,6 +17,10 @@ def plant(
     out: Path = typer.Option(..., "--out", help="output folder"),
     format: str = typer.Option("csv", "--format", help="csv or parquet"),
     rate: float = typer.Option(100.0, "--rate", help="sample rate [Hz] (100 or 1000)"),
+    excite: float = typer.Option(
+        0.0, "--excite", help="vary the calibration from shift to shift for identification: "
+        "0 = the baseline calibration for every shift, up to 1 = the whole range of each "
+        "feedforward parameter (shift 0 keeps the baseline; see shiftlab.control.excitation)"),
     force: bool = typer.Option(False, "--force", help="overwrite existing files"),
     json_out: bool = typer.Option(False, "--json", help="print a JSON summary on stdout"),
 ):
@@ -32,11 +36,19 @@ def plant(
         raise ConfigError(f"--format must be `csv` or `parquet`, got `{format}`")
     if rate <= 0:
         raise ConfigError(f"--rate must be positive [Hz], got {rate}")
+    if not 0.0 <= excite <= 1.0:
+        raise ConfigError(f"--excite must lie in [0, 1], got {excite}")
     out = prepare_out(out, force)
-    exps = ensemble(shifts, seed=seed, rate=rate)
+    if excite > 0:
+        from shiftlab.control.excitation import excited_ensemble
+
+        exps = excited_ensemble(shifts, seed=seed, spread=excite, rate=rate)
+    else:
+        exps = ensemble(shifts, seed=seed, rate=rate)
     refuse_existing([out / f"{e.name}.{format}" for e in exps], force)
     paths = []
     for exp in track(exps, description="writing shifts", disable=json_out, transient=True):
         paths.append(write_experiment(exp, out / f"{exp.name}.{format}", overwrite=force))
-    emit({"files": [str(p) for p in paths], "seed": seed, "rate_hz": rate}, json_out,
+    emit({"files": [str(p) for p in paths], "seed": seed, "rate_hz": rate, "excite": excite},
+         json_out,
          lambda: typer.echo(f"wrote {len(paths)} shifts to {out}"))

@@ -104,9 +104,8 @@ def theta_and_scales(fit, scales: Scales | None = None) -> tuple[np.ndarray, Sca
         model = getattr(model, "name", model)
         if model not in ("combined", "shift-control"):
             raise ModelError(f"control needs a `combined` fit (38 parameters), got `{model}`")
-        th = np.asarray(fit.theta, float)
-        if isinstance(fit.theta, dict):
-            th = Combined().theta_from_dict(fit.theta)
+        th = (Combined().theta_from_dict(fit.theta) if isinstance(fit.theta, dict)
+              else np.asarray(fit.theta, float))
         sc = getattr(fit, "scales", None)
         if isinstance(sc, dict):
             sc = Scales.from_dict(sc)
@@ -203,6 +202,12 @@ class ControlOptions:
     free transfer; other outputs at their measured post-shift means) or "constant" (every
     setpoint its measured pre-shift mean: the paper's constant setpoints; Ῡp then encodes
     "no dip" at the pre-shift level).  knot_spacing_s: 0 = every grid sample.
+    engine_setpoint: "driver" (Ῡf's setpoint is the pre-shift driver level throughout) or
+    "calibration" (the measured shift's engine torque, mean over the shifts: the logged
+    calibration, its inertia-phase torque reduction included, so the optimum departs from
+    it only where the other outputs gain; with identification on varied calibrations,
+    :mod:`shiftlab.control.excitation`, this is the setting whose optimum transfers to the
+    plant, docs/control_results.md).
     initial_guess: "simple" (engine torque constant at its pre-shift level, on-coming clutch
     torque a straight ramp from fill end to its final measured value) or "measured".
     optimizer: "lbfgsb" or "linemin" (the paper's gradient + line minimization).
@@ -236,6 +241,7 @@ class ControlOptions:
 
     Q: list[float] = field(default_factory=lambda: [1.0, 0.3, 6.0, 0.0, 0.0])
     setpoints: str = "no_dip"
+    engine_setpoint: str = "driver"  # or "calibration" (the measured engine torque)
     torque_phase_s: float = 0.12  # no-dip window after the fill end [s]
     clutch_tracking_weight: float = 0.3  # ½ρ∫(Ῡc1 − Ῡc1_measured)² dt: stay near the data
     engine_torque_min_frac: float = 0.3
@@ -266,6 +272,9 @@ class ControlOptions:
         if self.setpoints not in ("no_dip", "transition", "constant"):
             raise ConfigError(f"`setpoints` must be 'no_dip', 'transition' or 'constant', got "
                               f"{self.setpoints!r}")
+        if self.engine_setpoint not in ("driver", "calibration"):
+            raise ConfigError(f"`engine_setpoint` must be 'driver' or 'calibration', got "
+                              f"{self.engine_setpoint!r}")
         if self.initial_guess not in ("simple", "measured"):
             raise ConfigError(f"`initial_guess` must be 'simple' or 'measured', got "
                               f"{self.initial_guess!r}")
@@ -413,7 +422,10 @@ class ShiftControlProblem:
             a2 = self.fill_end + self.options.torque_phase_s
             x2 = np.clip((self.tau - a2) / max(b - a2, 0.05), 0, 1)
             s[:, 0] = s_pre[0] + (s_post[0] - s_pre[0]) * x2 * x2 * (3 - 2 * x2)
-        s[:, 1] = s_pre[1]  # engine torque: no fluctuation around the driver's level
+        if self.options.engine_setpoint == "driver":
+            s[:, 1] = s_pre[1]  # engine torque: no fluctuation around the driver's level
+        else:  # "calibration": the measured shift's engine torque (its reduction included)
+            s[:, 1] = meas[:, 1]
         return s
 
     # --- profiles <-> decision vector -------------------------------------------------

@@ -54,30 +54,43 @@ def _rngs(seed: int, i: int):
     return (np.random.default_rng([int(seed), i, 0]), np.random.default_rng([int(seed), i, 1]))
 
 
-def ensemble_trajectories(n: int, seed: int = 0, commands: Commands | None = None,
+def ensemble_trajectories(n: int, seed: int = 0, commands=None,
                           params: PlantParams | None = None, **sim_kw) -> list[PlantTrajectory]:
     """``n`` simulated shifts with drawn parameters (true trajectories, no sensors).
 
-    Shift ``i`` depends only on (seed, i), not on ``n``.  ``commands`` None: the nominal
-    calibration of the nominal plant :meth:`Commands.nominal` for every shift.
-    ``sim_kw`` go to :func:`simulate_shift` (t_before, t_after, dt).
+    Shift ``i`` depends only on (seed, i), not on ``n``.  ``commands``: None (the nominal
+    calibration of the nominal plant :meth:`Commands.nominal` for every shift), one
+    :class:`Commands` for every shift, or a callable ``(params, i) -> Commands`` giving
+    shift ``i`` its own calibration (e.g. varied calibrations for identification, see
+    :mod:`shiftlab.control.excitation`).  ``sim_kw`` go to :func:`simulate_shift`
+    (t_before, t_after, dt).
     """
     if not isinstance(n, (int, np.integer)) or n < 1:
         raise ConfigError(f"ensemble: n must be a positive integer, got {n!r}")
-    c = Commands.nominal() if commands is None else commands
+    if commands is None:
+        commands = Commands.nominal()
+    if not (isinstance(commands, Commands) or callable(commands)):
+        raise ConfigError("ensemble: `commands` must be a Commands, a callable "
+                          f"(params, i) -> Commands or None, got {type(commands).__name__}")
     out = []
     for i in range(int(n)):
         prng, _ = _rngs(seed, i)
-        out.append(simulate_shift(draw_params(prng, params), c, **sim_kw))
+        p = draw_params(prng, params)
+        c = commands if isinstance(commands, Commands) else commands(p, i)
+        if not isinstance(c, Commands):
+            raise ConfigError(f"ensemble: the commands callable returned "
+                              f"{type(c).__name__} for shift {i}, expected a Commands")
+        out.append(simulate_shift(p, c, **sim_kw))
     return out
 
 
-def ensemble(n: int, seed: int = 0, rate: float = 100, commands: Commands | None = None,
+def ensemble(n: int, seed: int = 0, rate: float = 100, commands=None,
              params: PlantParams | None = None, sensors: SensorModel | None = None,
              **sim_kw) -> list:
     """``n`` measured shifts as Experiments named ``shift_000``, ``shift_001``, ...
 
     Shift-to-shift variability by :func:`draw_params` around ``params`` (default nominal);
+    ``commands`` as in :func:`ensemble_trajectories`;
     sensors default :class:`SensorModel` (plant.md's numbers; ``SensorModel.ideal()`` for
     exact samples); ``rate`` [Hz] 100 (CAN copy) or e.g. 1000 (research acquisition).
     Deterministic for a seed.  metadata: true params (``plant``), ``seed``, ``index``,
