@@ -175,3 +175,31 @@ def test_cache_folder_others_can_write_is_refused(tmp_path, monkeypatch):
         assert kernel_cache_dir() is None
     d.chmod(0o700)
     assert kernel_cache_dir() == str(d)
+
+
+def test_jax_cache_folder_others_can_write_is_refused(tmp_path):
+    """The JAX compilation cache holds executables: `import shiftlab` refuses a folder
+    others can write (warning, cache off) and uses a private one."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import warnings; warnings.simplefilter('always'); import shiftlab, jax; "
+            "print(repr(jax.config.jax_compilation_cache_dir))")
+    d = tmp_path / "shared"
+    d.mkdir()
+    d.chmod(0o777)
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("JAX_COMPILATION_CACHE_DIR", "SHIFTLAB_JAX_CACHE")}
+
+    def run():
+        p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                           env={**env, "SHIFTLAB_JAX_CACHE_DIR": str(d)}, timeout=120)
+        assert p.returncode == 0, p.stderr
+        return p.stdout.strip().splitlines()[-1], p.stderr
+
+    out, err = run()
+    assert out == "None" and "not private to this user" in err and "jax cache" in err
+    d.chmod(0o700)
+    out, err = run()
+    assert out == repr(str(d)) and "not private" not in err

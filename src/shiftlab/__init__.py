@@ -10,20 +10,19 @@ jax.config.update("jax_enable_x64", True)
 
 def _enable_compilation_cache() -> None:
     """Persistent JIT cache: first calls 6-10x faster in a new process (benchmarks/
-    bench_startup.py).  ``~/.cache/shiftlab/jax`` or ``SHIFTLAB_JAX_CACHE_DIR``;
-    ``SHIFTLAB_JAX_CACHE=0`` turns it off; a user's own cache directory wins (the
-    JAX_COMPILATION_CACHE_DIR variable, or ``jax_compilation_cache_dir`` set before the
-    import)."""
+    bench_startup.py).  ``~/.cache/shiftlab/jax`` or ``SHIFTLAB_JAX_CACHE_DIR``, private
+    to this user (:func:`shiftlab.cache.private_cache_dir`; a folder others could write is
+    refused with a warning); ``SHIFTLAB_JAX_CACHE=0`` turns it off; a user's own cache
+    directory wins (the JAX_COMPILATION_CACHE_DIR variable, or
+    ``jax_compilation_cache_dir`` set before the import)."""
     import os
 
-    if os.environ.get("SHIFTLAB_JAX_CACHE", "1") == "0" or os.environ.get(
-            "JAX_COMPILATION_CACHE_DIR") or jax.config.jax_compilation_cache_dir:
+    from shiftlab.cache import private_cache_dir
+
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR") or jax.config.jax_compilation_cache_dir:
         return
-    path = os.environ.get("SHIFTLAB_JAX_CACHE_DIR") or os.path.join(
-        os.path.expanduser("~"), ".cache", "shiftlab", "jax")
-    try:
-        os.makedirs(path, exist_ok=True)
-    except OSError:  # read-only home: run without the cache
+    path = private_cache_dir("jax")
+    if path is None:
         return
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)

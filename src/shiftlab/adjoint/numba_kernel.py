@@ -349,34 +349,12 @@ def kernel_cache_dir():
     """Folder of the generated kernel modules and Numba's machine-code cache beside them:
     ``~/.cache/shiftlab/numba`` or ``SHIFTLAB_NUMBA_CACHE_DIR``; None (every process
     compiles, 5-13 s) when ``SHIFTLAB_NUMBA_CACHE=0``, when it cannot be made, or when
-    another user could write it.
-
-    The folder is a trust boundary: what is in it runs (Numba's cache index is a pickle,
-    as JAX's compilation cache holds executables), so it is made private (0o700) and
-    refused, with a warning, when it is not owned by this user or is group/world
-    writable.
+    another user could write it (:func:`shiftlab.cache.private_cache_dir`: what is in it
+    runs, so it must be private).
     """
-    import os
-    import stat
+    from shiftlab.cache import private_cache_dir
 
-    if os.environ.get("SHIFTLAB_NUMBA_CACHE", "1") == "0":
-        return None
-    path = os.environ.get("SHIFTLAB_NUMBA_CACHE_DIR") or os.path.join(
-        os.path.expanduser("~"), ".cache", "shiftlab", "numba")
-    try:
-        os.makedirs(path, mode=0o700, exist_ok=True)
-        st = os.stat(path)
-    except OSError:
-        return None
-    if hasattr(os, "getuid") and (st.st_uid != os.getuid()
-                                  or st.st_mode & (stat.S_IWGRP | stat.S_IWOTH)):
-        import warnings
-
-        warnings.warn(f"{path}: not private to this user (owner or group/world write "
-                      "bits), so the Numba kernel cache is off; chmod 700 it or set "
-                      "SHIFTLAB_NUMBA_CACHE_DIR", stacklevel=3)
-        return None
-    return path
+    return private_cache_dir("numba")
 
 
 def _write_if_changed(path: str, text: str) -> bool:

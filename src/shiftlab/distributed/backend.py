@@ -26,7 +26,6 @@ import hashlib
 import os
 import pickle
 import re
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -394,7 +393,8 @@ class DaskBackend:
     ``distributed.Client``.  shards_per_worker: shards per worker at build time (more
     shards = finer rebalancing after a lost worker); max_shard_size bounds a task's
     memory.  jax_cache_dir: JAX persistent compilation cache shared by the local
-    workers ("auto": a folder in the temp dir; None: off) - each worker otherwise
+    workers ("auto": this process's, else the private ``~/.cache/shiftlab/jax`` of
+    :func:`shiftlab.cache.private_cache_dir`; None: off) - each worker otherwise
     compiles the cost itself.  timeout: seconds an iteration may take before it is
     declared failed (None: no limit).
     """
@@ -428,8 +428,12 @@ class DaskBackend:
         self.max_recoveries = int(max_recoveries)
         self.timeout = timeout
         self.connect_timeout = float(connect_timeout)
-        if jax_cache_dir == "auto":
-            jax_cache_dir = str(Path(tempfile.gettempdir()) / "shiftlab-jax-cache")
+        if jax_cache_dir == "auto":  # this process's cache, else the private default
+            import jax
+
+            from shiftlab.cache import private_cache_dir
+
+            jax_cache_dir = jax.config.jax_compilation_cache_dir or private_cache_dir("jax")
         self.jax_cache_dir = jax_cache_dir
         self._memo = _Memo()
 
