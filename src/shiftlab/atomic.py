@@ -20,29 +20,17 @@ def _jsonable(o):
     raise TypeError(f"not JSON-serializable: {type(o).__name__}")
 
 
-def write_json_atomic(path: Path, payload: dict) -> Path:
-    """Write JSON via a temp file in the same folder and rename (never half-written)."""
+def replace_atomic(path: Path, write, mode: str = "wb", fsync: bool = False) -> Path:
+    """Make ``path`` hold what ``write(f)`` writes to ``f``, a temp file in the same folder
+    opened with ``mode`` ("wb", or "w": UTF-8 text, no newline translation), then renamed
+    over ``path``: a concurrent reader sees the old file or the new one, never half of
+    one, and a failed write leaves no temp file.  ``fsync``: flush to disk first."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2, default=_jsonable)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
-def write_bytes_atomic(path: Path, data: bytes, fsync: bool = False) -> Path:
-    """Write ``data`` via a temp file in the same folder and rename (a concurrent reader
-    sees the old file or the new one); ``fsync`` flushes it to disk before the rename."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
+        text = {} if "b" in mode else {"encoding": "utf-8", "newline": ""}
+        with os.fdopen(fd, mode, **text) as f:
+            write(f)
             if fsync:
                 f.flush()
                 os.fsync(f.fileno())
@@ -51,3 +39,17 @@ def write_bytes_atomic(path: Path, data: bytes, fsync: bool = False) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def write_json_atomic(path: Path, payload: dict) -> Path:
+    """Write JSON (indented, NumPy values as lists/numbers) by :func:`replace_atomic`."""
+    def write(f):
+        json.dump(payload, f, indent=2, default=_jsonable)
+        f.write("\n")
+
+    return replace_atomic(path, write, "w")
+
+
+def write_bytes_atomic(path: Path, data: bytes, fsync: bool = False) -> Path:
+    """Write ``data`` by :func:`replace_atomic`."""
+    return replace_atomic(path, lambda f: f.write(data), "wb", fsync)

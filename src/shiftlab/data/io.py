@@ -17,13 +17,13 @@ import glob as _glob
 import json
 import os
 import re
-import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from shiftlab.atomic import replace_atomic
 from shiftlab.data import units as _units
 from shiftlab.data import validate as _validate
 from shiftlab.data.experiment import CANONICAL_COLUMNS, REQUIRED_COLUMNS, Experiment
@@ -72,19 +72,6 @@ def _jsonable(x):
     return x
 
 
-def _atomic_write(path: Path, write) -> None:
-    """Call ``write(tmp_path)`` on a temporary file next to ``path``, then replace."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def write_experiment(exp: Experiment, path, format: str | None = None,
                      overwrite: bool = False) -> Path:
     """Write ``exp`` to ``path`` (CSV or Parquet, from the suffix) and its JSON sidecar.
@@ -126,14 +113,11 @@ def write_experiment(exp: Experiment, path, format: str | None = None,
     text = json.dumps(sidecar, indent=2, allow_nan=True)
 
     if fmt == "csv":
-        def write(tmp):
-            df.to_csv(tmp, index=False, float_format="%.17g", lineterminator="\n")
+        replace_atomic(path, lambda f: df.to_csv(f, index=False, float_format="%.17g",
+                                                 lineterminator="\n"), "w")
     else:
-        def write(tmp):
-            df.to_parquet(tmp, engine="pyarrow", index=False)
-
-    _atomic_write(path, write)
-    _atomic_write(side, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+        replace_atomic(path, lambda f: df.to_parquet(f, engine="pyarrow", index=False))
+    replace_atomic(side, lambda f: f.write(text), "w")
     return path
 
 

@@ -110,13 +110,13 @@ class FitResult:
 
     def save(self, folder, name: str = "result") -> Path:
         """Write ``folder/result.json`` and ``folder/result.npz``; returns the JSON path."""
-        from shiftlab.atomic import write_json_atomic
+        from shiftlab.atomic import replace_atomic, write_json_atomic
 
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         arrays = {k: np.asarray(getattr(self, k), float) for k in ARRAY_FIELDS
                   if getattr(self, k) is not None}
-        _savez_atomic(folder / f"{name}.npz", arrays)  # never half-written
+        replace_atomic(folder / f"{name}.npz", lambda f: np.savez(f, **arrays))
         return write_json_atomic(folder / f"{name}.json", self.to_dict())
 
     @classmethod
@@ -165,15 +165,3 @@ class FitResult:
         return pd.DataFrame(rows).set_index("parameter")
 
 
-def _savez_atomic(path: Path, arrays: dict) -> None:
-    import os
-    import tempfile
-
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
