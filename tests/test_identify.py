@@ -139,16 +139,16 @@ def test_bounds_respected(tc_clean):
 
 
 def test_shifts_with_one_name_are_refused(tc_clean):
-    """fit() keys its metrics by Experiment name: a second shift of the same name would
-    silently overwrite the first's numbers."""
+    """fit() keys its metrics by Experiment name within a split: a second shift of the
+    same name would silently overwrite the first's numbers."""
     from shiftlab.errors import ConfigError
 
     m, th, exps, _ = tc_clean
-    prob = IdentificationProblem(m, exps[:2])
-    with pytest.raises(ConfigError, match="named `syn_2`"):
-        fit(prob, theta0=th, validate=[exps[2], exps[2]], covariance=False)
-    with pytest.raises(ConfigError, match="named `syn_0` .a training and a validation"):
-        fit(prob, theta0=th, validate=[exps[0]], covariance=False)
+    with pytest.raises(ConfigError, match="two validation shifts are named `syn_2`"):
+        fit(IdentificationProblem(m, exps[:2]), theta0=th, validate=[exps[2], exps[2]],
+            covariance=False)
+    with pytest.raises(ConfigError, match="two training shifts are named `syn_0`"):
+        fit(IdentificationProblem(m, [exps[0], exps[0]]), theta0=th, covariance=False)
 
 
 def test_fitresult_json_roundtrip(tc_clean, tmp_path):
@@ -443,3 +443,18 @@ def test_torque_path_refit_shares_the_outer_fits_programs(monkeypatch):
     assert "eq. (4) output-error fit" in r.init["stage_b_refine"]
     assert lowered.count("jit(sensitivity_scan)") == 1, lowered
     assert lowered.count("jit(res_and_jac)") == 1, lowered
+
+
+def test_identify_files_names_both_files_of_one_name(tmp_path):
+    from shiftlab import plant
+    from shiftlab.data import write_experiment
+    from shiftlab.errors import ConfigError
+    from shiftlab.identify.api import identify_files
+
+    e = plant.ensemble(1, seed=2)[0]
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    fa = write_experiment(e, tmp_path / "a" / "s.csv")
+    fb = write_experiment(e, tmp_path / "b" / "s.csv")
+    with pytest.raises(ConfigError, match=r"a/s.csv and .*b/s.csv share the file name `s.csv`"):
+        identify_files([fa, fb])

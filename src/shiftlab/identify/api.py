@@ -106,9 +106,13 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
     va = [load_shift_file(p) for p in validate]
     for e, p in zip(tr + va, train + validate, strict=True):
         e.name = p.name
-    names = [e.name for e in tr + va]
-    if len(set(names)) != len(names):
-        raise ConfigError("two input files share a file name; rename one of them")
+    for files in (train, validate):
+        seen = {}
+        for p in files:
+            if p.name in seen:
+                raise ConfigError(f"{seen[p.name]} and {p} share the file name `{p.name}`, "
+                                  "which keys the fit metrics; rename one of them")
+            seen[p.name] = p
     ck, state = None, None
     if out is not None and checkpoint or resume is not None:
         from shiftlab.checkpoint import Checkpoint, fingerprint

@@ -214,15 +214,16 @@ class Variables:
 
 
 def _check_unique_names(train, validate):
-    """The fit metrics are keyed by Experiment name: two shifts of one name would lose
-    one's numbers, so refuse them."""
-    seen = {}
+    """The fit metrics are keyed by Experiment name within a split: two shifts of one name
+    in the training (or in the validation) set would lose one's numbers, so refuse them.
+    A training shift may also be validated (its own split)."""
     for split, exps in (("training", train), ("validation", validate)):
+        seen = set()
         for e in exps:
             if e.name in seen:
-                raise ConfigError(f"two shifts are named `{e.name}` (a {seen[e.name]} and a "
-                                  f"{split} shift); give each Experiment its own `name`")
-            seen[e.name] = split
+                raise ConfigError(f"two {split} shifts are named `{e.name}`; give each "
+                                  "Experiment its own `name`")
+            seen.add(e.name)
 
 
 def _weigh(a, L, axis=-1):
@@ -297,6 +298,7 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
     held-out Experiments simulated from their first samples.  callback(it, J, |g|) is
     called once per iteration.  polish: finish with a few Gauss-Newton steps.
     """
+    validate = list(validate or ())
     _check_unique_names(problem.experiments, validate)
     timings = {}
     t_all = time.perf_counter()
