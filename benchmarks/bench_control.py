@@ -8,12 +8,12 @@ variations (seed 99; training variations use seed 7 / the fits seed 11) for
 
 * ``model``: the single-model eq. (12) optimum mapped to plant commands (paper's path),
 * ``robust-model``: the mean cost over 4 identified models, same mapping,
-* ``model-DoE``: the paper's path on better data: 4 quick fits, each on 16 shifts of
-  varied calibrations (:mod:`shiftlab.control.excitation`, spread 0.5, seeds 1000 + k),
-  the mean eq. (12) cost over the 4 models with ``engine_setpoint = "calibration"``,
-  ``engine_window_start_s = 0.1`` and the propshaft-torque weight 3 (chosen on held-out
-  variations of seed 55, not on the evaluation seed 99); three draws of the designs
-  (k = 0-3, 4-7, 8-11), the table shows the first, the others are printed,
+* ``model-DoE``: the paper's path on better data (:func:`control.excitation.transfer_optimum`):
+  4 quick fits, each on 16 shifts of varied calibrations (spread 0.5, seeds 1000 + k), the
+  mean eq. (12) cost over the 4 models with ``TRANSFER_OPTIONS`` (engine setpoint = the
+  calibration's, engine window from 0.1 s, propshaft-torque weight 3; how they were chosen,
+  partly on the first 10 of these seed-99 variations, is in docs/control_results.md);
+  three draws of the designs (k = 0-3, 4-7, 8-11), all printed,
 * ``plant-robust``: ``ControlOptions.plant_robust = True`` (the demo's choice): the phase-structured
   feedforward tuned on the mean cost over 6 plant variations from the better of the
   model-derived and the pre-tuned start.
@@ -55,16 +55,10 @@ def _eval(res, n, model_mapping, keep=False):
 
 def _doe_optimum(draw: int):
     """The model-DoE optimum of one draw of the excitation designs (see the docstring)."""
-    from shiftlab.control.excitation import excited_ensemble
+    from shiftlab.control.excitation import transfer_optimum
 
     t0 = time.time()
-    fits = [quick_fit(excited_ensemble(16, 1000 + 4 * draw + k, 0.5), max_iter=400)
-            for k in range(4)]
-    opt = ControlOptions(clutch_window_start_s=0.15, engine_window_start_s=0.1,
-                         Q=[3.0, 0.3, 6.0, 0.0, 0.0], engine_setpoint="calibration")
-    nominal = plant.ensemble(1, seed=11)[0]
-    r = optimize_control(RobustControlProblem([ShiftControlProblem(f, nominal, opt)
-                                               for f in fits]))
+    r = transfer_optimum(design_seeds=[1000 + 4 * draw + k for k in range(4)])
     print(f"model-DoE draw {draw}: 4 fits on 16 excited shifts each, J {r.cost_initial:.4g} "
           f"-> {r.cost_final:.4g} ({r.status}), {time.time() - t0:.1f} s")
     return r

@@ -330,17 +330,28 @@ def test_excitation_designs_span_the_box():
     lo, hi = pt.bounds()
     base = pt.FeedforwardParams().vector()
     X = np.array([v.vector() for v in d[1:]])
-    assert np.all(X >= base - 0.5 * (base - lo) - 1e-12)
-    assert np.all(X <= base + 0.5 * (hi - base) + 1e-12)
-    # Latin hypercube: each parameter's 8 draws fall in 8 different strata
-    span = np.where(X > base, (X - base) / (hi - base + 1e-300),
-                    (X - base) / (base - lo + 1e-300)) / 0.5  # in [-1, 1]
+    two = (base > lo) & (base < hi)
+    assert np.all(X[:, two] >= (base - 0.5 * (base - lo))[two] - 1e-12)
+    assert np.all(X[:, two] <= (base + 0.5 * (hi - base))[two] + 1e-12)
+    assert np.all(X[:, ~two] <= (lo + 0.5 * (hi - lo))[~two] + 1e-12)  # boost: from 0 up
+    # Latin hypercube: each parameter's 8 draws fall in 8 different strata (the one-sided
+    # boost over [0, spread], the others over baseline -/+ spread)
+    with np.errstate(divide="ignore", invalid="ignore"):  # one-sided rows: replaced below
+        span = np.where(X > base, (X - base) / (hi - base), (X - base) / (base - lo)) / 0.5
+    span[:, ~two] = 2 * (X[:, ~two] - lo[~two]) / (0.5 * (hi - lo)[~two]) - 1
     strata = np.floor((span + 1) / 2 * 8).clip(0, 7)
-    assert all(np.unique(strata[:, k]).size == 8 for k in range(X.shape[1])
-               if hi[k] > base[k] > lo[k])
+    # phase times pushed later by applied() may leave their stratum: compare as drawn
+    moved = {pt.NAMES.index(n) for n in ("torque_phase_end_s", "lock_start_s",
+                                         "reduction_end_s", "boost_end_s")}
+    for k in range(X.shape[1]):
+        if k not in moved:
+            assert np.unique(strata[:, k]).size == 8, pt.NAMES[k]
+    assert (X[:, pt.NAMES.index("boost")] > 0).all()  # every excited shift has a fill-in
     assert [v.vector().tolist() for v in excitation_designs(9, seed=2, spread=0.5)] == \
         [v.vector().tolist() for v in d]
     assert all(v == pt.FeedforwardParams() for v in excitation_designs(4, spread=0.0))
+    for v in excitation_designs(40, seed=3, spread=1.0):  # recorded as applied
+        assert v == v.applied()
     with pytest.raises(ConfigError, match="spread"):
         excitation_designs(3, spread=1.5)
     with pytest.raises(ConfigError, match="positive integer"):
@@ -352,8 +363,13 @@ def test_excited_ensemble_records_its_calibrations():
 
     ex = excited_ensemble(3, seed=5, spread=0.5, t_after=0.5)
     assert [e.name for e in ex] == ["shift_000", "shift_001", "shift_002"]
-    assert ex[0].metadata["excitation"]["boost"] == 0.0
+    assert ex[0].metadata["excitation"]["baseline"] and ex[0].metadata["excitation"]["boost"] == 0
     assert ex[1].metadata["excitation"]["spread"] == 0.5
+    assert ex[1].metadata["excitation"]["design_size"] == 3
+    # the baseline shift is exactly plant.ensemble's (its nominal calibration)
+    plain = plant.ensemble(1, seed=5, t_after=0.5)[0]
+    assert np.array_equal(ex[0]["propshaft_torque_Nm"], plain["propshaft_torque_Nm"])
+    assert ex[0].metadata["commands"] == plain.metadata["commands"]
     on = [np.asarray(e.metadata["commands"]["oncoming_pressure_cmd_bar"]) for e in ex]
     assert not np.array_equal(on[1], on[2])
     req = ex[1].metadata["commands"]["engine_torque_request_Nm"]
@@ -370,29 +386,26 @@ def test_engine_setpoint_calibration(shift):
     assert np.ptp(drv.setpoints[:, 1]) == 0.0  # the driver's pre-shift level throughout
     assert np.allclose(cal.setpoints[:, 1], cal.measured_output_mean[:, 1])
     assert np.array_equal(cal.setpoints[:, [0, 2, 3, 4]], drv.setpoints[:, [0, 2, 3, 4]])
+    const = ShiftControlProblem(th, shift, ControlOptions(
+        knot_spacing_s=0.05, setpoints="constant", engine_setpoint="calibration"))
+    assert np.allclose(const.setpoints[:, 1], const.measured_output_mean[:, 1])
+    assert np.ptp(const.setpoints[:, 0]) == 0.0  # the other outputs stay constant
     with pytest.raises(ConfigError, match="engine_setpoint"):
         ControlOptions(engine_setpoint="map")
 
 
 @pytest.mark.slow
 def test_model_optimum_from_excited_identification_transfers_for_the_dip():
-    """Issue 5, the model-based path: 4 quick fits, each on 16 shifts of varied calibrations
-    (control.excitation), the mean eq. (12) cost over them with the calibration's engine
-    setpoint; mapped to plant commands, on 20 held-out variations (seed 99) the dip is
-    >= 25 % lower and the shift no longer (measured -34.0 %, peak jerk -15.3 %, shift time
-    -5.4 %; the jerk goal of -25 % is not met by this path)."""
-    from shiftlab.control.excitation import excited_ensemble
-    from shiftlab.control.fitting import quick_fit
+    """Issue 5, the model-based path (control.excitation.transfer_optimum): 4 quick fits,
+    each on 16 shifts of varied calibrations, the mean eq. (12) cost over them with the
+    calibration's engine setpoint; mapped to plant commands, on 20 held-out variations
+    (seed 99) the dip is >= 25 % lower, the jerk no higher, the shift no longer (the
+    jerk goal of -25 % is not met by this path; numbers in docs/control_results.md)."""
+    from shiftlab.control.excitation import transfer_optimum
     from shiftlab.control.plant_eval import change_pct, evaluate_commands
-    from shiftlab.control.problem import RobustControlProblem
     from shiftlab.plant import Commands
 
-    fits = [quick_fit(excited_ensemble(16, 1000 + s, 0.5), max_iter=400) for s in (8, 9, 10, 11)]
-    opt = ControlOptions(clutch_window_start_s=0.15, engine_window_start_s=0.1,
-                         Q=[3.0, 0.3, 6.0, 0.0, 0.0], engine_setpoint="calibration")
-    nominal = plant.ensemble(1, seed=11)[0]
-    r = optimize_control(RobustControlProblem([ShiftControlProblem(f, nominal, opt)
-                                               for f in fits]))
+    r = transfer_optimum(design_seeds=(1008, 1009, 1010, 1011))
     assert r.cost_final < 0.7 * r.cost_initial
     ev = evaluate_commands({"baseline": Commands.nominal(),
                             "optimized": to_commands(r, model_mapping=True)}, 20, 99)

@@ -93,6 +93,16 @@ class FeedforwardParams:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    def applied(self) -> FeedforwardParams:
+        """The profile the commands apply: phase times pushed later where they would
+        overlap (torque-phase end >= start + 20 ms, lock start >= torque-phase end + 40 ms,
+        reduction end >= torque-phase end + 30 ms, boost end >= boost start + 30 ms)."""
+        tp1 = max(self.torque_phase_end_s, self.torque_phase_start_s + 0.02)
+        return dataclasses.replace(
+            self, torque_phase_end_s=tp1, lock_start_s=max(self.lock_start_s, tp1 + 0.04),
+            reduction_end_s=max(self.reduction_end_s, tp1 + 0.03),
+            boost_end_s=max(self.boost_end_s, self.boost_start_s + 0.03))
+
     @classmethod
     def from_dict(cls, d) -> FeedforwardParams:
         unknown = set(d) - set(cls.__dataclass_fields__)
@@ -168,10 +178,9 @@ def _commands(ff, throttle_pct, trace, pre, end_s=3.0):
     from shiftlab.plant import Commands
     from shiftlab.plant.tables import engine_torque
 
-    tp0 = ff.torque_phase_start_s
-    tp1 = max(ff.torque_phase_end_s, tp0 + 0.02)
-    ls = max(ff.lock_start_s, tp1 + 0.04)
-    r_end = max(ff.reduction_end_s, tp1 + 0.03)
+    ff = ff.applied()
+    tp0, tp1 = ff.torque_phase_start_s, ff.torque_phase_end_s
+    ls, r_end = ff.lock_start_s, ff.reduction_end_s
     c = Commands.nominal(
         None, torque_phase_start_s=tp0, torque_phase_end_s=tp1,
         oncoming_torque_phase_end_bar=ff.oncoming_tp_end_bar, inertia_bar=ff.inertia_bar,
@@ -185,7 +194,7 @@ def _commands(ff, throttle_pct, trace, pre, end_s=3.0):
     tb, neb = trace
     off = float(np.interp(0.0, tpre, nepre) - np.interp(0.0, tb, neb))
     ne = np.where(tau <= 0, np.interp(tau, tpre, nepre), np.interp(tau, tb, neb) + off)
-    b0, b1 = ff.boost_start_s, max(ff.boost_end_s, ff.boost_start_s + 0.03)
+    b0, b1 = ff.boost_start_s, ff.boost_end_s
     g = np.interp(tau + ff.request_lead_s, [-9.0, b0 - 0.025, b0, b1, b1 + 0.025, 99.0],
                   [0.0, 0.0, ff.boost, ff.boost, 0.0, 0.0])
     req = np.minimum(engine_torque(ne, throttle_pct) * (1.0 + g),

@@ -411,7 +411,7 @@ class ShiftControlProblem:
         s_pre = meas[pre].mean(0) if pre.any() else meas[0]
         s_post = meas[post].mean(0)
         if self.options.setpoints == "constant":
-            return np.broadcast_to(s_pre, (K, 5)).copy()
+            return self._engine_setpoint(np.broadcast_to(s_pre, (K, 5)).copy(), s_pre, meas)
         a, b = self.fill_end, max(self.sync, self.fill_end + 0.1)
         x = np.clip((self.tau - a) / (b - a), 0, 1)
         w = x * x * (3 - 2 * x)
@@ -422,10 +422,12 @@ class ShiftControlProblem:
             a2 = self.fill_end + self.options.torque_phase_s
             x2 = np.clip((self.tau - a2) / max(b - a2, 0.05), 0, 1)
             s[:, 0] = s_pre[0] + (s_post[0] - s_pre[0]) * x2 * x2 * (3 - 2 * x2)
-        if self.options.engine_setpoint == "driver":
-            s[:, 1] = s_pre[1]  # engine torque: no fluctuation around the driver's level
-        else:  # "calibration": the measured shift's engine torque (its reduction included)
-            s[:, 1] = meas[:, 1]
+        return self._engine_setpoint(s, s_pre, meas)
+
+    def _engine_setpoint(self, s, s_pre, meas):
+        """Ῡf's setpoint column: the driver's pre-shift level ("driver") or the measured
+        shifts' engine torque, their reduction included ("calibration")."""
+        s[:, 1] = s_pre[1] if self.options.engine_setpoint == "driver" else meas[:, 1]
         return s
 
     # --- profiles <-> decision vector -------------------------------------------------

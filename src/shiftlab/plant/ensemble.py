@@ -9,6 +9,8 @@ Off-going and on-coming clutch quantities are drawn independently.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from shiftlab.errors import ConfigError
@@ -16,6 +18,9 @@ from shiftlab.plant.commands import Commands
 from shiftlab.plant.params import PlantParams
 from shiftlab.plant.sensors import SensorModel
 from shiftlab.plant.simulate import PlantTrajectory, simulate_shift
+
+#: one calibration for every shift, one per shift from (drawn params, index), or None
+CommandsArg = Commands | Callable[[PlantParams, int], Commands] | None
 
 
 def draw_params(rng, nominal: PlantParams | None = None) -> PlantParams:
@@ -54,7 +59,7 @@ def _rngs(seed: int, i: int):
     return (np.random.default_rng([int(seed), i, 0]), np.random.default_rng([int(seed), i, 1]))
 
 
-def ensemble_trajectories(n: int, seed: int = 0, commands=None,
+def ensemble_trajectories(n: int, seed: int = 0, commands: CommandsArg = None,
                           params: PlantParams | None = None, **sim_kw) -> list[PlantTrajectory]:
     """``n`` simulated shifts with drawn parameters (true trajectories, no sensors).
 
@@ -84,7 +89,7 @@ def ensemble_trajectories(n: int, seed: int = 0, commands=None,
     return out
 
 
-def ensemble(n: int, seed: int = 0, rate: float = 100, commands=None,
+def ensemble(n: int, seed: int = 0, rate: float = 100, commands: CommandsArg = None,
              params: PlantParams | None = None, sensors: SensorModel | None = None,
              **sim_kw) -> list:
     """``n`` measured shifts as Experiments named ``shift_000``, ``shift_001``, ...
