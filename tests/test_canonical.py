@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 import numpy as np
@@ -131,6 +132,19 @@ def _noisy_combined(seed, noise=2e-4):
     return m, th, exps, th * (1 + 0.2 * np.where(free, sign, 0.0))
 
 
+@functools.cache
+def _noisy_fit(seed):
+    """(model, θ*, experiments, problem, fit) of :func:`_noisy_combined` (32 free θ, every
+    q0 estimated, 400 Gauss-Newton iterations), fitted once per seed for the tests below
+    (none of them changes the problem or the result)."""
+    m, th, exps, start = _noisy_combined(seed)
+    prob = IdentificationProblem(m, exps, nuisance=(), stability="none", estimate_q0="all")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = fit(prob, theta0=start, optimizer=GaussNewton(max_iter=400))
+    return m, th, exps, prob, r
+
+
 @pytest.mark.slow
 def test_combined_noisy_recovery_ci_coverage():
     """Issue 4 experiment 1 with noise for Combined (32 free θ, every q0 estimated):
@@ -139,12 +153,7 @@ def test_combined_noisy_recovery_ci_coverage():
     |θ|-scaled Jacobian, the torque-path CIs were up to 40× too narrow (|z| up to 80)."""
     inside, z2 = [], []
     for seed in range(4):
-        m, th, exps, start = _noisy_combined(seed)
-        prob = IdentificationProblem(m, exps, nuisance=(), stability="none",
-                                     estimate_q0="all")
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            r = fit(prob, theta0=start, optimizer=GaussNewton(max_iter=400))
+        m, th, _, _, r = _noisy_fit(seed)
         for k in r.free:
             v = th[m.param_names.index(k)]
             lo, hi = r.ci[k]
@@ -160,12 +169,8 @@ def test_linearized_ci_agrees_with_the_profile_likelihood():
     √(2(J_prof − Ĵ)/s²) of Bates & Watts: ≈ 2.2 for θ19; for the torque-path entry θ28
     1.0-1.3 (the cost is curved there: the profile CI is up to 2× wider than the
     linearized one) - before the SVD covariance it was 0.03 (65× too narrow)."""
-    m, th, exps, start = _noisy_combined(1)
+    m, th, exps, prob, r = _noisy_fit(1)
     kw = dict(nuisance=(), stability="none", estimate_q0="all")
-    prob = IdentificationProblem(m, exps, **kw)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        r = fit(prob, theta0=start, optimizer=GaussNewton(max_iter=400))
     J_hat = r.cost
     s2 = 2 * J_hat / (prob.y.size - len(r.free) - prob.q0_mask.sum())
     for k in ("theta28", "theta19"):
@@ -193,11 +198,7 @@ def test_profile_ci_brackets_the_profile_and_widens_where_the_cost_is_curved():
 
     from shiftlab.identify import profile_ci
 
-    m, th, exps, start = _noisy_combined(1)
-    prob = IdentificationProblem(m, exps, nuisance=(), stability="none", estimate_q0="all")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        r = fit(prob, theta0=start, optimizer=GaussNewton(max_iter=400))
+    m, th, exps, prob, r = _noisy_fit(1)
     pc = profile_ci(prob, r, names=["theta19", "theta28"])
     dof = prob.y.size - len(r.free) - int(prob.q0_mask.sum())
     t = stats.t.ppf(0.975, dof)
