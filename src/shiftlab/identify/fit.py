@@ -574,10 +574,8 @@ def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables
     E, K, m = p.y.shape
     fi = np.flatnonzero(p.free)
     qmask = p.q0_mask
-    nq = int(qmask.sum())
     res = yhat - p.y
-    N = res.size
-    dof = max(N - fi.size - nq, 1)
+    dof = p.residual_dof()
     sig2 = np.array([np.sum(res[..., c] ** 2) / max(dof * (1.0 / m), 1.0) for c in range(m)])
     sig2 = np.maximum(sig2, 1e-30)
     w = (np.asarray(variables.cost.data.w, float) if variables is not None

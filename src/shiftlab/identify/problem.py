@@ -322,6 +322,13 @@ class IdentificationProblem:
             raise DataError(f"shifts have only {K} samples in common; need at least 8")
         return np.asarray(t, float)
 
+    def residual_dof(self, free=None) -> int:
+        """Degrees of freedom of the data residuals (≥ 1): measured values (shifts ×
+        samples × channels) minus the free θ (``free``: a mask, default the problem's)
+        minus the estimated q0 entries."""
+        n_free = int(np.sum(self.free if free is None else free))
+        return max(int(self.y.size) - n_free - int(self.q0_mask.sum()), 1)
+
     @property
     def names(self) -> list[str]:
         return [e.name for e in self.experiments]

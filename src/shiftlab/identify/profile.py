@@ -149,8 +149,7 @@ def profile_ci(problem, result, names=None, level: float = 0.95, *, max_steps: i
     # the fit's free set (canonical form: 6 torque-path entries fixed), θ already in the
     # coordinates it was fitted in
     base = problem.with_free(free, torque_path="free")
-    n_var = int(free.sum()) + int(problem.q0_mask.sum())
-    dof = max(problem.y.size - n_var, 1)
+    dof = problem.residual_dof(free)
     J_hat = float(result.cost)
     s2 = 2.0 * J_hat / dof
     target = float(stats.t.ppf(0.5 + level / 2, dof))
