@@ -63,6 +63,25 @@ def peak_rss_MB() -> float:
     return float("nan")
 
 
+def run_child(argv, env=None, timeout=None) -> dict:
+    """Run ``python *argv`` in a fresh process; the JSON value on its last stdout line,
+    or ``{"error": ...}`` (its last stderr line, a timeout, or no JSON) when it fails."""
+    import json
+    import subprocess
+
+    try:
+        p = subprocess.run([sys.executable, *map(str, argv)], capture_output=True, text=True,
+                           env=env, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return {"error": f"timed out after {timeout} s"}
+    if p.returncode:
+        return {"error": (p.stderr.strip().splitlines() or [f"exit {p.returncode}"])[-1]}
+    try:
+        return json.loads(p.stdout.strip().splitlines()[-1])
+    except (IndexError, json.JSONDecodeError):
+        return {"error": "no JSON on the child's last output line"}
+
+
 def rows(cost, theta, q0, reps):
     th, q, d = cost._args(theta, q0, None)
     spec = cost.spec

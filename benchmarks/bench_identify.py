@@ -221,25 +221,18 @@ def ours_cases(warm: bool = True):
 def _cache_walls(n_runs=2):
     """First-fit walls in fresh processes sharing one persistent compilation cache: the
     last run is a user's second session (compiled programs loaded from disk)."""
-    import json
-    import subprocess
     import tempfile
+
+    from bench_core import run_child
 
     with tempfile.TemporaryDirectory() as d:
         env = {**os.environ, "SHIFTLAB_JAX_CACHE": "1", "SHIFTLAB_JAX_CACHE_DIR": d}
         walls = None
         for _ in range(n_runs):
-            try:
-                p = subprocess.run([sys.executable, __file__, "--ours-only"], env=env,
-                                   capture_output=True, text=True, timeout=1800)
-            except subprocess.TimeoutExpired:
-                print("cache column: child timed out after 1800 s", file=sys.stderr)
+            walls = run_child([__file__, "--ours-only"], env=env, timeout=1800)
+            if isinstance(walls, dict) and "error" in walls:
+                print(f"cache column: child failed: {walls['error']}", file=sys.stderr)
                 return None
-            if p.returncode:
-                tail = "\n".join(p.stderr.strip().splitlines()[-5:])
-                print(f"cache column: child failed:\n{tail}", file=sys.stderr)
-                return None
-            walls = json.loads(p.stdout.strip().splitlines()[-1])
     return walls
 
 

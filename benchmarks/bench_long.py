@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -23,7 +22,7 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tests"))
-from bench_core import peak_rss_MB  # noqa: E402
+from bench_core import peak_rss_MB, run_child  # noqa: E402
 
 MEASURED = ["engine_speed", "turbine_speed", "propshaft_speed", "propshaft_torque"]
 
@@ -84,13 +83,8 @@ def run_one(kind, hours, segment, reps):
 def measure(hours=1.0, segment=2000, reps=3):
     res = {}
     for kind in ("store", "checkpointed"):
-        p = subprocess.run([sys.executable, __file__, "--child", kind, "--hours", str(hours),
-                            "--segment", str(segment), "--reps", str(reps)],
-                           capture_output=True, text=True)
-        if p.returncode != 0:
-            res[kind] = dict(kind=kind, error=p.stderr.strip().splitlines()[-1:])
-            continue
-        res[kind] = json.loads(p.stdout.strip().splitlines()[-1])
+        res[kind] = {"kind": kind, **run_child([__file__, "--child", kind, "--hours", hours,
+                                                "--segment", segment, "--reps", reps])}
     if all("grad" in r for r in res.values()):
         a, b = (np.array(res[k]["grad"]) for k in ("store", "checkpointed"))
         res["rel_err"] = float(np.linalg.norm(a - b) / np.linalg.norm(a))

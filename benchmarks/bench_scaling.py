@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -31,7 +30,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent / "tests"))
 import shiftlab  # noqa: E402
-from bench_core import peak_rss_MB  # noqa: E402
+from bench_core import peak_rss_MB, run_child  # noqa: E402
 from shiftlab.adjoint import DiscreteAdjoint, TrajectoryCost  # noqa: E402
 from shiftlab.adjoint import cost as cm  # noqa: E402
 from shiftlab.models import ShiftControl  # noqa: E402
@@ -156,11 +155,7 @@ def _numba_child(E, reps):
 
 
 def _child(flag, E, reps, env=None):
-    p = subprocess.run([sys.executable, __file__, flag, str(E), "--reps", str(reps)],
-                       capture_output=True, text=True, env=env)
-    if p.returncode:
-        return dict(E=E, error=(p.stderr.strip().splitlines() or ["?"])[-1])
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    return {"E": E, **run_child([__file__, flag, E, "--reps", reps], env=env)}
 
 
 def ensemble_scaling(Es=(1, 10, 100, 1000, 10000)):

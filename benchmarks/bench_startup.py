@@ -11,9 +11,6 @@ q0, measurements, inputs and weights of the same shapes), via ``_cache_size()``.
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
@@ -59,11 +56,12 @@ def run(cache: str):
     import os
 
     env = dict(os.environ, SHIFTLAB_JAX_CACHE="0")  # "no cache" must not find shiftlab's
-    p = subprocess.run([sys.executable, "-c", CHILD, cache, str(HERE), str(HERE.parent / "tests")],
-                       capture_output=True, text=True, env=env)
-    if p.returncode:
-        raise RuntimeError(p.stderr[-2000:])
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    from bench_core import run_child  # imports shiftlab: only the children are timed
+
+    r = run_child(["-c", CHILD, cache, HERE, HERE.parent / "tests"], env=env)
+    if "error" in r:
+        raise RuntimeError(f"startup child ({cache}): {r['error']}")
+    return r
 
 
 def measure():
