@@ -85,7 +85,9 @@ def test_combined_recovery_noise_free_canonical():
     start = th * (1 + 0.2 * np.where(free, sign, 0.0))
     q_start = q0.copy()
     q_start[:, 3:5] *= 1.1  # hidden start states estimated from a wrong start
-    prob = IdentificationProblem(m, exps, nuisance=(), stability="none")
+    # the hidden start states are not quasi-steady here: estimate them (not the rule)
+    prob = IdentificationProblem(m, exps, nuisance=(), stability="none",
+                                 estimate_q0="unmeasured")
     assert prob.torque_path == "canonical"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -458,3 +458,52 @@ def test_identify_files_names_both_files_of_one_name(tmp_path):
     fb = write_experiment(e, tmp_path / "b" / "s.csv")
     with pytest.raises(ConfigError, match=r"a/s.csv and .*b/s.csv share the file name `s.csv`"):
         identify_files([fa, fb])
+
+
+def test_rule_start_trains_as_validation_starts_and_is_differentiated():
+    """estimate_q0="rule" (the default for >= 2 shifts): the unmeasured q0 are the
+    first-sample rule's at every θ (what validation uses), and the cost's gradient and
+    the residual Jacobian include ∂q_u/∂θ (checked against central differences)."""
+    from shiftlab import plant
+    from shiftlab.adjoint import central_difference, rel_error
+    from shiftlab.identify.fit import Variables
+    from shiftlab.models import Combined
+
+    shifts = plant.ensemble(3, seed=0)
+    m = Combined()
+    assert IdentificationProblem(m, shifts).estimate_q0 == "rule"
+    assert IdentificationProblem(m, shifts[:1]).estimate_q0 == "unmeasured"
+    prob = IdentificationProblem(m, shifts, nuisance=(), stability="none")
+    th = m.nominal_theta() * (1 + 0.05 * np.random.default_rng(3).standard_normal(38))
+    qu, dq = prob.rule_states(th)
+    ri = prob.rule_idx
+    assert ri == [3, 4]
+    np.testing.assert_allclose(qu, prob.initial_states(th)[:, ri], rtol=1e-12, atol=1e-14)
+    for k in (20, 25, 35):  # θ21, θ26, θ36: the torque rows the rule solves
+        e = np.eye(38)[k] * 1e-6 * abs(th[k])
+        fd = (prob.initial_states(th + e)[:, ri] - prob.initial_states(th - e)[:, ri]) / (
+            2 * e[k])
+        np.testing.assert_allclose(dq[:, :, k], fd, rtol=1e-6, atol=1e-9)
+    v = Variables(prob, th, prob.initial_states(th), prob.cost())
+    assert v.size == int(prob.free.sum())  # no q0 among the variables
+    z = v.pack(th, prob.initial_states(th))
+    f, g = v.fun_grad(z)
+    idx = [20, 25, 30, 35]
+    fd = central_difference(lambda d: v.fun(z + np.eye(z.size)[idx].T @ d),
+                            np.zeros(len(idx)), rel_step=1e-6)
+    assert rel_error(g[idx], fd) <= 1e-6
+    r0, Jr = v.residuals(z)
+    h = 1e-6
+    for k in idx:
+        dz = np.eye(z.size)[k] * h
+        fdr = (v.residuals(z + dz)[0] - v.residuals(z - dz)[0]) / (2 * h)
+        assert rel_error(Jr[:, k], fdr) <= 1e-6
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = fit(prob, theta0=th, optimizer=GaussNewton(max_iter=5), covariance=False)
+    th_hat = res.theta_vector()
+    np.testing.assert_allclose(res.q0_array, prob.initial_states(th_hat), rtol=1e-12,
+                               atol=1e-14)
+    np.testing.assert_allclose(res.train_states,
+                               prob.predict(th_hat, prob.initial_states(th_hat)),
+                               rtol=1e-10, atol=1e-12)

@@ -105,7 +105,8 @@ def test_fit_from_unstable_start_ends_stable_and_fits():
     exps, q0 = model_experiments(m, th, E=2)
     start = th.copy()
     start[2] = 2.0  # θ21: Υp1 feeds itself, a mode at +2.6 1/s
-    prob = IdentificationProblem(m, exps, stability="linear")
+    # the synthetic shifts start their hidden torques off quasi-steady: estimate them
+    prob = IdentificationProblem(m, exps, stability="linear", estimate_q0="unmeasured")
     pen = prob.stability_penalty()
     assert pen.value(start) > 0 and pen.max_real_eigs(start)[1] > 2.0
     r = fit(prob, theta0=start, optimizer=GaussNewton(max_iter=60), covariance=False)

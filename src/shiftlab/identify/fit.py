@@ -53,6 +53,9 @@ class Variables:
         self._Lq = psd_factor(d.Q)
         self._Lbar = psd_factor(d.Rbar) if np.any(np.asarray(d.Rbar)) else None
         self._L0 = psd_factor(d.R0) if np.any(np.asarray(d.R0)) else None
+        #: estimate_q0="rule": the unmeasured q0 follow the first-sample rule at θ
+        self.rule = problem.estimate_q0 == "rule" and bool(problem.rule_idx)
+        self._rule_at = None  # (θ, q_u, ∂q_u/∂θ) of the last θ
 
     def prior(self, q0):
         """(½·c·Σ (log g)², d/d zq) of the gain prior (zeros without nuisance)."""
@@ -81,7 +84,17 @@ class Variables:
         th[self.fi] = z[: self.fi.size] * self.s_theta[self.fi]
         q0 = self.q0s.copy()
         q0[self.qmask] += Q0_SCALE * z[self.fi.size:]
+        if self.rule:
+            q0[:, self.problem.rule_idx] = self.rule_states(th)[0]
         return th, q0
+
+    def rule_states(self, theta):
+        """:meth:`IdentificationProblem.rule_states` at θ (the last θ's are kept)."""
+        last = self._rule_at
+        if last is None or not np.array_equal(last[0], theta):
+            last = self._rule_at = (np.array(theta, float),
+                                    *self.problem.rule_states(theta))
+        return last[1], last[2]
 
     def bounds(self):
         p = self.problem
@@ -107,6 +120,9 @@ class Variables:
     def fun_grad(self, z):
         th, q0 = self.unpack(z)
         J, gt, gq = self.cost.value_and_grad(th, q0)
+        if self.rule:  # q_u(θ): the chain rule through the first-sample rule
+            gt = np.asarray(gt) + np.einsum(
+                "er,erp->p", np.asarray(gq)[:, self.problem.rule_idx], self.rule_states(th)[1])
         Jp, gp = self.prior(q0)
         if self.stability is not None:
             Js, gs = self.stability.value_and_grad(th)
@@ -165,6 +181,8 @@ class Variables:
         p = self.problem
         th, q0 = self.unpack(z)
         states, valid, jt, jq = sensitivities(p, th, q0)
+        if self.rule:
+            jt = p.chain_q0(jt, jq, self.rule_states(th)[1])
         yhat = states[..., p.meas_idx]
         sw = np.sqrt(np.asarray(self.cost.data.w))[None, :, None]  # (1, K, 1)
         Lq = self._Lq  # Q = Lq Lqᵀ: rows √w_k Lqᵀ(ŷ_k − y_k)
@@ -571,6 +589,8 @@ def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables
 
     p = problem
     yhat, jt, jq = output_jacobian(p, theta, q0)
+    if p.estimate_q0 == "rule" and p.rule_idx:
+        jt = p.chain_q0(jt, jq, p.rule_states(theta)[1])
     E, K, m = p.y.shape
     fi = np.flatnonzero(p.free)
     qmask = p.q0_mask

@@ -21,8 +21,10 @@ class IdentifyOptions:
     optimizer: gauss-newton (default, chosen by measurement), lbfgsb, cg (Polak-Ribière
     + Brent), steepest.
     init: ``equation-error`` (default) or ``nominal``.  fixed: parameter names held at their
-    start value.  bounds: name -> [lo, hi].  estimate_q0: unmeasured (default), all or none:
-    which states of each shift's q0 are estimated.
+    start value.  bounds: name -> [lo, hi].  estimate_q0: auto (default: rule for two or
+    more training shifts, unmeasured for one), unmeasured, all, rule or none: which states
+    of each shift's q0 are estimated ("rule": none; the unmeasured ones follow the
+    validation's first-sample rule at every θ).
     nuisance: inputs with a per-shift gain ("auto": engine_torque when >= 2 training
     shifts; [] for none), estimated in training under a log-prior of weight
     nuisance_weight and, for validation shifts, on their pre-command window only (see
@@ -52,7 +54,7 @@ class IdentifyOptions:
     init: str = "equation-error"
     fixed: list[str] = field(default_factory=list)
     bounds: dict = field(default_factory=dict)
-    estimate_q0: str = "unmeasured"
+    estimate_q0: str = "auto"
     substeps: int = 1
     savgol_window: int = 11
     speed_rpm: float = 5000.0

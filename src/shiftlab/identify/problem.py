@@ -13,6 +13,9 @@ for validation): measured states = the Savitzky-Golay smoothed first sample; unm
 states = quasi-steady, i.e. solve ∂q_u/∂t = 0 for q_u at the first sample with the
 measured states and inputs held (one Newton step; exact for eq. 4, which is linear in
 Υp1, Υp2); if that system is singular or the result not finite, q_u = Υp.
+``estimate_q0="rule"`` trains with this same rule at every θ (differentiated through,
+:meth:`IdentificationProblem.rule_states`), so training and validation start a shift
+the same way.
 """
 
 from __future__ import annotations
@@ -78,11 +81,21 @@ class IdentificationProblem:
     Rbar: prior weight; scalar r means R̄ = r·diag(1/s_θ²) (relative deviation).
     theta_ref: θ̄ (default: the start θ0).  free / fixed: parameter names (or boolean
     mask) estimated / held.  bounds: name -> (lo, hi) with None for no bound.
-    estimate_q0: "unmeasured" (default: measured states start at the smoothed first
-    sample - exactly the validation rule - and the unmeasured ones are estimated), "all"
+    estimate_q0: "auto" (default): "rule" for two or more shifts, "unmeasured" for one
+    (measured: Combined on 10 plant shifts validates at 59 / 56 / 76 / 56 % with
+    "rule" against −76 / −26 / 63 / 45 % with "unmeasured"; on a single shift, with
+    nothing to generalize to, "unmeasured" fits the paper's Fig. 3 shift better, 97 /
+    94 / 95 / 61 % against 85 / 84 / 95 / 61 %).  "unmeasured": measured states start at
+    the smoothed first sample - exactly the validation rule - and the unmeasured ones are
+    estimated; "all"
     / True (every state of every shift; with R0 = 0 this lets a model trade unstable
     dynamics for initial conditions: on plant data it fit training shifts and diverged
-    on held-out ones), or "none" / False.
+    on held-out ones), "rule" (none estimated: the unmeasured states follow the
+    first-sample rule at the current θ, as validation starts them, with its derivative
+    in the Jacobian and gradient: a fit cannot buy its training fit with start values a
+    new shift will not get; it assumes each shift starts quasi-steady, as a shift logged
+    from steady driving does - for records that start mid-transient use "unmeasured"),
+    or "none" / False (the start's q0 held).
     nuisance: inputs that get a per-shift gain (:mod:`shiftlab.identify.nuisance`);
     "auto" (default): ``("engine_torque",)`` - the ECU torque-estimate bias - when
     there are at least 2 shifts (on one shift a gain is pure θ scale), estimated with q0
@@ -117,7 +130,7 @@ class IdentificationProblem:
     def __init__(self, model, experiments: Sequence[Experiment], *, measured=None,
                  scales: Scales | None = None, Q="auto", weights: dict | None = None,
                  R0=0.0, Rbar=0.0, theta_ref=None, free=None, fixed=None, bounds=None,
-                 estimate_q0="unmeasured", substeps: int = 1, adjoint=None,
+                 estimate_q0="auto", substeps: int = 1, adjoint=None,
                  savgol_window: int = 11, nuisance="auto", nuisance_weight: float = 1e-3,
                  nuisance_sigma: float = NUISANCE_SIGMA, input_delay_s=None,
                  stability="auto", stability_weight: float = STABILITY_WEIGHT,
@@ -245,10 +258,12 @@ class IdentificationProblem:
             if lo[i] >= hi[i]:
                 raise ConfigError(f"bounds for `{k}`: lower {a} must be below upper {b}")
         self.lower, self.upper = lo, hi
-        if estimate_q0 not in (True, False, "all", "unmeasured", "none"):
-            raise ConfigError("`estimate_q0` must be true, false, 'all', 'unmeasured' or "
-                              f"'none', got {estimate_q0!r}")
+        if estimate_q0 not in (True, False, "auto", "all", "unmeasured", "rule", "none"):
+            raise ConfigError("`estimate_q0` must be true, false, 'auto', 'all', "
+                              f"'unmeasured', 'rule' or 'none', got {estimate_q0!r}")
         mode = {True: "all", False: "none"}.get(estimate_q0, estimate_q0)
+        if mode == "auto":
+            mode = "rule" if len(self.experiments) >= 2 else "unmeasured"
         self.estimate_q0 = mode
         self.gain_idx = model.gain_state_idx if self.nuisance else []
         qm = np.zeros((len(self.experiments), model.n_states), bool)
@@ -348,6 +363,50 @@ class IdentificationProblem:
         if not self.gain_idx:
             return q
         return np.hstack([q, np.ones((q.shape[0], len(self.gain_idx)))])
+
+    @property
+    def rule_idx(self) -> list[int]:
+        """States set by the first-sample rule's quasi-steady solve (the unmeasured states
+        other than per-shift gains)."""
+        return [i for i in self.unmeas_idx if i not in self.gain_idx]
+
+    def rule_states(self, theta):
+        """(q_u (E, r), ∂q_u/∂θ (E, r, p)): the first-sample rule's unmeasured states at
+        ``theta`` (:meth:`initial_states`, the same values and fallbacks) and their
+        derivative (0 for a shift that falls back to q_u = Υp)."""
+        ri = self.rule_idx
+        E, p = len(self.experiments), self.model.n_params
+        if not ri:
+            return np.zeros((E, 0)), np.zeros((E, 0, p))
+        key = (self.base_model, tuple(ri))
+        if key not in _RULE_CACHE:
+            _RULE_CACHE[key] = _rule_program(self.base_model, ri)
+        fb = self._rule_fallback
+        qu, dq, cond_ok = (np.asarray(a) for a in _RULE_CACHE[key](
+            jit_arg(theta), jit_arg(fb), to_device(self.u[:, 0, :])))
+        ok = cond_ok & np.all(np.isfinite(qu), axis=1) & (np.max(np.abs(qu), axis=1) <= 50)
+        qu = np.where(ok[:, None], qu, fb[:, ri])
+        dq = np.where(ok[:, None, None], dq, 0.0)
+        return qu, dq
+
+    @functools.cached_property
+    def _rule_fallback(self) -> np.ndarray:
+        """The rule's starting point (E, n_base): measured states at their smoothed first
+        samples, unmeasured ones at the fallback (Υp for Υp1, Υp2, else 0)."""
+        base = self.base_model
+        q = np.zeros((len(self.experiments), base.n_states))
+        q[:, self.meas_idx] = self.y_smooth[:, 0, :]
+        mi = {s: i for i, s in enumerate(base.state_names)}
+        for i in self.rule_idx:
+            stem = base.state_names[i].rsplit("_", 1)[0]
+            if stem in mi and mi[stem] in self.meas_idx:
+                q[:, i] = q[:, mi[stem]]
+        return q
+
+    def chain_q0(self, jt, jq, dq):
+        """∂ŷ/∂θ with the rule's q0(θ) (estimate_q0="rule"): jt + ∂ŷ/∂q_u · ∂q_u/∂θ, from
+        :func:`sensitivities`' jt (E,K,m,p), jq (E,K,m,n) and :meth:`rule_states`' dq."""
+        return jt + np.einsum("ekmr,erp->ekmp", jq[..., self.rule_idx], dq)
 
     def without_nuisance(self) -> IdentificationProblem:
         """The same problem (data, weights, delays) on the base model, no gains."""
@@ -465,6 +524,26 @@ class IdentificationProblem:
 @partial(jit_fast, static_argnums=0)
 def _rhs_and_jacobian(model, q, theta, u):
     return model.rhs(q, theta, u), jax.jacfwd(model.rhs)(q, theta, u)
+
+
+_RULE_CACHE: dict = {}
+
+
+def _rule_program(model, ri):
+    """Jitted (θ, q_fb (E,n), u_first (E,n_in)) -> (q_u (E,r), ∂q_u/∂θ (E,r,p), cond ok
+    (E,)): the first-sample rule's Newton step from q_fb, vmapped over the shifts."""
+    ri = np.asarray(ri)
+
+    def step(theta, q, u0):
+        A = jax.jacfwd(model.rhs)(q, theta, u0)[ri][:, ri]
+        return q[ri] - jnp.linalg.solve(A, model.rhs(q, theta, u0)[ri]), A
+
+    def one(theta, q, u0):
+        qu, A = step(theta, q, u0)
+        dq = jax.jacfwd(lambda th: step(th, q, u0)[0])(theta)
+        return qu, dq, jnp.linalg.cond(A) < 1e8
+
+    return jit_fast(jax.vmap(one, in_axes=(None, 0, 0)))
 
 
 def first_sample_states(model, theta, y_first, u_first, meas_idx, unmeas_idx):
