@@ -422,3 +422,24 @@ def test_fit_result_with_theta_by_name_is_accepted(shift):
                                scales=None)
     P = ShiftControlProblem(fr, shift, ControlOptions(knot_spacing_s=0.05))
     assert np.array_equal(P.theta, th)
+
+
+def test_fitted_q0_only_for_the_same_shift(shift):
+    """The control starts from the fit's q0 of a shift only when it is that shift: a
+    shift of the same name with other data (shift_000 of another ensemble) gets the rule;
+    a result without digests (older result.json) is matched by name as before."""
+    from shiftlab.control.problem import fitted_q0
+
+    other = plant.ensemble(1, seed=4)[0]
+    assert other.name == shift.name and other.digest() != shift.digest()
+    names = ["engine_speed", "turbine_speed", "propshaft_speed", "propshaft_torque_1",
+             "propshaft_torque_2", "propshaft_torque"]
+    q = {shift.name: dict(zip(names, [0.4, 0.35, 0.15, 0.8, 0.7, 0.8], strict=True))}
+    fit = {"q0": q, "digests": {shift.name: shift.digest()}}
+    np.testing.assert_array_equal(fitted_q0(fit, shift), [0.4, 0.35, 0.15, 0.8, 0.7, 0.8])
+    assert fitted_q0(fit, other) is None
+    assert fitted_q0({"q0": q}, other) is not None  # no digests recorded: by name
+    th = Combined().nominal_theta()
+    P = ShiftControlProblem({"model": "combined", "theta": th.tolist(), **fit}, other,
+                            ControlOptions(knot_spacing_s=0.05))
+    assert P.q0_source == ["rule"]

@@ -132,16 +132,22 @@ def fitted_q0(fit, exp: Experiment):
     """The identification's estimated q0 of ``exp`` (6 Combined states) if the fit has it.
 
     Looked up by shift name or source file name in ``fit["q0"]`` (result.json) or
-    ``fit.q0``; None otherwise.  The fit's hidden Υp1, Υp2 are what its θ was fitted
-    with, so starting from them keeps the control model on the identified trajectory.
+    ``fit.q0``; None otherwise, and None when the fit recorded that name's data digest
+    (``digests``) and ``exp``'s differs: another shift of the same name (``shift_000``
+    of another ensemble) starts from the rule, not from a stranger's q0.  The fit's
+    hidden Υp1, Υp2 are what its θ was fitted with, so starting from them keeps the
+    control model on the identified trajectory.
     """
     from pathlib import Path
 
-    q0s = fit.get("q0") if isinstance(fit, dict) else getattr(fit, "q0", None)
+    get = fit.get if isinstance(fit, dict) else lambda k: getattr(fit, k, None)
+    q0s, digests = get("q0"), get("digests")
     if not isinstance(q0s, dict):
         return None
     keys = [exp.name, Path(str(exp.metadata.get("source", ""))).name]
     for k in keys:
+        if isinstance(digests, dict) and k in digests and digests[k] != exp.digest():
+            continue
         entry = q0s.get(k)
         if isinstance(entry, dict):
             names = ShiftControl.state_names[:6]

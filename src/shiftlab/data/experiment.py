@@ -199,6 +199,17 @@ class Experiment:
                     f"{suggest(c, self.channels)}; add it or map your channel to it"
                 )
 
+    def digest(self) -> str:
+        """SHA-256 (hex, 16 characters) of the samples: time and every channel (sorted by
+        name, float64).  Two shifts of one name with other data get other digests."""
+        import hashlib
+
+        h = hashlib.sha256(np.ascontiguousarray(self.time, np.float64).tobytes())
+        for k in sorted(self.channels):
+            h.update(k.encode())
+            h.update(np.ascontiguousarray(self.channels[k], np.float64).tobytes())
+        return h.hexdigest()[:16]
+
     def slice(self, t0: float, t1: float) -> Experiment:
         """The samples with t0 <= time <= t1, time kept absolute."""
         m = (self.time >= t0) & (self.time <= t1)

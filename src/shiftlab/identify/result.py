@@ -84,6 +84,9 @@ class FitResult:
     #: profile-likelihood CIs (``profile_ci`` option): name -> {ci, linearized, points,
     #: converged, unbounded, why[, message]}; see :func:`shiftlab.identify.profile_ci`
     profile_ci: dict = field(default_factory=dict)
+    #: shift name -> :meth:`Experiment.digest` of the training shifts (a later user of
+    #: ``q0`` checks it is the same shift, not only the same name)
+    digests: dict = field(default_factory=dict)
     # arrays (.npz)
     theta_array: np.ndarray | None = None
     q0_array: np.ndarray | None = None
