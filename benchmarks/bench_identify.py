@@ -272,7 +272,7 @@ def main(quick=False, budget_s=None):
     return rows
 
 
-def experiments(out="docs", max_iter=100):
+def experiments(out=None, max_iter=200):
     """Issue-4 experiments 2-4 on plant shifts (seed 0) and the figures in ``out``.
 
     Validation protocol: q0 from the first samples; the per-shift engine-torque gain of a
@@ -282,10 +282,13 @@ def experiments(out="docs", max_iter=100):
     import matplotlib
 
     matplotlib.use("Agg")
+    from pathlib import Path
+
     from shiftlab import plant
     from shiftlab.identify import plots, validation
     from shiftlab.models import Combined
 
+    out = Path(__file__).resolve().parent.parent / "docs" if out is None else Path(out)
     ex = plant.ensemble(21, seed=0)
     tr, va, extra = ex[:10], ex[10], ex[11:]
     warnings.simplefilter("ignore")

@@ -255,7 +255,7 @@ def _refine_torque_path(problem: IdentificationProblem, theta, sel):
              free=names, substeps=problem.substeps, savgol_window=problem.savgol_window,
              input_delay_s=problem.input_delay_s, torque_path="canonical" if all_free
              else "free", stability=stability, stability_margin=problem.stability_margin,
-             stability_points=problem.stability_points)
+             stability_points=problem.stability_points, estimate_q0=problem.estimate_q0)
     th_t = np.array(theta, float).copy()
     if frozen:
         th_t[np.isin(np.array(model.param_names), _FROZEN_ROWS)] = 0.0

@@ -82,7 +82,7 @@ class IdentificationProblem:
     theta_ref: θ̄ (default: the start θ0).  free / fixed: parameter names (or boolean
     mask) estimated / held.  bounds: name -> (lo, hi) with None for no bound.
     estimate_q0: "auto" (default): "rule" for two or more shifts, "unmeasured" for one
-    (measured: Combined on 10 plant shifts validates at 59 / 56 / 76 / 56 % with
+    (measured: Combined on 10 plant shifts validates at 58 / 69 / 73 / 55 % with
     "rule" against −76 / −26 / 63 / 45 % with "unmeasured"; on a single shift, with
     nothing to generalize to, "unmeasured" fits the paper's Fig. 3 shift better, 97 /
     94 / 95 / 61 % against 85 / 84 / 95 / 61 %).  "unmeasured": measured states start at
@@ -93,9 +93,9 @@ class IdentificationProblem:
     on held-out ones), "rule" (none estimated: the unmeasured states follow the
     first-sample rule at the current θ, as validation starts them, with its derivative
     in the Jacobian and gradient: a fit cannot buy its training fit with start values a
-    new shift will not get; it assumes each shift starts quasi-steady, as a shift logged
-    from steady driving does - for records that start mid-transient use "unmeasured"),
-    or "none" / False (the start's q0 held).
+    new shift will not get, docs/identification_results.md; it assumes each shift
+    starts quasi-steady, as a shift logged from steady driving does - for records that
+    start mid-transient use "unmeasured"), or "none" / False (the start's q0 held).
     nuisance: inputs that get a per-shift gain (:mod:`shiftlab.identify.nuisance`);
     "auto" (default): ``("engine_torque",)`` - the ECU torque-estimate bias - when
     there are at least 2 shifts (on one shift a gain is pure θ scale), estimated with q0
