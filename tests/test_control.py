@@ -443,3 +443,35 @@ def test_fitted_q0_only_for_the_same_shift(shift):
     P = ShiftControlProblem({"model": "combined", "theta": th.tolist(), **fit}, other,
                             ControlOptions(knot_spacing_s=0.05))
     assert P.q0_source == ["rule"]
+
+
+def test_cli_optimize_several_fits_is_the_robust_mean(tmp_path, shift):
+    """`shiftlab optimize --fit A B`: one profile for the mean cost over both models; its
+    initial cost is the mean of the two single-model initial costs."""
+    from typer.testing import CliRunner
+
+    from shiftlab.cli import expand_multi_value
+    from shiftlab.data import write_experiment
+
+    m = Combined()
+    th = m.nominal_theta()
+    fits = []
+    for k, scale in enumerate((1.0, 1.03)):
+        f = tmp_path / f"fit{k}" / "result.json"
+        f.parent.mkdir()
+        f.write_text(json.dumps({"model": "combined", "theta": m.theta_to_dict(th * scale)}))
+        fits.append(str(f))
+    sf = write_experiment(shift, tmp_path / "shift.csv")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[control]\nmax_iter = 3\nknot_spacing_s = 0.05\n")
+    app, run = _app(), CliRunner()
+    costs = []
+    for k, fl in enumerate([fits[:1], fits[1:], fits]):
+        r = run.invoke(app, expand_multi_value(
+            ["optimize", "--fit", *fl, "--shift", str(sf), "--out", str(tmp_path / f"o{k}"),
+             "--config", str(cfg), "--json"]))
+        assert r.exit_code == 0, r.output
+        d = json.loads((tmp_path / f"o{k}" / "control.json").read_text())
+        costs.append(d["cost_initial"])
+    assert costs[2] == pytest.approx(0.5 * (costs[0] + costs[1]), rel=1e-12)
+    assert d["fit_source"] == ", ".join(fits)

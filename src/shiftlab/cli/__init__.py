@@ -39,7 +39,7 @@ _register()
 
 
 #: options that take several values after one flag (``--train a.csv b.csv``)
-MULTI_VALUE_OPTIONS = ("--train", "--validate")
+MULTI_VALUE_OPTIONS = ("--train", "--validate", "--fit")
 
 
 def expand_multi_value(argv: list[str]) -> list[str]:

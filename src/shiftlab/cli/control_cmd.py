@@ -35,7 +35,9 @@ def read_fit_json(path) -> dict:
 
 @handle_errors
 def optimize(
-    fit: Path = typer.Option(..., "--fit", help="identification result.json (combined θ)"),
+    fit: list[Path] = typer.Option(
+        ..., "--fit", help="identification result.json (combined θ); several: the robust "
+        "mean cost over those models (one shared profile)"),
     shift: Path = typer.Option(..., "--shift", help="measured shift file (CSV/Parquet)"),
     out: Path = typer.Option(None, "--out", help="output folder (control.*, checkpoint.*); "
                              "default: the --resume folder"),
@@ -46,7 +48,8 @@ def optimize(
     force: bool = typer.Option(False, "--force", help="overwrite existing files"),
     json_out: bool = typer.Option(False, "--json", help="print a JSON summary on stdout"),
 ):
-    """Optimize the feedforward controls on the identified model (paper §4); with
+    """Optimize the feedforward controls on the identified model (paper §4), or on the
+    mean cost over several (``--fit A B ...``, the robust option); with
     ``[control] plant_robust = true`` then tune the phase-structured feedforward on the
     mean cost over truth-plant variations (what `shiftlab demo` does)."""
     from shiftlab.control.api import optimize_files

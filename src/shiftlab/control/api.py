@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from shiftlab.config import load_section
+from shiftlab.errors import ConfigError
 
 from .export import export_calibration
 from .optimize import ControlResult, optimize_control
@@ -13,16 +14,23 @@ from .problem import ControlOptions, ShiftControlProblem
 
 def optimize_files(fit_path, shift_path, out, config=None, resume=None,
                    checkpoint: bool = True) -> tuple[ControlResult, list[Path]]:
-    """Read result.json + a shift file, optimize, write control.json/.csv and the
-    calibration (CSV + DCM) into ``out``; returns (result, written paths).
+    """Read result.json (one path, or several for the robust mean cost over their
+    models) + a shift file, optimize, write control.json/.csv and the calibration (CSV +
+    DCM) into ``out``; returns (result, written paths).
 
     ``out/checkpoint.{npz,json}`` is written atomically after every iteration (unless
     ``checkpoint=False``); ``resume`` (a folder holding one) continues that run - the
-    fit, shift file and [control] options (except ``max_iter``) must be the same."""
+    fits, shift file and [control] options (except ``max_iter``) must be the same."""
     from shiftlab.cli.control_cmd import read_fit_json
     from shiftlab.data import load_shift_file
 
-    fit = read_fit_json(fit_path)
+    from .problem import RobustControlProblem
+
+    paths = [Path(p) for p in (fit_path if isinstance(fit_path, (list, tuple))
+                               else [fit_path])]
+    if not paths:
+        raise ConfigError("no identification result; pass --fit DIR/result.json")
+    fits = [read_fit_json(p) for p in paths]
     opts = load_section(config, "control", ControlOptions)
     exp = load_shift_file(shift_path)
     ck = state = None
@@ -33,11 +41,14 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
 
         o = dataclasses.asdict(opts)
         o.pop("max_iter", None)
-        fp = fingerprint("optimize", [fit_path, shift_path], o)
+        fp = fingerprint("optimize", [*paths, shift_path], o)
         state = None if resume is None else Checkpoint(resume, fp).load()
         ck = Checkpoint(out, fp) if checkpoint else None
-    res = optimize_control(ShiftControlProblem(fit, exp, opts), checkpoint=ck, resume=state)
-    res.fit_source, res.shift_source = str(fit_path), str(shift_path)
+    problems = [ShiftControlProblem(f, exp, opts) for f in fits]
+    problem = problems[0] if len(problems) == 1 else RobustControlProblem(problems)
+    res = optimize_control(problem, checkpoint=ck, resume=state)
+    res.fit_source = ", ".join(str(p) for p in paths)
+    res.shift_source = str(shift_path)
     out = Path(out)
     files = [*res.save(out), *export_calibration(res, out)]
     return res, files
