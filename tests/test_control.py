@@ -474,4 +474,11 @@ def test_cli_optimize_several_fits_is_the_robust_mean(tmp_path, shift):
         d = json.loads((tmp_path / f"o{k}" / "control.json").read_text())
         costs.append(d["cost_initial"])
     assert costs[2] == pytest.approx(0.5 * (costs[0] + costs[1]), rel=1e-12)
-    assert d["fit_source"] == ", ".join(fits)
+    assert d["fit_source"] == fits
+    # a checkpoint of --fit A B is not a checkpoint of --fit B (both are result.json)
+    from shiftlab.checkpoint import fingerprint
+
+    assert fingerprint("optimize", fits) != fingerprint("optimize", fits[1:])
+    assert fingerprint("optimize", fits) != fingerprint("optimize", fits[::-1])
+    assert fingerprint("optimize", fits[:1])["files"] == {"result.json": fingerprint(
+        "optimize", fits[:1])["files"]["result.json"]}  # one fit: keyed as before

@@ -67,15 +67,20 @@ def fingerprint(kind: str, files=(), options: dict | None = None) -> dict:
     """{"kind", "files": {name: sha256}, "options": sha256, "digest"} of a run's inputs.
 
     Files are keyed by their name (not the full path), so a moved input folder still
-    resumes; their content decides.
+    resumes; their content decides.  Where names repeat (``--fit a/result.json
+    b/result.json``) every file is keyed by position too (``0:result.json``), so the
+    same files in another number or order are another run.
     """
     fl = {}
-    for p in files:
-        p = Path(p)
-        fl[p.name] = file_digest(p)
+    files = [Path(p) for p in files]
+    names = [p.name for p in files]
+    repeat = len(set(names)) != len(names)
+    for i, p in enumerate(files):
+        key = f"{i}:{p.name}" if repeat else p.name
+        fl[key] = file_digest(p)
         side = p.with_name(p.name + ".json")
         if side.is_file():
-            fl[side.name] = file_digest(side)
+            fl[f"{i}:{side.name}" if repeat else side.name] = file_digest(side)
     opt = hashlib.sha256(json.dumps(_canon(options or {}), sort_keys=True,
                                     default=str).encode()).hexdigest()
     body = {"kind": kind, "files": fl, "options": opt}

@@ -47,7 +47,7 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
     problems = [ShiftControlProblem(f, exp, opts) for f in fits]
     problem = problems[0] if len(problems) == 1 else RobustControlProblem(problems)
     res = optimize_control(problem, checkpoint=ck, resume=state)
-    res.fit_source = ", ".join(str(p) for p in paths)
+    res.fit_source = str(paths[0]) if len(paths) == 1 else [str(p) for p in paths]
     res.shift_source = str(shift_path)
     out = Path(out)
     files = [*res.save(out), *export_calibration(res, out)]

@@ -170,7 +170,7 @@ class ControlResult:
     theta: list
     knots: dict = field(default_factory=dict)
     breakdown: dict = field(default_factory=dict)
-    fit_source: str = ""
+    fit_source: str | list[str] = ""  # the result.json (a list for a robust --fit A B)
     shift_source: str = ""
     output_names: tuple = OUTPUT_NAMES
     #: plant-tuned phase feedforward (:class:`plant_tune.FeedforwardParams` dict) of the
@@ -346,12 +346,18 @@ def result_from_x(problem, x, x0, J0, Jf, history, nit, status, message, optimiz
     rate, clutch = problem.profiles(x)
     rate0, clutch0 = problem.profiles(x0)
     q, h = problem.simulate(profiles=(rate, clutch))
-    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(h))):
-        bad = int(np.argmax(~np.all(np.isfinite(q[0]), axis=-1)))
+    members = getattr(problem, "problems", [problem])  # a robust problem: every model
+    for k, member in enumerate(members):
+        qk, hk = (q, h) if k == 0 else member.simulate(profiles=(rate, clutch))
+        if np.all(np.isfinite(qk)) and np.all(np.isfinite(hk)):
+            continue
+        bad = int(np.argmax(~np.all(np.isfinite(qk[0]), axis=-1)))
+        which = f" of model {k + 1} of {len(members)}" if len(members) > 1 else ""
         status = "invalid_model_trajectory"
-        message = (f"{message}; the model trajectory of the optimized controls is not finite "
-                   f"from t = {problem.tau[bad]:.3f} s (the identified model left its valid "
-                   "region); these profiles cannot be mapped to plant commands")
+        message = (f"{message}; the model trajectory{which} of the optimized controls is "
+                   f"not finite from t = {problem.tau[bad]:.3f} s (the identified model left "
+                   "its valid region); these profiles cannot be mapped to plant commands")
+        break
     _, h0 = problem.simulate(profiles=(rate0, clutch0))
     mi = problem.measured_inputs[0]
     prof = {

@@ -616,11 +616,16 @@ class RobustControlProblem:
         if not self.problems:
             raise ConfigError("RobustControlProblem needs at least one problem")
         p0 = self.problems[0]
-        for p in self.problems[1:]:
+        for k, p in enumerate(self.problems[1:], start=2):
             if any(a.shape != b.shape or not np.allclose(a, b)
                    for a, b in zip(p.knots, p0.knots, strict=True)):
                 raise ConfigError("robust members need identical knots; set "
                                   "`clutch_window_start_s` and `knot_spacing_s` explicitly")
+            if p.scales.to_dict() != p0.scales.to_dict():
+                raise ConfigError(f"robust member {k} has other normalization scales "
+                                  f"({p.scales.to_dict()}) than member 1 "
+                                  f"({p0.scales.to_dict()}): one normalized profile cannot "
+                                  "serve both; identify them with the same scales")
 
     def __getattr__(self, name):  # profiles, bounds, simulate, ... of the first member
         return getattr(self.problems[0], name)

@@ -338,6 +338,11 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
         th0, q0, problem, init_info = _canonical_start(problem, th0, q0, init_info)
     timings["init_s"] = time.perf_counter() - t0
     q0s = problem.initial_states(th0) if q0 is None else np.asarray(q0, float)
+    if q0 is not None and problem.estimate_q0 == "rule" and problem.rule_idx:
+        warnings.warn("estimate_q0='rule': the unmeasured states of the given q0 are "
+                      "replaced by the first-sample rule at every θ; pass "
+                      "estimate_q0='unmeasured' to start from (and estimate) them",
+                      stacklevel=2)
     ref = problem.theta_ref if problem.theta_ref is not None else th0
     Rbar = problem.Rbar
     if np.ndim(Rbar) == 0:

@@ -373,7 +373,13 @@ class IdentificationProblem:
     def rule_states(self, theta):
         """(q_u (E, r), ∂q_u/∂θ (E, r, p)): the first-sample rule's unmeasured states at
         ``theta`` (:meth:`initial_states`, the same values and fallbacks) and their
-        derivative (0 for a shift that falls back to q_u = Υp)."""
+        derivative (0 for a shift that falls back to q_u = Υp).
+
+        Like :meth:`initial_states` (and so like validation) the rule holds per-shift
+        gains at 1, and it is quasi-steady in the coordinates θ is in: in the canonical
+        torque path (:mod:`shiftlab.identify.canonical`) it sets the canonical hidden
+        states' rates to 0, which is not the transformed free-form start (the canonical
+        form is then a different model, consistently so in training and validation)."""
         ri = self.rule_idx
         E, p = len(self.experiments), self.model.n_params
         if not ri:
@@ -432,9 +438,10 @@ class IdentificationProblem:
 
     def with_experiments(self, experiments) -> IdentificationProblem:
         """Same settings (model, nuisance, delays, weights rule) on other shifts."""
+        kw = {**self._kw, "estimate_q0": self.estimate_q0}  # resolved, not "auto"
         return IdentificationProblem(self.model, experiments, nuisance=self.nuisance,
                                      nuisance_weight=self.nuisance_weight,
-                                     nuisance_sigma=self.nuisance_sigma, **self._kw)
+                                     nuisance_sigma=self.nuisance_sigma, **kw)
 
     # --- stability ----------------------------------------------------------------------
     @property
