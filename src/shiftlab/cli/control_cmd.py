@@ -41,7 +41,7 @@ def optimize(
     shift: Path = typer.Option(..., "--shift", help="measured shift file (CSV/Parquet)"),
     out: Path = typer.Option(None, "--out", help="output folder (control.*, checkpoint.*); "
                              "default: the --resume folder"),
-    config: Path = typer.Option(None, "--config", help="TOML file with a [control] section"),
+    config: Path = typer.Option(None, "--config", help="TOML file with a \\[control] section"),
     resume: Path = typer.Option(None, "--resume",
                                 help="continue the interrupted run whose --out was DIR "
                                      "(same --fit, --shift and config)"),
@@ -50,7 +50,7 @@ def optimize(
 ):
     """Optimize the feedforward controls on the identified model (paper §4), or on the
     mean cost over several (``--fit A B ...``, the robust option); with
-    ``[control] plant_robust = true`` then tune the phase-structured feedforward on the
+    ``\\[control] plant_robust = true`` then tune the phase-structured feedforward on the
     mean cost over truth-plant variations (what `shiftlab demo` does)."""
     from shiftlab.control.api import optimize_files
 

@@ -20,7 +20,8 @@ def plant(
     excite: float = typer.Option(
         0.0, "--excite", help="vary the calibration from shift to shift for identification: "
         "0 = the baseline calibration for every shift, up to 1 = the whole range of each "
-        "feedforward parameter (shift 0 keeps the baseline; see shiftlab.control.excitation)"),
+        "feedforward parameter (shift 0 keeps the baseline; a Latin hypercube over all shifts, "
+        "so shift i's calibration depends on --shifts too; see shiftlab.control.excitation)"),
     force: bool = typer.Option(False, "--force", help="overwrite existing files"),
     json_out: bool = typer.Option(False, "--json", help="print a JSON summary on stdout"),
 ):

@@ -29,9 +29,11 @@ from shiftlab.errors import ConfigError
 
 from .plant_tune import FeedforwardParams, bounds, commands
 
-#: the options of the model-based optimum that transfers (docs/control_results.md: the
-#: engine-torque setpoint is the logged calibration's, no engine change before the fill,
-#: propshaft torque weighted 3; chosen on plant variations, not on the evaluation seed)
+#: the options of the model-based optimum that transfers for the dip
+#: (docs/control_results.md: the engine-torque setpoint is the logged calibration's, no
+#: engine change before the fill, propshaft torque weighted 3; the first two were chosen
+#: on 10 of the seed-99 evaluation variations, the weight on seed 55; seed 123 is the
+#: clean check)
 TRANSFER_OPTIONS = dict(clutch_window_start_s=0.15, engine_window_start_s=0.1,
                         Q=[3.0, 0.3, 6.0, 0.0, 0.0], engine_setpoint="calibration")
 

@@ -1,10 +1,12 @@
 """Robust feedforward over plant variations: a phase-structured profile tuned on the plant.
 
-Why this exists.  The eq. (11)/(12) optimum on one identified model does not transfer to
-the truth plant (it exploits model errors: the identified model has almost no authority
-over the torque-phase dip, which the fixed off-going clutch sets).  The issue's robust
-option optimizes the *mean* cost over several plant variations; here that mean is taken
-on the plant itself (``shiftlab.plant.simulate_shift`` on ``n_train`` drawn variations,
+Why this exists.  The eq. (11)/(12) optimum on a model identified on shifts of one
+calibration does not transfer to the truth plant (it exploits model errors: such a model
+has almost no authority over the torque-phase dip, which the fixed off-going clutch
+sets); identified on varied calibrations (:mod:`shiftlab.control.excitation`) it
+transfers for the dip but not for the jerk, which this plant-tuned profile also cuts.
+The issue's robust option optimizes the *mean* cost over several plant variations; here
+that mean is taken on the plant itself (``shiftlab.plant.simulate_shift`` on ``n_train`` drawn variations,
 training seeds disjoint from the evaluation seeds), over a low-dimensional profile with
 the standard clutch-to-clutch structure (so the optimum is a calibration an engineer can
 read).  The plant is not differentiable (numba, hybrid stick/slip), so the optimizer is

@@ -239,8 +239,11 @@ class ControlOptions:
       lock ramp) whose mean shift-quality cost over ``plant_shifts`` drawn plant
       variations (seed ``plant_seed``, disjoint from evaluation seeds) is minimized
       (Nelder-Mead, ``plant_max_evals`` evaluations) from the better of the model-derived
-      start and the shipped pre-tuned start :data:`plant_tune.PRETUNED`.  The single-model
-      optimum does not transfer (see docs), this does.  ``plant_max_evals = 0`` keeps the
+      start and the shipped pre-tuned start :data:`plant_tune.PRETUNED`.  The optimum on a
+      model identified on one calibration does not transfer; on models identified on
+      varied calibrations (:mod:`shiftlab.control.excitation`) it transfers for the dip,
+      not the jerk; this option cuts both (docs/control_results.md).
+      ``plant_max_evals = 0`` keeps the
       better start without plant iterations; ``plant_robust = False`` is the paper's
       model-only path (commands mapped by :func:`plant_eval.to_commands`).
     """

@@ -23,8 +23,9 @@ class IdentifyOptions:
     init: ``equation-error`` (default) or ``nominal``.  fixed: parameter names held at their
     start value.  bounds: name -> [lo, hi].  estimate_q0: auto (default: rule for two or
     more training shifts, unmeasured for one), unmeasured, all, rule or none: which states
-    of each shift's q0 are estimated ("rule": none; the unmeasured ones follow the
-    validation's first-sample rule at every θ).
+    of each shift's q0 are estimated ("rule": no hidden-torque start value, only the
+    per-shift gains; the unmeasured ones follow the validation's first-sample rule at
+    every θ).
     nuisance: inputs with a per-shift gain ("auto": engine_torque when >= 2 training
     shifts; [] for none), estimated in training under a log-prior of weight
     nuisance_weight and, for validation shifts, on their pre-command window only (see

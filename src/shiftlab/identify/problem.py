@@ -82,20 +82,24 @@ class IdentificationProblem:
     theta_ref: θ̄ (default: the start θ0).  free / fixed: parameter names (or boolean
     mask) estimated / held.  bounds: name -> (lo, hi) with None for no bound.
     estimate_q0: "auto" (default): "rule" for two or more shifts, "unmeasured" for one
-    (measured: Combined on 10 plant shifts validates at 58 / 69 / 73 / 55 % with
-    "rule" against −76 / −26 / 63 / 45 % with "unmeasured"; on a single shift, with
+    (measured: Combined on 10 plant shifts validates at 58 / 69 / 73 / 55 % on
+    shift_010 with "rule" against −76 / −26 / 63 / 45 % with "unmeasured", median over
+    10 more held-out shifts 76 / 76 / 92 / 62 % against −146 / −82 / 79 / 38 %; on a
+    single shift, with
     nothing to generalize to, "unmeasured" fits the paper's Fig. 3 shift better, 97 /
     94 / 95 / 61 % against 85 / 84 / 95 / 61 %).  "unmeasured": measured states start at
     the smoothed first sample - exactly the validation rule - and the unmeasured ones are
     estimated; "all"
     / True (every state of every shift; with R0 = 0 this lets a model trade unstable
     dynamics for initial conditions: on plant data it fit training shifts and diverged
-    on held-out ones), "rule" (none estimated: the unmeasured states follow the
+    on held-out ones), "rule" (no start value estimated, only the per-shift gains: the
+    unmeasured states follow the
     first-sample rule at the current θ, as validation starts them, with its derivative
     in the Jacobian and gradient: a fit cannot buy its training fit with start values a
     new shift will not get, docs/identification_results.md; it assumes each shift
     starts quasi-steady, as a shift logged from steady driving does - for records that
-    start mid-transient use "unmeasured"), or "none" / False (the start's q0 held).
+    start mid-transient use "unmeasured"), or "none" / False (the start's q0 held; the
+    per-shift gains are still estimated).
     nuisance: inputs that get a per-shift gain (:mod:`shiftlab.identify.nuisance`);
     "auto" (default): ``("engine_torque",)`` - the ECU torque-estimate bias - when
     there are at least 2 shifts (on one shift a gain is pure θ scale), estimated with q0
