@@ -388,30 +388,11 @@ class IdentificationProblem:
         E, p = len(self.experiments), self.model.n_params
         if not ri:
             return np.zeros((E, 0)), np.zeros((E, 0, p))
-        key = (self.base_model, tuple(ri))
-        if key not in _RULE_CACHE:
-            _RULE_CACHE[key] = _rule_program(self.base_model, ri)
-        fb = self._rule_fallback
-        qu, dq, cond_ok = (np.asarray(a) for a in _RULE_CACHE[key](
-            jit_arg(theta), jit_arg(fb), to_device(self.u[:, 0, :])))
-        ok = cond_ok & np.all(np.isfinite(qu), axis=1) & (np.max(np.abs(qu), axis=1) <= 50)
-        qu = np.where(ok[:, None], qu, fb[:, ri])
-        dq = np.where(ok[:, None, None], dq, 0.0)
-        return qu, dq
-
-    @functools.cached_property
-    def _rule_fallback(self) -> np.ndarray:
-        """The rule's starting point (E, n_base): measured states at their smoothed first
-        samples, unmeasured ones at the fallback (Υp for Υp1, Υp2, else 0)."""
-        base = self.base_model
-        q = np.zeros((len(self.experiments), base.n_states))
-        q[:, self.meas_idx] = self.y_smooth[:, 0, :]
-        mi = {s: i for i, s in enumerate(base.state_names)}
-        for i in self.rule_idx:
-            stem = base.state_names[i].rsplit("_", 1)[0]
-            if stem in mi and mi[stem] in self.meas_idx:
-                q[:, i] = q[:, mi[stem]]
-        return q
+        fb = _rule_start(self.base_model, self.y_smooth[:, 0, :], self.meas_idx, ri)
+        qu, dq, ok = (np.asarray(a) for a in _rule_program(self.base_model, ri, True)(
+            jit_arg(theta), jit_arg(fb), jit_arg(self.u[:, 0, :])))
+        return (np.where(ok[:, None], qu, fb[:, ri]),
+                np.where(ok[:, None, None], dq, 0.0))
 
     def chain_q0(self, jt, jq, dq):
         """∂ŷ/∂θ with the rule's q0(θ) (estimate_q0="rule"): jt + ∂ŷ/∂q_u · ∂q_u/∂θ, from
@@ -532,57 +513,65 @@ class IdentificationProblem:
         return simulate(self.model, theta, q0, self.t, self.u, self.substeps).states
 
 
-@partial(jit_fast, static_argnums=0)
-def _rhs_and_jacobian(model, q, theta, u):
-    return model.rhs(q, theta, u), jax.jacfwd(model.rhs)(q, theta, u)
+def _rule_step(model, ri, theta, q, u0):
+    """The first-sample rule's Newton step from q for the states ``ri``: (q_u, ok); ok
+    False (use the fallback) for a near-singular system, a non-finite or a |q_u| > 50
+    result.  Exact in one step for eq. (4), which is linear in Υp1, Υp2."""
+    ri = np.asarray(ri)
+    A = jax.jacfwd(model.rhs)(q, theta, u0)[ri][:, ri]
+    qu = q[ri] - jnp.linalg.solve(A, model.rhs(q, theta, u0)[ri])
+    ok = (jnp.linalg.cond(A) < 1e8) & jnp.all(jnp.isfinite(qu)) & (jnp.max(jnp.abs(qu)) <= 50)
+    return qu, ok
 
 
 _RULE_CACHE: dict = {}
 
 
-def _rule_program(model, ri):
-    """Jitted (θ, q_fb (E,n), u_first (E,n_in)) -> (q_u (E,r), ∂q_u/∂θ (E,r,p), cond ok
-    (E,)): the first-sample rule's Newton step from q_fb, vmapped over the shifts."""
-    ri = np.asarray(ri)
+def _rule_program(model, ri, derivative: bool):
+    """The jitted rule (cached per model, states and kind): one shift (θ, q (n,), u0)
+    -> (q_u, ok) - shape-free, shared by every problem of the model - or, with
+    ``derivative``, all shifts at once (θ, q (E,n), u (E,n_in)) -> (q_u (E,r), ∂q_u/∂θ
+    (E,r,p), ok (E,)) for the fits that differentiate through it."""
+    key = (model, tuple(ri), derivative)
+    if key not in _RULE_CACHE:
+        step = partial(_rule_step, model, tuple(ri))
+        if not derivative:
+            _RULE_CACHE[key] = jit_fast(step)
+        else:
+            def one(theta, q, u0):
+                qu, ok = step(theta, q, u0)
+                return qu, jax.jacfwd(lambda th: step(th, q, u0)[0])(theta), ok
 
-    def step(theta, q, u0):
-        A = jax.jacfwd(model.rhs)(q, theta, u0)[ri][:, ri]
-        return q[ri] - jnp.linalg.solve(A, model.rhs(q, theta, u0)[ri]), A
+            _RULE_CACHE[key] = jit_fast(jax.vmap(one, in_axes=(None, 0, 0)))
+    return _RULE_CACHE[key]
 
-    def one(theta, q, u0):
-        qu, A = step(theta, q, u0)
-        dq = jax.jacfwd(lambda th: step(th, q, u0)[0])(theta)
-        return qu, dq, jnp.linalg.cond(A) < 1e8
 
-    return jit_fast(jax.vmap(one, in_axes=(None, 0, 0)))
+def _rule_start(model, y_first, meas_idx, unmeas_idx) -> np.ndarray:
+    """The rule's starting point (E, n): measured states from ``y_first``; the unmeasured
+    ones at the fallback, Υp for Υp1, Υp2 (a state named like a measured one plus a
+    suffix), else 0."""
+    q0 = np.zeros((y_first.shape[0], model.n_states))
+    q0[:, meas_idx] = y_first
+    mi = {s: i for i, s in enumerate(model.state_names)}
+    for i in unmeas_idx:
+        stem = model.state_names[i].rsplit("_", 1)[0]
+        if stem in mi and mi[stem] in meas_idx:
+            q0[:, i] = q0[:, mi[stem]]
+    return q0
 
 
 def first_sample_states(model, theta, y_first, u_first, meas_idx, unmeas_idx):
-    """q0 (E, n): measured states from ``y_first``, unmeasured ones quasi-steady."""
-    E = y_first.shape[0]
-    q0 = np.zeros((E, model.n_states))
-    q0[:, meas_idx] = y_first
+    """q0 (E, n): measured states from ``y_first``, unmeasured ones quasi-steady
+    (:func:`_rule_step`, else the fallback of :func:`_rule_start`)."""
+    q0 = _rule_start(model, y_first, meas_idx, unmeas_idx)
     if not unmeas_idx:
         return q0
+    step = _rule_program(model, unmeas_idx, derivative=False)
     th = jit_arg(theta)
-    mi = {s: i for i, s in enumerate(model.state_names)}
-    for e in range(E):
-        q = q0[e].copy()
-        # fallback: Υp1, Υp2 = Υp (a state named like a measured one plus a suffix)
-        for i in unmeas_idx:
-            base = model.state_names[i].rsplit("_", 1)[0]
-            q[i] = q[mi[base]] if base in mi and mi[base] in meas_idx else 0.0
-        fb = q.copy()
-        try:
-            f, A = _rhs_and_jacobian(model, jit_arg(q), th, jit_arg(u_first[e]))
-            f, A = np.asarray(f)[unmeas_idx], np.asarray(A)[np.ix_(unmeas_idx, unmeas_idx)]
-            if np.linalg.cond(A) < 1e8:
-                q[unmeas_idx] = q[unmeas_idx] - np.linalg.solve(A, f)
-            if not np.all(np.isfinite(q)) or np.max(np.abs(q[unmeas_idx])) > 50:
-                q = fb
-        except np.linalg.LinAlgError:
-            q = fb
-        q0[e] = q
+    for e in range(q0.shape[0]):
+        qu, ok = step(th, jit_arg(q0[e]), jit_arg(u_first[e]))
+        if bool(ok):
+            q0[e, unmeas_idx] = np.asarray(qu)
     return q0
 
 
