@@ -243,9 +243,9 @@ class ControlOptions:
       model identified on one calibration does not transfer; on models identified on
       varied calibrations (:mod:`shiftlab.control.excitation`) it transfers for the dip,
       not the jerk; this option cuts both (docs/control_results.md).
-      ``plant_max_evals = 0`` keeps the
-      better start without plant iterations; ``plant_robust = False`` is the paper's
-      model-only path (commands mapped by :func:`plant_eval.to_commands`).
+      ``plant_max_evals = 0`` keeps the better start without plant iterations;
+      ``plant_robust = False`` is the paper's model-only path (commands mapped by
+      :func:`plant_eval.to_commands`).
     """
 
     Q: list[float] = field(default_factory=lambda: [1.0, 0.3, 6.0, 0.0, 0.0])
