@@ -272,8 +272,11 @@ def main(quick=False, budget_s=None):
     return rows
 
 
-def experiments(out=None, max_iter=200):
+def experiments(out=None, max_iter=200, offgoing="capacity", only=(2, 3, 4)):
     """Issue-4 experiments 2-4 on plant shifts (seed 0) and the figures in ``out``.
+
+    ``offgoing``: the Combined model's off-going clutch input (capacity, the paper's; or
+    load_share), for experiments 3 and 4; ``only``: which experiments to run.
 
     Validation protocol: q0 from the first samples; the per-shift engine-torque gain of a
     held-out shift calibrated on its pre-command window (t < 0) only; the plain gain-1
@@ -286,7 +289,7 @@ def experiments(out=None, max_iter=200):
 
     from shiftlab import plant
     from shiftlab.identify import plots, validation
-    from shiftlab.models import Combined
+    from shiftlab.models import Combined, combined_options
 
     out = Path(__file__).resolve().parent.parent / "docs" if out is None else Path(out)
     ex = plant.ensemble(21, seed=0)
@@ -314,27 +317,35 @@ def experiments(out=None, max_iter=200):
                 print(f"  extra held-out shifts 11-20 ({key}): median "
                       f"{np.round(np.median(f, 0), 1)}, min {np.round(f.min(0), 1)}")
 
-    # 2. Fig. 2
-    prob = IdentificationProblem(TorqueConverter(), tr)
-    r2 = fit(prob, validate=[va], optimizer=GaussNewton(max_iter=max_iter), covariance=False)
-    show("2. Fig. 2 TC 10/1", r2, prob)
-    plots.fig2(r2, tr[0], va).savefig(f"{out}/fig2_torque_converter.png", dpi=110)
-    # 3. Fig. 3
-    p3 = IdentificationProblem(Combined(), tr[:1])
-    r3 = fit(p3, validate=[va], optimizer=GaussNewton(max_iter=max_iter), covariance=False)
-    show("3. Fig. 3 Combined 1 shift", r3, p3)
-    plots.fig3(r3, tr[0]).savefig(f"{out}/fig3_combined_single.png", dpi=110)
-    # 4. Combined 10/1
-    p4 = IdentificationProblem(Combined(), tr)
-    r4 = fit(p4, validate=[va], optimizer=GaussNewton(max_iter=max_iter), covariance=False)
-    show("4. Combined 10/1", r4, p4)
-    plots.fig3(r4, va, split="validate").savefig(f"{out}/identify_combined_validation.png",
-                                                 dpi=110)
+    sfx = "" if offgoing == "capacity" else f"_{offgoing}"
+    if 2 in only:  # Fig. 2
+        prob = IdentificationProblem(TorqueConverter(), tr)
+        r2 = fit(prob, validate=[va], optimizer=GaussNewton(max_iter=max_iter),
+                 covariance=False)
+        show("2. Fig. 2 TC 10/1", r2, prob)
+        plots.fig2(r2, tr[0], va).savefig(f"{out}/fig2_torque_converter.png", dpi=110)
+    if 3 in only:  # Fig. 3
+        p3 = IdentificationProblem(Combined(**combined_options(offgoing)), tr[:1])
+        r3 = fit(p3, validate=[va], optimizer=GaussNewton(max_iter=max_iter),
+                 covariance=False)
+        show(f"3. Fig. 3 Combined 1 shift (offgoing {offgoing})", r3, p3)
+        plots.fig3(r3, tr[0]).savefig(f"{out}/fig3_combined_single{sfx}.png", dpi=110)
+    if 4 in only:  # Combined 10/1
+        p4 = IdentificationProblem(Combined(**combined_options(offgoing)), tr)
+        r4 = fit(p4, validate=[va], optimizer=GaussNewton(max_iter=max_iter),
+                 covariance=False)
+        show(f"4. Combined 10/1 (offgoing {offgoing})", r4, p4)
+        plots.fig3(r4, va, split="validate").savefig(
+            f"{out}/identify_combined_validation{sfx}.png", dpi=110)
 
 
 if __name__ == "__main__":
     if "--experiments" in sys.argv:
-        experiments()
+        a = sys.argv
+        experiments(offgoing=a[a.index("--offgoing") + 1] if "--offgoing" in a else "capacity",
+                    only=tuple(int(k) for k in a[a.index("--only") + 1].split(","))
+                    if "--only" in a else (2, 3, 4),
+                    out=a[a.index("--out") + 1] if "--out" in a else None)
     elif "--ours-only" in sys.argv:  # child of _cache_walls
         import json
 

@@ -7,7 +7,13 @@ import contextlib
 import numpy as np
 import pytest
 
-from shiftlab.models import Combined, ShiftControl, TorqueConverter, Transmission
+from shiftlab.models import (
+    Combined,
+    ShiftControl,
+    TorqueConverter,
+    Transmission,
+    combined_options,
+)
 
 Q0 = {
     "torque-converter": [0.45, 0.40],
@@ -16,7 +22,19 @@ Q0 = {
     "shift-control": [0.45, 0.40, 0.18, 0.50, 0.50, 0.80, 0.40],
 }
 
-MODELS = [TorqueConverter(), Transmission(), Combined(), ShiftControl()]
+LOAD_SHARE = combined_options("load_share")
+MODELS = [TorqueConverter(), Transmission(), Combined(), Combined(**LOAD_SHARE), ShiftControl(),
+          ShiftControl(jerk_tau=0.016, **LOAD_SHARE)]
+
+
+def model_id(model) -> str:
+    """A test id: the model's name and its structural options where not the defaults."""
+    extra = [getattr(model, "offgoing", None) or getattr(
+        getattr(model, "_combined", None), "offgoing", "capacity")]
+    extra = [] if extra == ["capacity"] else [extra[0].replace("_", "-")]
+    if getattr(model, "jerk_tau", 0):
+        extra.append("jerk")
+    return "-".join([model.name, *extra])
 
 
 def ramp(t, t0, t1):
@@ -47,6 +65,8 @@ def shift_inputs(model, t, E=1, seed=0):
 def initial_states(model, E=1, seed=0, spread=0.01):
     rng = np.random.default_rng(seed + 100)
     q0 = np.array(Q0[model.name])
+    if model.n_states > q0.size:  # ShiftControl's jerk filter starts on Ῡp
+        q0 = np.append(q0, q0[5])
     return q0[None] * (1 + spread * rng.standard_normal((E, q0.size)))
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import shiftlab
-from helpers import MODELS, initial_states, shift_inputs
+from helpers import MODELS, initial_states, model_id, shift_inputs
 from shiftlab.adjoint import (
     AutoDiff,
     ContinuousAdjoint,
@@ -46,7 +46,7 @@ def make_cost(model, E=3, K=151, dt=0.01, seed=0, adjoint=None, noise=0.01):
     return cost, th, q0p
 
 
-@pytest.mark.parametrize("model", MODELS, ids=lambda m: m.name)
+@pytest.mark.parametrize("model", MODELS, ids=model_id)
 def test_discrete_adjoint_matches_fd_grad_and_jvp(model):
     cost, th, q0 = make_cost(model)
     chk = check_gradient(cost, th, q0)
@@ -58,7 +58,7 @@ def test_discrete_adjoint_matches_fd_grad_and_jvp(model):
     assert len(chk.table) == model.n_params
 
 
-@pytest.mark.parametrize("model", MODELS, ids=lambda m: m.name)
+@pytest.mark.parametrize("model", MODELS, ids=model_id)
 def test_q0_and_input_gradients(model):
     cost, th, q0 = make_cost(model, E=2, K=81)
     J, g_th, g_q0, g_u = cost.value_and_grad_all(th, q0)

@@ -6,7 +6,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 import shiftlab
-from helpers import MODELS, initial_states, shift_inputs
+from helpers import MODELS, initial_states, model_id, shift_inputs
 from shiftlab.errors import DataError, SimulationError
 from shiftlab.models import Combined, TorqueConverter
 
@@ -58,7 +58,7 @@ def test_agrees_with_solve_ivp(model):
     assert np.max(np.abs(got - ref)) <= 1e-7
 
 
-@pytest.mark.parametrize("model", MODELS, ids=lambda m: m.name)
+@pytest.mark.parametrize("model", MODELS, ids=model_id)
 def test_batched_equals_loop(model):
     t = np.arange(0, 2.0, 0.01)
     u = shift_inputs(model, t, E=4)

@@ -21,6 +21,10 @@ def identify(
     optimizer: str = typer.Option(None, "--optimizer",
                                   help="lbfgsb, cg, steepest or gauss-newton"),
     max_iter: int = typer.Option(None, "--max-iter", help="iteration limit"),
+    offgoing: str = typer.Option(None, "--offgoing",
+                                 help="combined: the off-going clutch input, capacity "
+                                      "(pressure x gain, the paper's) or load_share (the "
+                                      "torque it transmits)"),
     force: bool = typer.Option(False, "--force", help="overwrite an existing result"),
     resume: Path = typer.Option(None, "--resume",
                                 help="continue the interrupted run whose --out was DIR "
@@ -50,6 +54,8 @@ def identify(
         over["optimizer"] = optimizer
     if max_iter is not None:
         over["max_iter"] = max_iter
+    if offgoing is not None:
+        over["offgoing"] = offgoing
     if profile and not opts.profile_ci:  # a config's name list stays as it is
         over["profile_ci"] = True
     opts = IdentifyOptions(**{**dataclasses.asdict(opts), **over})

@@ -15,7 +15,8 @@ from shiftlab.identify.problem import IdentificationProblem
 from shiftlab.identify.result import FitResult
 
 
-def build_model(name: str):
+def build_model(name: str, model_options: dict | None = None):
+    """The model of ``shiftlab identify --model NAME`` (``model_options``: Combined's)."""
     from shiftlab.models import Combined, TorqueConverter
 
     models = {"torque-converter": TorqueConverter, "combined": Combined}
@@ -24,7 +25,7 @@ def build_model(name: str):
 
         raise ConfigError(f"unknown model `{name}`{suggest(name, models)}; choose "
                           f"{' or '.join(models)}")
-    return models[name]()
+    return Combined(**(model_options or {})) if name == "combined" else models[name]()
 
 
 def identify_experiments(train, validate=(), options: IdentifyOptions | None = None,
@@ -36,7 +37,7 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
     resume: a state from ``Checkpoint.load()`` to continue from (same inputs/options).
     """
     o = options or IdentifyOptions()
-    model = build_model(o.model)
+    model = build_model(o.model, o.model_options())
     bounds = {k: tuple(v) for k, v in o.bounds.items()}
     prob = IdentificationProblem(
         model, train, measured=o.measured, scales=o.scales(),

@@ -427,6 +427,7 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
         q0={exp.name: dict(zip(model.state_names, map(float, q0[e]), strict=True))
             for e, exp in enumerate(problem.experiments)},
         digests={exp.name: exp.digest() for exp in problem.experiments},
+        model_options=dict(getattr(problem.base_model, "options", dict)()),
         nuisance=_nuisance_info(problem, q0, vq0, vnames), stability=stab,
         cost=float(res.fun), cost_start=float(J0), grad_norm=float(np.linalg.norm(res.jac)),
         iterations=int(res.nit), nfev=int(res.nfev), status=res.status.value,

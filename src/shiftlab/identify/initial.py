@@ -136,6 +136,7 @@ def _torque_path_param_idx(model):
     """Indices (into θ) of the 18 torque-path entries (θ21-θ38 of Combined)."""
     q = np.linspace(0.2, 0.8, model.n_states)
     u = np.linspace(0.3, 0.6, model.n_inputs)
+    u[model.input_index(list(TORQUE_INPUTS))] = (0.93, 0.51, 0.27)  # off-going map keeps 0.51
     P = _regressors(model, q[None], np.ones(model.n_params), u[None])[0]
     rows = model.state_index(list(TORQUE_PATH))
     return sorted({j for r in rows for j in range(model.n_params) if P[r, j] != 0})
@@ -152,6 +153,21 @@ def _svf(x, t, lam, k):
     return yout
 
 
+def _torque_inputs(problem: IdentificationProblem, e: int) -> np.ndarray:
+    """(N, 3) the torque path's inputs (Ῡf, Ῡc0, Ῡc1) of shift ``e`` as eq. (4) takes them."""
+    return _as_eq4(problem, problem.u[e][:, problem.model.input_index(list(TORQUE_INPUTS))])
+
+
+def _as_eq4(problem: IdentificationProblem, u: np.ndarray) -> np.ndarray:
+    """(N, 3) inputs (Ῡf, Ῡc0, Ῡc1) through Combined's off-going map
+    (``Combined.clutch_inputs``) where the model has one."""
+    to_eq4 = getattr(problem.base_model, "clutch_inputs", None)
+    if to_eq4 is None:
+        return u
+    c0, c1 = to_eq4(u[:, 0], u[:, 1], u[:, 2])
+    return np.column_stack([u[:, 0], np.asarray(c0), np.asarray(c1)])
+
+
 def _torque_path(problem: IdentificationProblem, lam=None):
     """θ with the torque-path rows from a state-variable-filter transfer-function fit."""
     from scipy import signal as sps
@@ -160,12 +176,12 @@ def _torque_path(problem: IdentificationProblem, lam=None):
     t = problem.t - problem.t[0]
     lam = 40.0 if lam is None else float(lam)
     yi = problem.measured.index("propshaft_torque")
-    ui = model.input_index(list(TORQUE_INPUTS))
     rows, rhs = [], []
     skip = max(1, int(round(0.02 / problem.dt)))
     for e in range(problem.n_experiments):
         y = problem.y[e, :, yi] - problem.y[e, 0, yi]
-        us = problem.u[e][:, ui] - problem.u[e][0, ui]
+        us = _torque_inputs(problem, e)
+        us = us - us[0]
         fy = [_svf(y, t, lam, k) for k in range(4)]
         fu = [[_svf(us[:, j], t, lam, k) for k in range(3)] for j in range(3)]
         # y''' = -a2 y'' - a1 y' - a0 y + Σ b_kj u^(k)
@@ -186,7 +202,8 @@ def _torque_path(problem: IdentificationProblem, lam=None):
     # rescale x1, x2 to Υp-like excursions: simulate the realization on the data
     xs = []
     for e in range(problem.n_experiments):
-        us = problem.u[e][:, ui] - problem.u[e][0, ui]
+        us = _torque_inputs(problem, e)
+        us = us - us[0]
         sysd = sps.StateSpace(Ac, Bc, np.eye(3), np.zeros((3, 3)))
         _, _, xx = sps.lsim(sysd, us, t, interp=True)
         xs.append(xx)
@@ -201,6 +218,9 @@ def _torque_path(problem: IdentificationProblem, lam=None):
     # write A2, B2 into θ through the regressor structure: Φ columns of each row
     q = np.linspace(0.2, 0.8, model.n_states)
     u = np.linspace(0.3, 0.6, model.n_inputs)
+    ui = model.input_index(list(TORQUE_INPUTS))
+    u[ui] = (0.93, 0.51, 0.27)  # apart from q's values; kept by the off-going map
+    ue = _as_eq4(problem, u[ui][None])[0]  # what the B columns multiply
     P = _regressors(model, q[None], np.ones(model.n_params), u[None])[0]
     for a, r in enumerate(rws):
         for j in range(model.n_params):
@@ -210,8 +230,8 @@ def _torque_path(problem: IdentificationProblem, lam=None):
             for c, rr in enumerate(rws):
                 if np.isclose(P[r, j], q[rr]):
                     theta[j] = A2[a, c]
-            for c, ii in enumerate(ui):
-                if np.isclose(P[r, j], u[ii]):
+            for c in range(len(ui)):
+                if np.isclose(P[r, j], ue[c]):
                     theta[j] = B2[a, c]
     return theta, True, (f"3rd-order transfer-function fit, λ = {lam:g} 1/s, poles "
                          f"{', '.join(f'{z:.3g}' for z in eig)}")

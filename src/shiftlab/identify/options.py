@@ -40,6 +40,11 @@ class IdentifyOptions:
     unidentifiable entries fixed; :mod:`shiftlab.identify.canonical`), free (all 18, the
     paper's), canonical.  profile_ci: also profile-likelihood CIs (true: every free θ, or
     a list of names; :func:`shiftlab.identify.profile_ci`), in result.json ``profile_ci``.
+    offgoing (combined model): ``capacity`` (default, eq. 4 as printed: the off-going
+    clutch input is pressure × gain) or ``load_share`` (the torque it transmits, min(
+    capacity, engine torque − on-coming torque), both clutches counted above their
+    return-spring pressure ``return_spring_bar``; :class:`shiftlab.models.Combined`), in
+    result.json ``model_options``.
     """
 
     model: str = "torque-converter"
@@ -70,8 +75,22 @@ class IdentifyOptions:
     stability_margin: float = 0.0
     torque_path: str = "auto"
     profile_ci: bool | list[str] = False
+    offgoing: str = "capacity"
+    return_spring_bar: float = 1.0
 
     def __post_init__(self):
+        from shiftlab.models.combined import OFFGOING_INPUTS
+
+        if self.offgoing not in OFFGOING_INPUTS:
+            raise ConfigError(f"`offgoing` must be one of {', '.join(OFFGOING_INPUTS)}, "
+                              f"got `{self.offgoing}`")
+        if self.offgoing != "capacity" and self.model != "combined":
+            raise ConfigError(f"`offgoing = \"{self.offgoing}\"` is an option of the combined"
+                              f" model; model `{self.model}` has no clutch inputs")
+        if not (isinstance(self.return_spring_bar, (int, float))
+                and 0 <= self.return_spring_bar < 10):
+            raise ConfigError("`return_spring_bar` must be a pressure in [0, 10) bar, got "
+                              f"{self.return_spring_bar!r}")
         if self.model not in MODEL_NAMES:
             raise ConfigError(f"`model` must be one of {', '.join(MODEL_NAMES)}, "
                               f"got `{self.model}`")
@@ -117,3 +136,10 @@ class IdentifyOptions:
         from shiftlab.data import Scales
 
         return Scales(self.speed_rpm, self.torque_Nm, self.clutch_gain_Nm_per_bar)
+
+    def model_options(self) -> dict:
+        """The combined model's structural options ({} for the converter)."""
+        from shiftlab.models import combined_options
+
+        return (combined_options(self.offgoing, self.return_spring_bar, self.scales())
+                if self.model == "combined" else {})

@@ -87,6 +87,9 @@ class FitResult:
     #: shift name -> :meth:`Experiment.digest` of the training shifts (a later user of
     #: ``q0`` checks it is the same shift, not only the same name)
     digests: dict = field(default_factory=dict)
+    #: the model's structural options (Combined: {"offgoing": "capacity" | "load_share"});
+    #: empty in result.json files written before they existed (= the defaults)
+    model_options: dict = field(default_factory=dict)
     # arrays (.npz)
     theta_array: np.ndarray | None = None
     q0_array: np.ndarray | None = None

@@ -1,7 +1,7 @@
 """Models of the paper: eq. (2), (3), (4), (3)&(4), and the augmented eq. (11)."""
 
 from shiftlab.models.base import TURBINE_SPEED_EPS, FunctionModel, Model
-from shiftlab.models.combined import Combined
+from shiftlab.models.combined import Combined, combined_options
 from shiftlab.models.shift_control import ShiftControl
 from shiftlab.models.torque_converter import TorqueConverter
 from shiftlab.models.transmission import Transmission
@@ -12,5 +12,5 @@ MODELS = {"torque-converter": TorqueConverter, "transmission": Transmission,
           "combined": Combined}
 
 __all__ = ["MODELS", "TURBINE_SPEED_EPS", "Combined", "FunctionModel", "Model",
-           "ShiftControl", "TorqueConverter", "Transmission", "load_model_file",
+           "ShiftControl", "TorqueConverter", "Transmission", "combined_options", "load_model_file",
            "turbine_torque"]

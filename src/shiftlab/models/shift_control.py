@@ -37,8 +37,18 @@ class ShiftControl(Model):
     state_units = Combined.state_units + ("1 (T/T_scale)",)
     input_units = ("1/s (T/T_scale)", "1 (T/T_scale)", "1 (T/T_scale)")
 
-    def __init__(self, theta=None):
-        self._combined = Combined()
+    def __init__(self, theta=None, jerk_tau: float = 0.0, **combined_options):
+        """``jerk_tau`` [s] > 0 adds an 8th state, Ῡp low-passed: dz/dt = (Ῡp − z)/τ, so
+        that (Ῡp − z)/τ (:meth:`propshaft_torque_rate`) is the propshaft torque's rate
+        through a first-order filter, a jerk proxy a cost can weigh.
+        ``combined_options``: Combined's structural options (offgoing, return_spring)."""
+        self._combined = Combined(**combined_options)
+        if not (np.isfinite(jerk_tau) and jerk_tau >= 0):
+            raise ModelError(f"ShiftControl: `jerk_tau` must be >= 0 s, got {jerk_tau!r}")
+        self.jerk_tau = float(jerk_tau)
+        if self.jerk_tau > 0:
+            self.state_names = type(self).state_names + ("propshaft_torque_filtered",)
+            self.state_units = type(self).state_units + ("1 (T/T_scale)",)
         th = self._combined.nominal_theta() if theta is None else np.asarray(theta, float)
         if th.shape != (38,):
             raise ModelError(f"ShiftControl needs the 38 Combined parameters, got {th.shape}")
@@ -47,9 +57,18 @@ class ShiftControl(Model):
     def nominal_theta(self) -> np.ndarray:
         return self.theta.copy()
 
+    def _static_key(self):
+        return (self.jerk_tau, *self._combined._static_key())
+
+    def propshaft_torque_rate(self, q):
+        """(Ῡp − z)/τ [1/s (T/T_scale)] from states q (..., 8): dῩp/dt through the filter."""
+        return (q[..., 5] - q[..., 7]) / self.jerk_tau
+
     def rhs(self, q, theta, u):
         yf_rate, yc1, yc0 = jnp.unstack(u)
         dq6 = self._combined.rhs(q[:6], theta, jnp.stack([q[6], yc0, yc1]))
+        if self.jerk_tau > 0:
+            return jnp.concatenate([dq6, yf_rate[None], self.propshaft_torque_rate(q)[None]])
         return jnp.concatenate([dq6, yf_rate[None]])
 
     def outputs(self, q):
