@@ -83,13 +83,15 @@ def excited_ensemble(n: int, seed: int = 0, spread: float = 0.5, rate: float = 1
 
 
 def transfer_optimum(design_seeds=(1000, 1001, 1002, 1003), n_shifts: int = 16,
-                     spread: float = 0.5, shift=None, options=None, fit_iterations: int = 400):
+                     spread: float = 0.5, shift=None, options=None, fit_iterations: int = 400,
+                     model_options: dict | None = None):
     """The model-based optimum that transfers to the plant (docs/control_results.md): one
     quick fit (:func:`shiftlab.control.fitting.quick_fit`) per design seed, each on
     ``n_shifts`` shifts of :func:`excited_ensemble`, then the mean eq. (12) cost over the
     models (:class:`RobustControlProblem`) with :data:`TRANSFER_OPTIONS` (``options``:
     overrides, a dict) on ``shift`` (default: a baseline plant shift, seed 11), minimized
-    by :func:`optimize_control`.  Returns the :class:`ControlResult`."""
+    by :func:`optimize_control`.  ``model_options``: the models' structural options
+    (:class:`shiftlab.models.Combined`).  Returns the :class:`ControlResult`."""
     from shiftlab import plant
 
     from .fitting import quick_fit
@@ -99,8 +101,8 @@ def transfer_optimum(design_seeds=(1000, 1001, 1002, 1003), n_shifts: int = 16,
     seeds = list(design_seeds)
     if not seeds:
         raise ConfigError("transfer_optimum: give at least one design seed")
-    fits = [quick_fit(excited_ensemble(n_shifts, s, spread), max_iter=fit_iterations)
-            for s in seeds]
+    fits = [quick_fit(excited_ensemble(n_shifts, s, spread), max_iter=fit_iterations,
+                      model_options=model_options) for s in seeds]
     opt = ControlOptions(**{**TRANSFER_OPTIONS, **(options or {})})
     shift = plant.ensemble(1, seed=11)[0] if shift is None else shift
     return optimize_control(RobustControlProblem([ShiftControlProblem(f, shift, opt)

@@ -26,26 +26,33 @@ from .problem import MEASURED, internal_torques
 
 @dataclass
 class QuickFit:
-    """FitResult-like: ``theta`` (38,), ``model`` name, ``scales``, final cost, iterations."""
+    """FitResult-like: ``theta`` (38,), ``model`` name, ``scales``, final cost, iterations,
+    ``model_options`` (Combined's structural options, as in result.json)."""
 
     theta: np.ndarray
     scales: Scales = field(default_factory=Scales)
     model: str = "combined"
     cost: float = float("nan")
     iterations: int = 0
+    model_options: dict = field(default_factory=dict)
 
     def to_result_json(self) -> dict:
-        """The identification result.json layout (keys ``model``, ``theta``, ``scales``)."""
+        """The identification result.json layout (keys ``model``, ``theta``, ``scales``,
+        ``model_options``)."""
         return {"model": self.model, "theta": Combined().theta_to_dict(self.theta),
-                "scales": self.scales.to_dict(), "cost": self.cost}
+                "scales": self.scales.to_dict(), "cost": self.cost,
+                "model_options": dict(self.model_options)}
 
 
 def quick_fit(shifts, scales: Scales | None = None, theta0=None, max_iter: int = 300,
-              Q=(1.0, 1.0, 1.0, 1.0)) -> QuickFit:
-    """Fit Combined to one or several Experiments (shared θ); returns a :class:`QuickFit`."""
+              Q=(1.0, 1.0, 1.0, 1.0), model_options: dict | None = None) -> QuickFit:
+    """Fit Combined to one or several Experiments (shared θ); returns a :class:`QuickFit`.
+
+    ``model_options``: Combined's structural options (e.g. ``{"offgoing": "load_share",
+    "return_spring": 0.09}``; :func:`shiftlab.models.combined_options` builds them in bar)."""
     scales = scales or Scales()
     shifts = list(shifts) if isinstance(shifts, (list, tuple)) else [shifts]
-    m = Combined()
+    m = Combined(**(model_options or {}))
     t = shifts[0].time
     y = np.stack([s.signals(list(MEASURED), scales) for s in shifts])
     u = np.stack([s.signals(list(m.input_names), scales) for s in shifts])
@@ -55,7 +62,7 @@ def quick_fit(shifts, scales: Scales | None = None, theta0=None, max_iter: int =
     def q0_of(theta):
         def one(f):
             nf, nt, np_, yp, yf, yc0, yc1 = f
-            p = internal_torques(theta, yp, yf, yc0, yc1)
+            p = internal_torques(theta, yp, yf, yc0, yc1, model_options)
             return jnp.stack([nf, nt, np_, p[0], p[1], yp])
         return jax.vmap(one)(first)
 
@@ -72,4 +79,5 @@ def quick_fit(shifts, scales: Scales | None = None, theta0=None, max_iter: int =
 
     th0 = m.nominal_theta() if theta0 is None else np.asarray(theta0, float)
     r = minimize(f, th0, jac=True, method="L-BFGS-B", options={"maxiter": int(max_iter)})
-    return QuickFit(np.asarray(r.x), scales, "combined", float(r.fun), int(r.nit))
+    return QuickFit(np.asarray(r.x), scales, "combined", float(r.fun), int(r.nit),
+                    m.options())

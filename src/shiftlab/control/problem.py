@@ -55,7 +55,8 @@ MEASURED = ("engine_speed", "turbine_speed", "propshaft_speed", "propshaft_torqu
 
 @dataclass(frozen=True)
 class ControlOutputs:
-    """h(q) = (eq. 11 outputs, engine-torque bound violations over / under).
+    """h(q) = (eq. 11 outputs, engine-torque bound violations over / under[, the
+    propshaft-torque rate through the jerk filter when ``jerk_tau`` > 0]).
 
     Hashable (the cost jit is keyed on it).  Bounds normalized:
     Ῡf_max(N̄f) = ``yf_max`` · map(N̄f)/map(``nf_ref``) and Ῡf_min = ``yf_min`` ·
@@ -68,6 +69,7 @@ class ControlOutputs:
     nf_ref: float = 0.0
     map_nf: tuple[float, ...] = ()
     map_t: tuple[float, ...] = ()
+    jerk_tau: float = 0.0
 
     def map_factor(self, nf):
         if not self.map_nf:
@@ -81,7 +83,10 @@ class ControlOutputs:
         f = self.map_factor(q[..., 0])
         over = jnp.maximum(yf - self.yf_max * f, 0.0)
         under = jnp.maximum(self.yf_min * f - yf, 0.0)
-        return jnp.concatenate([h, over[..., None], under[..., None]], axis=-1)
+        rows = [h, over[..., None], under[..., None]]
+        if self.jerk_tau > 0:
+            rows.append(((q[..., 5] - q[..., 7]) / self.jerk_tau)[..., None])
+        return jnp.concatenate(rows, axis=-1)
 
 
 # --- theta / scales from a FitResult-like object ---------------------------------------
@@ -116,8 +121,24 @@ def theta_and_scales(fit, scales: Scales | None = None) -> tuple[np.ndarray, Sca
     return th, scales or Scales()
 
 
-def internal_torques(theta, yp, yf, yc0, yc1):
-    """Steady state (Ῡp1, Ῡp2) of eq. (4) rows 2-3 for given Ῡp, Ῡf, Ῡc0, Ῡc1 (jax)."""
+def model_options(fit) -> dict:
+    """The fit's structural model options (``model_options`` of result.json / FitResult /
+    QuickFit; {} for a bare θ or an older file: Combined's defaults)."""
+    d = fit.get("model_options") if isinstance(fit, dict) else getattr(fit, "model_options",
+                                                                          None)
+    if d is None:
+        return {}
+    if not isinstance(d, dict) or set(d) - {"offgoing", "return_spring"}:
+        raise ModelError("fit `model_options` must be a table of `offgoing` and "
+                         f"`return_spring`, got {d!r}")
+    Combined(**d)  # validates the values
+    return dict(d)
+
+
+def internal_torques(theta, yp, yf, yc0, yc1, model_options: dict | None = None):
+    """Steady state (Ῡp1, Ῡp2) of eq. (4) rows 2-3 for given Ῡp, Ῡf, Ῡc0, Ῡc1 (jax;
+    ``model_options``: Combined's, whose off-going clutch map is applied here)."""
+    yc0, yc1 = Combined(**(model_options or {})).clutch_inputs(yf, yc0, yc1)
     t = lambda k: theta[k - 1]  # noqa: E731
     A = jnp.array([[t(21), t(22)], [t(26), t(27)]])
     b = -jnp.array([t(23) * yp + t(24) * yf + t(25) * yc0 + t(36) * yc1,
@@ -156,12 +177,13 @@ def fitted_q0(fit, exp: Experiment):
     return None
 
 
-def initial_state(theta, exp: Experiment, scales: Scales, k: int = 0) -> np.ndarray:
+def initial_state(theta, exp: Experiment, scales: Scales, k: int = 0,
+                  model_options: dict | None = None) -> np.ndarray:
     """q0 (7,) of eq. (11) from sample ``k`` of ``exp`` (the documented rule above)."""
     meas = exp.signals(["engine_speed", "turbine_speed", "propshaft_speed", "propshaft_torque",
                         "engine_torque", "offgoing_clutch", "oncoming_clutch"], scales)[k]
     nf, nt, np_, yp, yf, yc0, yc1 = meas
-    p1, p2 = np.asarray(internal_torques(jit_arg(theta), yp, yf, yc0, yc1))
+    p1, p2 = np.asarray(internal_torques(jit_arg(theta), yp, yf, yc0, yc1, model_options))
     return np.array([nf, nt, np_, p1, p2, yp, yf])
 
 
@@ -231,6 +253,13 @@ class ControlOptions:
       2.0-2.5× the 30 % map in 1900-2300 rpm (plant/dynamics.py: a given request replaces
       the map, no cap).  ``engine_rate_weight``: ½ρ∫(dῩf/dt)² dt, an engine-torque
       smoothness term (the request path lags 50 ms; a rough profile cannot be delivered).
+    * ``jerk_weight`` (0: off): ½ρ∫ṙ² dt with ṙ = (Ῡp − z)/τ, z' = ṙ, the propshaft
+      torque's rate through a first-order filter of time constant ``jerk_filter_s`` (16
+      ms: the 10 Hz of the jerk metric) — the vehicle jerk is that rate times the final
+      drive over the wheel radius and the vehicle's inertia.  An extra state of eq. (11)
+      (:class:`ShiftControl`, ``jerk_tau``) and an extra cost row, so the gradient still
+      comes from the one adjoint solve.  Useful on a model that reproduces the
+      torque-phase kink (``offgoing = "load_share"``).
     * ``plant_robust = True`` (off by default; ``shiftlab demo`` turns it on): the robust
       option over *plant variations* of shiftlab's truth plant — a simulation of one car,
       so it is only meaningful where that plant stands for the vehicle:
@@ -273,6 +302,8 @@ class ControlOptions:
     plant_shifts: int = 6
     plant_seed: int = 7
     plant_max_evals: int = 60
+    jerk_weight: float = 0.0  # ½ρ∫(dῩp/dt filtered)² dt: ride comfort (0: off, eq. 12 only)
+    jerk_filter_s: float = 0.016  # its first-order filter's time constant [s] (10 Hz)
 
     def __post_init__(self):
         if len(self.Q) != 5 or any(q < 0 for q in self.Q):
@@ -296,6 +327,9 @@ class ControlOptions:
             raise ConfigError(f"`max_iter` must be >= 1, got {self.max_iter}")
         if self.knot_spacing_s < 0 or self.penalty_weight < 0 or self.clutch_max <= 0:
             raise ConfigError("knot_spacing_s and penalty_weight must be >= 0, clutch_max > 0")
+        if self.jerk_weight < 0 or not self.jerk_filter_s > 0:
+            raise ConfigError(f"need jerk_weight >= 0 (got {self.jerk_weight}) and "
+                              f"jerk_filter_s > 0 s (got {self.jerk_filter_s})")
         if self.plant_shifts < 1 or self.plant_max_evals < 0 or self.engine_rate_weight < 0:
             raise ConfigError("need plant_shifts >= 1, plant_max_evals >= 0, "
                               "engine_rate_weight >= 0")
@@ -362,12 +396,16 @@ class ShiftControlProblem:
             if s.time.size != K or not np.allclose(_tau(s), self.tau, atol=1e-9):
                 raise DataError(f"{s.name}: every shift of a batched problem needs the same "
                                 "time grid relative to the shift command")
-        self.model = ShiftControl(self.theta)
+        #: Combined's structural options the fit was identified with ({} = defaults)
+        self.model_options = model_options(fit)
+        self.jerk_tau = opt.jerk_filter_s if opt.jerk_weight > 0 else 0.0
+        self.model = ShiftControl(self.theta, jerk_tau=self.jerk_tau, **self.model_options)
         sc = self.scales
         self.measured_inputs = np.stack([s.signals(["engine_torque", "oncoming_clutch",
                                                     "offgoing_clutch"], sc) for s in shifts])
         self.measured_outputs = []
-        self.q0 = np.stack([initial_state(self.theta, s, sc) for s in shifts])
+        self.q0 = np.stack([initial_state(self.theta, s, sc, model_options=self.model_options)
+                            for s in shifts])
         self._use_fitted_q0(fit, shifts)
         pre = self.tau < 0
         yf = self.measured_inputs[:, :, 0]
@@ -382,21 +420,25 @@ class ShiftControlProblem:
         self.B = [hat_matrix(self.tau, k) for k in self.knots]
         # setpoints
         self.setpoints = self._setpoints(setpoints)
-        self.Q = np.diag(list(opt.Q) + [opt.penalty_weight, opt.penalty_weight])
+        self.Q = np.diag(list(opt.Q) + [opt.penalty_weight, opt.penalty_weight]
+                         + ([opt.jerk_weight] if self.jerk_tau > 0 else []))
         self.yf_bounds = (opt.engine_torque_min_frac * self.yf_pre,
                           opt.engine_torque_max_frac * self.yf_pre)
         self.q0[:, 6] = [float(np.mean(y[pre])) if pre.any() else y[0] for y in yf]
+        if self.jerk_tau > 0:  # the jerk filter starts at rest on Ῡp0
+            self.q0 = np.concatenate([self.q0, self.q0[:, 5:6]], axis=1)
         from shiftlab.plant.tables import engine_map_nodes
 
         nodes = engine_map_nodes(opt.engine_map_throttle_pct)
         self.output_map = out_map = ControlOutputs(
             *self.yf_bounds, float(self.q0[:, 0].mean()),
             tuple(float(v) for v in nodes[0] / sc.speed_rpm),
-            tuple(float(v) for v in nodes[1] / nodes[1].max()))
-        s_full = np.concatenate([self.setpoints, np.zeros((K, 2))], axis=1)
+            tuple(float(v) for v in nodes[1] / nodes[1].max()), self.jerk_tau)
+        n_extra = self.Q.shape[0] - 5  # penalty rows (and the jerk row): setpoint 0
+        s_full = np.concatenate([self.setpoints, np.zeros((K, n_extra))], axis=1)
         u0 = self._inputs_from_profiles(*self.initial_profiles("measured"))
         self.cost = TrajectoryCost(self.model, self.t, u0, np.broadcast_to(
-            s_full, (len(shifts), K, 7)).copy(), output=out_map, Q=self.Q,
+            s_full, (len(shifts), K, 5 + n_extra)).copy(), output=out_map, Q=self.Q,
             adjoint=adjoint or DiscreteAdjoint())
         self._jit_outputs = jax.jit(ShiftControl().outputs)
 
@@ -603,7 +645,11 @@ class ShiftControlProblem:
         viol = np.maximum(yf - hi, 0) ** 2 + np.maximum(lo - yf, 0) ** 2
         pen = 0.5 * self.options.penalty_weight * np.sum(w[None] * viol)
         E = len(self.shifts)
-        return {"tracking": float(track / E), "engine_torque_penalty": float(pen / E)}
+        out = {"tracking": float(track / E), "engine_torque_penalty": float(pen / E)}
+        if self.jerk_tau > 0:
+            rate = np.asarray(self.model.propshaft_torque_rate(q))
+            out["jerk"] = float(0.5 * self.options.jerk_weight * np.sum(w[None] * rate**2) / E)
+        return out
 
 
 class RobustControlProblem:
