@@ -89,3 +89,21 @@ def lowered_programs():
         yield lowered
     finally:
         monitoring.unregister_event_duration_listener(listen)
+
+
+def knot_gradient_error(problem, first: int = 2):
+    """(x, J, rel. error of DJ/Dx vs central differences) of a control problem at its
+    initial guess, on four knots spread over both controls."""
+    from shiftlab.adjoint import central_difference, rel_error
+
+    x = problem.x_from_profiles(*problem.initial_profiles())
+    J, g = problem.value_and_grad(x)
+    n0 = problem.n_knots[0]
+    idx = [first, n0 // 2, n0 + first - 1, n0 + problem.n_knots[1] // 2]
+
+    def f(v):
+        return problem.value(x + np.eye(x.size)[idx].T @ v)
+
+    fd = central_difference(f, np.zeros(len(idx)), rel_step=1e-4)
+    return x, J, rel_error(g[idx], fd)
+

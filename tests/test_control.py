@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from helpers import knot_gradient_error
 from shiftlab import plant
 from shiftlab.adjoint import AutoDiff, central_difference, rel_error
 from shiftlab.control import ControlOptions, ShiftControlProblem
@@ -37,17 +38,9 @@ def result(problem):
 
 
 def test_gradient_knots_vs_fd(problem):
-    x = problem.x_from_profiles(*problem.initial_profiles())
-    J, g = problem.value_and_grad(x)
+    _, J, err = knot_gradient_error(problem)
     assert np.isfinite(J)
-    n0 = problem.n_knots[0]
-    idx = [2, n0 // 2, n0 + 1, n0 + problem.n_knots[1] // 2]
-
-    def f(v):
-        return problem.value(x + np.eye(x.size)[idx].T @ v)
-
-    fd = central_difference(f, np.zeros(len(idx)), rel_step=1e-4)
-    assert rel_error(g[idx], fd) <= 1e-6
+    assert err <= 1e-6
 
 
 def test_gradient_every_sample_vs_jax_grad(problem):

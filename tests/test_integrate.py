@@ -39,7 +39,7 @@ def _rk4_end(model, q0, h, substeps=1):
     return shiftlab.simulate(model, model.nominal_theta(), q0, t, u, substeps).states[-1]
 
 
-@pytest.mark.parametrize("model", [TorqueConverter(), Combined()], ids=lambda m: m.name)
+@pytest.mark.parametrize("model", [TorqueConverter(), Combined()], ids=model_id)
 def test_rk4_order_four(model):
     q0 = initial_states(model)[0]
     ref = _reference(model, q0)
@@ -50,7 +50,7 @@ def test_rk4_order_four(model):
     assert 3.8 < slope < 4.3
 
 
-@pytest.mark.parametrize("model", [TorqueConverter(), Combined()], ids=lambda m: m.name)
+@pytest.mark.parametrize("model", [TorqueConverter(), Combined()], ids=model_id)
 def test_agrees_with_solve_ivp(model):
     q0 = initial_states(model)[0]
     ref = _reference(model, q0)

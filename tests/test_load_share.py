@@ -9,9 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from helpers import LOAD_SHARE
+from helpers import LOAD_SHARE, knot_gradient_error
 from shiftlab import IdentificationProblem, plant
-from shiftlab.adjoint import NumbaAdjoint, central_difference, rel_error
 from shiftlab.control import ControlOptions, ShiftControlProblem
 from shiftlab.control.problem import initial_state, internal_torques
 from shiftlab.errors import ConfigError, ModelError
@@ -52,18 +51,6 @@ def test_load_share_rule_and_its_options():
     with pytest.raises(ConfigError, match="return_spring_bar"):
         IdentifyOptions(model="combined", offgoing="load_share", return_spring_bar=-1)
     assert IdentifyOptions(model="combined", offgoing="load_share").model_options() == LOAD_SHARE
-
-
-def test_numba_kernel_takes_the_load_share_model():
-    from test_numba_adjoint import _cost
-
-    model = Combined(**LOAD_SHARE)
-    th = model.nominal_theta() * 1.03
-    cost, q0 = _cost(model, model.nominal_theta())
-    J0, g0, _ = cost.value_and_grad(th, q0)
-    J1, g1, _ = cost.with_adjoint(NumbaAdjoint(parallel=False)).value_and_grad(th, q0)
-    assert abs(J1 - J0) <= 1e-13 * abs(J0)
-    np.testing.assert_allclose(g1, g0, rtol=1e-11, atol=1e-13 * np.abs(g0).max())
 
 
 @pytest.fixture(scope="module")
@@ -112,6 +99,20 @@ def test_model_options_travel_through_result_json_to_the_control(fits, shift, tm
                           "oncoming_clutch"], prob.scales)[0]
     c0 = Combined(**LOAD_SHARE).clutch_inputs(meas[1], meas[2], meas[3])[0]
     np.testing.assert_allclose(q0[3:5], internal_torques(th, meas[0], meas[1], c0, meas[3]))
+    # a shift the fit has no q0 for starts from the rule, through the off-going map
+    other = plant.ensemble(1, seed=5)[0]
+    p_ls = ShiftControlProblem(d, other, ControlOptions(knot_spacing_s=0.05))
+    p_cap = ShiftControlProblem({**d, "model_options": {}}, other,
+                                ControlOptions(knot_spacing_s=0.05))
+    assert p_ls.q0_source == ["rule"]
+    np.testing.assert_allclose(p_ls.q0[0, :6], initial_state(th, other, prob.scales,
+                                                             model_options=LOAD_SHARE)[:6])
+    assert np.abs(p_ls.q0[0, 3:5] - p_cap.q0[0, 3:5]).max() > 0.05
+    # a model object stands for its options too
+    from shiftlab.control.problem import model_options
+
+    assert model_options(Combined(**LOAD_SHARE)) == LOAD_SHARE
+    assert model_options(ShiftControl(th, **LOAD_SHARE)) == LOAD_SHARE
     # older files (no model_options) are the paper's structure; bad ones are refused
     d.pop("model_options")
     assert ShiftControlProblem(d, shift).model == ShiftControl()
@@ -124,25 +125,34 @@ def test_jerk_term_gradient_and_breakdown(fits, shift):
     prob = ShiftControlProblem(fits["load_share"], shift, opts)
     assert prob.q0.shape == (1, 8) and prob.q0[0, 7] == prob.q0[0, 5]
     assert prob.model.state_names[-1] == "propshaft_torque_filtered"
-    x = prob.x_from_profiles(*prob.initial_profiles())
-    J, g = prob.value_and_grad(x)
-    n0 = prob.n_knots[0]
-    idx = [3, n0 // 2, n0 + 2, n0 + prob.n_knots[1] // 2]
-
-    def f(v):
-        return prob.value(x + np.eye(x.size)[idx].T @ v)
-
-    fd = central_difference(f, np.zeros(len(idx)), rel_step=1e-4)
-    assert rel_error(g[idx], fd) <= 1e-6
+    x, J, err = knot_gradient_error(prob, first=3)
+    assert err <= 1e-6
     # the jerk row is ½ρ∫((Ῡp − z)/τ)² dt of the simulated trajectory
     plain = ShiftControlProblem(fits["load_share"], shift, ControlOptions(knot_spacing_s=0.05))
     b = prob.cost_breakdown(x)
     assert b["jerk"] > 0 and "jerk" not in plain.cost_breakdown(x)
-    assert J == pytest.approx(plain.value(x) + b["jerk"], rel=2e-3)
+    assert J == pytest.approx(plain.value(x) + b["jerk"], rel=1e-10)
     with pytest.raises(ConfigError, match="jerk"):
         ControlOptions(jerk_weight=-1.0)
     with pytest.raises(ModelError, match="jerk_tau"):
         ShiftControl(jerk_tau=-0.1)
+    # the filter's RK4 step must be stable on the grid (10 ms here)
+    with pytest.raises(ConfigError, match="jerk_filter_s"):
+        ShiftControlProblem(fits["load_share"], shift, ControlOptions(jerk_weight=0.05,
+                                                                      jerk_filter_s=0.004))
+    # robust members share one jerk term
+    from shiftlab.control.problem import RobustControlProblem
+
+    with pytest.raises(ConfigError, match="jerk"):
+        RobustControlProblem([prob, plain])
+
+
+def test_quick_fit_carries_the_structure(shift):
+    from shiftlab.control.fitting import quick_fit
+
+    q = quick_fit([shift], max_iter=5, model_options=LOAD_SHARE)
+    assert q.model_options == LOAD_SHARE and q.to_result_json()["model_options"] == LOAD_SHARE
+    assert ShiftControlProblem(q, shift).model == ShiftControl(**LOAD_SHARE)
 
 
 def test_cli_identify_offgoing_and_optimize_with_jerk(tmp_path, shift):
@@ -161,7 +171,23 @@ def test_cli_identify_offgoing_and_optimize_with_jerk(tmp_path, shift):
         "--config", cfg, "--json")
     c = json.loads((tmp_path / "ctrl" / "control.json").read_text())
     assert "jerk" in c["breakdown"]["final"] and np.array(c["states"]).shape[1] == 8
+    assert c["state_names"][-1] == "propshaft_torque_filtered"
+    assert c["model_options"] == LOAD_SHARE
     bad = run("identify", "--model", "torque-converter", "--offgoing", "load_share",
               "--train", f, "--out", tmp_path / "bad", ok=False)
     assert bad.exit_code != 0 and "Traceback" not in bad.output
     assert "offgoing" in bad.output and "combined" in bad.output
+
+
+@pytest.mark.parametrize("rs", [0.0, 0.09, 0.24, 0.6])
+def test_equation_error_start_maps_every_torque_path_entry(rs):
+    """The start writes eq. (4)'s 18 torque-path entries by name, whatever the spring (a
+    probe of the regressor structure lost θ25/θ30/θ35 once the map sent it to 0)."""
+    from shiftlab.identify.canonical import torque_path_names
+    from shiftlab.identify.initial import _torque_path_entries
+
+    m = Combined(offgoing="load_share", return_spring=rs)
+    ent = _torque_path_entries(m)
+    assert sorted(m.param_names[j] for j in ent) == sorted(torque_path_names())
+    assert ent[m.param_index(["theta25"])[0]] == ("B", 0, 1)  # Υp1 row, off-going column
+    assert ent[m.param_index(["theta38"])[0]] == ("B", 2, 2)  # Υp row, on-coming column

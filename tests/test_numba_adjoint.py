@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import shiftlab
-from helpers import initial_states, shift_inputs
+from helpers import LOAD_SHARE, initial_states, shift_inputs
 from shiftlab.adjoint import DiscreteAdjoint, NumbaAdjoint, OutputErrorCost
 from shiftlab.errors import ModelError
 from shiftlab.models import Combined, FunctionModel, TorqueConverter, Transmission
@@ -31,8 +31,10 @@ def _cost(model, theta, E=3, adjoint=None, R0=0.7, Rbar=1e-3):
 
 @pytest.mark.parametrize(("model", "parallel"), [(TorqueConverter(), True),
                                                  (Transmission(), True), (Combined(), True),
-                                                 (Combined(), False)],
-                         ids=["torque-converter", "transmission", "combined", "combined-serial"])
+                                                 (Combined(), False),
+                                                 (Combined(**LOAD_SHARE), False)],
+                         ids=["torque-converter", "transmission", "combined", "combined-serial",
+                              "combined-load-share"])
 def test_same_value_and_gradients_as_the_discrete_adjoint(model, parallel):
     th = model.nominal_theta() * 1.03
     cost, q0 = _cost(model, model.nominal_theta())

@@ -87,7 +87,7 @@ def run_demo(out, config: RunConfig | None = None,
 
     # 2. identification: torque converter on the ensemble (paper Fig. 2) ----------------
     with timed("identify torque converter (18 parameters, ensemble)"):
-        opts18 = dataclasses.replace(ident, model="torque-converter")
+        opts18 = dataclasses.replace(ident, model="torque-converter", offgoing="capacity")
         tc = identify_experiments(train, val, opts18)
         d = tc.save(out / "identify_torque_converter").parent
         summary["torque_converter"] = {"fit": tc.fit, "status": tc.status}

@@ -37,6 +37,13 @@ from .plant_tune import FeedforwardParams, bounds, commands
 TRANSFER_OPTIONS = dict(clutch_window_start_s=0.15, engine_window_start_s=0.1,
                         Q=[3.0, 0.3, 6.0, 0.0, 0.0], engine_setpoint="calibration")
 
+#: the same on models with the load-share off-going input (``Combined(offgoing=
+#: "load_share")``): the driver's engine setpoint (chosen on seed 55 among the calibration
+#: setpoint, engine windows from 0 / 0.1 / 0.15 s, engine-rate weights 1e-3 / 1e-2,
+#: engine-torque weights 0.3 / 1 / 3, speed-ratio weights 3 / 6 and jerk weights 0 /
+#: 0.03 / 0.1 / 0.3; docs/control_results.md)
+TRANSFER_OPTIONS_LOAD_SHARE = {**TRANSFER_OPTIONS, "engine_setpoint": "driver"}
+
 
 def excitation_designs(n: int, seed: int = 0, spread: float = 0.5) -> list[FeedforwardParams]:
     """``n`` calibrations: the baseline, then ``n - 1`` Latin-hypercube draws (see the
@@ -88,8 +95,9 @@ def transfer_optimum(design_seeds=(1000, 1001, 1002, 1003), n_shifts: int = 16,
     """The model-based optimum that transfers to the plant (docs/control_results.md): one
     quick fit (:func:`shiftlab.control.fitting.quick_fit`) per design seed, each on
     ``n_shifts`` shifts of :func:`excited_ensemble`, then the mean eq. (12) cost over the
-    models (:class:`RobustControlProblem`) with :data:`TRANSFER_OPTIONS` (``options``:
-    overrides, a dict) on ``shift`` (default: a baseline plant shift, seed 11), minimized
+    models (:class:`RobustControlProblem`) with :data:`TRANSFER_OPTIONS` (or
+    :data:`TRANSFER_OPTIONS_LOAD_SHARE` for load-share models; ``options``: overrides, a
+    dict) on ``shift`` (default: a baseline plant shift, seed 11), minimized
     by :func:`optimize_control`.  ``model_options``: the models' structural options
     (:class:`shiftlab.models.Combined`).  Returns the :class:`ControlResult`."""
     from shiftlab import plant
@@ -103,7 +111,9 @@ def transfer_optimum(design_seeds=(1000, 1001, 1002, 1003), n_shifts: int = 16,
         raise ConfigError("transfer_optimum: give at least one design seed")
     fits = [quick_fit(excited_ensemble(n_shifts, s, spread), max_iter=fit_iterations,
                       model_options=model_options) for s in seeds]
-    opt = ControlOptions(**{**TRANSFER_OPTIONS, **(options or {})})
+    base = (TRANSFER_OPTIONS_LOAD_SHARE if (model_options or {}).get("offgoing") == "load_share"
+            else TRANSFER_OPTIONS)
+    opt = ControlOptions(**{**base, **(options or {})})
     shift = plant.ensemble(1, seed=11)[0] if shift is None else shift
     return optimize_control(RobustControlProblem([ShiftControlProblem(f, shift, opt)
                                                   for f in fits]))

@@ -148,7 +148,9 @@ class ControlResult:
     ``engine_torque_rate`` [1/s], ``engine_torque``, ``oncoming_clutch`` (optimized),
     ``initial_*`` (initial guess), ``measured_*`` (the shift's measured inputs),
     ``offgoing_clutch`` (exogenous); ``outputs`` / ``initial_outputs``: (K, 5) model
-    outputs (``output_names``), ``setpoints`` (K, 5); ``states`` (K, 7) optimized;
+    outputs (``output_names``), ``setpoints`` (K, 5); ``states`` (K, 7) optimized, (K,
+    8) with the jerk filter (columns ``state_names``); ``model_options``: the structure
+    (Combined's options) of the control model;
     ``cost_history`` per iteration, ``status`` ("converged" / "max_iter" / "failed") and
     ``message``.  Physical units: multiply torques by ``scales['torque_Nm']``.
     """
@@ -177,6 +179,8 @@ class ControlResult:
     #: robust option; when present, :func:`plant_eval.to_commands` uses it
     feedforward: dict = field(default_factory=dict)
     plant_tune: dict = field(default_factory=dict)
+    state_names: tuple = ()
+    model_options: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         d = {
@@ -193,6 +197,7 @@ class ControlResult:
             "breakdown": self.breakdown, "fit_source": self.fit_source,
             "shift_source": self.shift_source,
             "feedforward": dict(self.feedforward), "plant_tune": dict(self.plant_tune),
+            "state_names": list(self.state_names), "model_options": dict(self.model_options),
         }
         return d
 
@@ -219,7 +224,9 @@ class ControlResult:
                    shift_source=d.get("shift_source", ""),
                    output_names=tuple(d.get("output_names", OUTPUT_NAMES)),
                    feedforward=dict(d.get("feedforward") or {}),
-                   plant_tune=dict(d.get("plant_tune") or {}))
+                   plant_tune=dict(d.get("plant_tune") or {}),
+                   state_names=tuple(d.get("state_names") or ()),
+                   model_options=dict(d.get("model_options") or {}))
 
     def save(self, folder) -> tuple[Path, Path]:
         """Write ``control.json`` and ``control.csv`` into ``folder``."""
@@ -377,4 +384,5 @@ def result_from_x(problem, x, x0, J0, Jf, history, nit, status, message, optimiz
         cost_history=list(history), iterations=int(nit), status=status, message=message,
         optimizer=optimizer, scales=problem.scales.to_dict(), theta=list(problem.theta),
         knots={"engine_torque_rate": problem.knots[0], "oncoming_clutch": problem.knots[1]},
-        breakdown=bd)
+        breakdown=bd, state_names=tuple(problem.model.state_names),
+        model_options=dict(problem.model_options))

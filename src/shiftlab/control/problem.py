@@ -124,8 +124,15 @@ def theta_and_scales(fit, scales: Scales | None = None) -> tuple[np.ndarray, Sca
 def model_options(fit) -> dict:
     """The fit's structural model options (``model_options`` of result.json / FitResult /
     QuickFit; {} for a bare θ or an older file: Combined's defaults)."""
-    d = fit.get("model_options") if isinstance(fit, dict) else getattr(fit, "model_options",
-                                                                          None)
+    if isinstance(fit, dict):
+        d = fit.get("model_options")
+    else:
+        d = getattr(fit, "model_options", None)
+        m = getattr(fit, "_combined", None) or getattr(fit, "model", None)  # a model itself
+        if d is None and isinstance(fit, (Combined, ShiftControl)):
+            m = fit._combined if isinstance(fit, ShiftControl) else fit
+        if d is None and isinstance(m, Combined):
+            d = m.options()
     if d is None:
         return {}
     if not isinstance(d, dict) or set(d) - {"offgoing", "return_spring"}:
@@ -399,6 +406,12 @@ class ShiftControlProblem:
         #: Combined's structural options the fit was identified with ({} = defaults)
         self.model_options = model_options(fit)
         self.jerk_tau = opt.jerk_filter_s if opt.jerk_weight > 0 else 0.0
+        h = float(np.max(np.diff(self.t)))
+        if self.jerk_tau and h > 2.0 * self.jerk_tau:  # RK4 on z' = (Ῡp − z)/τ: h/τ < 2.8
+            raise ConfigError(f"jerk_filter_s = {self.jerk_tau:g} s is too short for the "
+                              f"{h:g} s grid of {e0.name} (the filter's RK4 step is unstable "
+                              f"beyond h/τ ≈ 2.8); use jerk_filter_s >= {h / 2:g} s or "
+                              "resample the shift finer")
         self.model = ShiftControl(self.theta, jerk_tau=self.jerk_tau, **self.model_options)
         sc = self.scales
         self.measured_inputs = np.stack([s.signals(["engine_torque", "oncoming_clutch",
@@ -618,7 +631,8 @@ class ShiftControlProblem:
         return gu
 
     def simulate(self, x=None, profiles=None):
-        """States (E, K, 7) and outputs (E, K, 5) for knot vector ``x`` or ``profiles``."""
+        """States (E, K, 7; 8 with the jerk filter) and outputs (E, K, 5) for knot vector
+        ``x`` or ``profiles``."""
         from shiftlab.integrate import simulate
 
         rate, clutch = profiles if profiles is not None else self.profiles(x)
@@ -628,7 +642,7 @@ class ShiftControlProblem:
         return q, np.asarray(self._jit_outputs(jit_arg(q)))
 
     def engine_torque_bounds(self, q):
-        """(Ῡf_min(t), Ῡf_max(t)) along states ``q`` (..., 7): the map-scaled bounds."""
+        """(Ῡf_min(t), Ῡf_max(t)) along states ``q`` (..., 7 or 8): the map-scaled bounds."""
         f = np.asarray(self.output_map.map_factor(to_device(q[..., 0])))
         return self.yf_bounds[0] * f, self.yf_bounds[1] * f
 
@@ -670,6 +684,10 @@ class RobustControlProblem:
                    for a, b in zip(p.knots, p0.knots, strict=True)):
                 raise ConfigError("robust members need identical knots; set "
                                   "`clutch_window_start_s` and `knot_spacing_s` explicitly")
+            if p.jerk_tau != p0.jerk_tau or p.Q.shape != p0.Q.shape:
+                raise ConfigError(f"robust member {k} has another jerk term (jerk_weight / "
+                                  "jerk_filter_s) than member 1; give every member the same "
+                                  "control options")
             if p.scales.to_dict() != p0.scales.to_dict():
                 raise ConfigError(f"robust member {k} has other normalization scales "
                                   f"({p.scales.to_dict()}) than member 1 "

@@ -119,6 +119,8 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
         from shiftlab.checkpoint import Checkpoint, fingerprint
 
         o = dataclasses.asdict(options or IdentifyOptions())
+        if o["offgoing"] == "capacity":  # the paper's structure: as before the option (a
+            del o["offgoing"], o["return_spring_bar"]  # checkpoint from then resumes)
         o.pop("max_iter")  # resuming with a higher limit is fine
         o.pop("profile_ci")  # computed after the fit: does not change it
         fp = fingerprint("identify", train, o)

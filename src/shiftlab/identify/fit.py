@@ -305,6 +305,13 @@ def _objective(problem: IdentificationProblem, theta, via_residuals: bool) -> fl
     return v.residual_fun(v.pack(theta, q0))
 
 
+def _model_options(model) -> dict:
+    """A model's structural options for result.json (Combined's; {} for other models)."""
+    from shiftlab.models import Combined
+
+    return model.options() if isinstance(model, Combined) else {}
+
+
 def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
         init: str = "equation-error", validate=(), callback=None, covariance: bool = True,
         polish: bool = False, options: dict | None = None) -> FitResult:
@@ -427,7 +434,7 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
         q0={exp.name: dict(zip(model.state_names, map(float, q0[e]), strict=True))
             for e, exp in enumerate(problem.experiments)},
         digests={exp.name: exp.digest() for exp in problem.experiments},
-        model_options=dict(getattr(problem.base_model, "options", dict)()),
+        model_options=_model_options(problem.base_model),
         nuisance=_nuisance_info(problem, q0, vq0, vnames), stability=stab,
         cost=float(res.fun), cost_start=float(J0), grad_norm=float(np.linalg.norm(res.jac)),
         iterations=int(res.nit), nfev=int(res.nfev), status=res.status.value,

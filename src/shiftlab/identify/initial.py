@@ -133,13 +133,36 @@ def equation_error(problem: IdentificationProblem, theta_base=None, lam: float |
 
 
 def _torque_path_param_idx(model):
-    """Indices (into θ) of the 18 torque-path entries (θ21-θ38 of Combined)."""
+    """Indices (into θ) of the torque-path entries (θ21-θ38 of Combined)."""
+    return sorted(_torque_path_entries(model))
+
+
+def _torque_path_entries(model) -> dict[int, tuple[str, int, int]]:
+    """{θ index: ("A" | "B", row, column)} of eq. (4)'s torque path (rows Υp1, Υp2, Υp;
+    A columns the same states, B columns the inputs Ῡf, Ῡc0, Ῡc1).  By the paper's names
+    (:mod:`shiftlab.identify.canonical`) where the model has them, whatever its input maps;
+    otherwise read off the regressor structure at probe values that differ from each
+    other (a model whose rows are linear in θ)."""
+    from shiftlab.identify.canonical import _A, _B, has_torque_path
+
+    if has_torque_path(model):
+        idx = model.param_index
+        return {idx([k])[0]: (m, a, c) for m, tab in (("A", _A), ("B", _B))
+                for a, row in enumerate(tab) for c, k in enumerate(row)}
     q = np.linspace(0.2, 0.8, model.n_states)
     u = np.linspace(0.3, 0.6, model.n_inputs)
-    u[model.input_index(list(TORQUE_INPUTS))] = (0.93, 0.51, 0.27)  # off-going map keeps 0.51
+    ui = model.input_index(list(TORQUE_INPUTS))
+    u[ui] = (0.93, 0.51, 0.27)  # apart from q's values
+    rws = model.state_index(list(TORQUE_PATH))
     P = _regressors(model, q[None], np.ones(model.n_params), u[None])[0]
-    rows = model.state_index(list(TORQUE_PATH))
-    return sorted({j for r in rows for j in range(model.n_params) if P[r, j] != 0})
+    out = {}
+    for a, r in enumerate(rws):
+        for j in np.flatnonzero(P[r] != 0):
+            for m, vals in (("A", q[rws]), ("B", u[ui])):
+                hit = np.flatnonzero(np.isclose(P[r, j], vals))
+                if hit.size:
+                    out[int(j)] = (m, a, int(hit[0]))
+    return out
 
 
 def _svf(x, t, lam, k):
@@ -214,25 +237,8 @@ def _torque_path(problem: IdentificationProblem, lam=None):
     Ti = np.linalg.inv(T)
     A2, B2 = T @ Ac @ Ti, T @ Bc
     theta = np.asarray(model.nominal_theta(), float).copy()
-    rws = model.state_index(list(TORQUE_PATH))
-    # write A2, B2 into θ through the regressor structure: Φ columns of each row
-    q = np.linspace(0.2, 0.8, model.n_states)
-    u = np.linspace(0.3, 0.6, model.n_inputs)
-    ui = model.input_index(list(TORQUE_INPUTS))
-    u[ui] = (0.93, 0.51, 0.27)  # apart from q's values; kept by the off-going map
-    ue = _as_eq4(problem, u[ui][None])[0]  # what the B columns multiply
-    P = _regressors(model, q[None], np.ones(model.n_params), u[None])[0]
-    for a, r in enumerate(rws):
-        for j in range(model.n_params):
-            if P[r, j] == 0:
-                continue
-            # which variable does θj multiply? test each state / input
-            for c, rr in enumerate(rws):
-                if np.isclose(P[r, j], q[rr]):
-                    theta[j] = A2[a, c]
-            for c in range(len(ui)):
-                if np.isclose(P[r, j], ue[c]):
-                    theta[j] = B2[a, c]
+    for j, (m, a, c) in _torque_path_entries(model).items():  # A2, B2 into θ
+        theta[j] = (A2 if m == "A" else B2)[a, c]
     return theta, True, (f"3rd-order transfer-function fit, λ = {lam:g} 1/s, poles "
                          f"{', '.join(f'{z:.3g}' for z in eig)}")
 

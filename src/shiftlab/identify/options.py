@@ -79,6 +79,9 @@ class IdentifyOptions:
     return_spring_bar: float = 1.0
 
     def __post_init__(self):
+        if self.model not in MODEL_NAMES:
+            raise ConfigError(f"`model` must be one of {', '.join(MODEL_NAMES)}, "
+                              f"got `{self.model}`")
         from shiftlab.models.combined import OFFGOING_INPUTS
 
         if self.offgoing not in OFFGOING_INPUTS:
@@ -87,13 +90,11 @@ class IdentifyOptions:
         if self.offgoing != "capacity" and self.model != "combined":
             raise ConfigError(f"`offgoing = \"{self.offgoing}\"` is an option of the combined"
                               f" model; model `{self.model}` has no clutch inputs")
-        if not (isinstance(self.return_spring_bar, (int, float))
-                and 0 <= self.return_spring_bar < 10):
+        if (isinstance(self.return_spring_bar, bool)
+                or not isinstance(self.return_spring_bar, (int, float))
+                or not 0 <= self.return_spring_bar < 10):
             raise ConfigError("`return_spring_bar` must be a pressure in [0, 10) bar, got "
                               f"{self.return_spring_bar!r}")
-        if self.model not in MODEL_NAMES:
-            raise ConfigError(f"`model` must be one of {', '.join(MODEL_NAMES)}, "
-                              f"got `{self.model}`")
         if self.optimizer not in OPTIMIZERS:
             raise ConfigError(f"`optimizer` must be one of {', '.join(OPTIMIZERS)}, "
                               f"got `{self.optimizer}`")

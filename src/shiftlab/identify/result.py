@@ -87,7 +87,8 @@ class FitResult:
     #: shift name -> :meth:`Experiment.digest` of the training shifts (a later user of
     #: ``q0`` checks it is the same shift, not only the same name)
     digests: dict = field(default_factory=dict)
-    #: the model's structural options (Combined: {"offgoing": "capacity" | "load_share"});
+    #: the model's structural options (Combined: {"offgoing": "capacity" | "load_share",
+    #: "return_spring": normalized});
     #: empty in result.json files written before they existed (= the defaults)
     model_options: dict = field(default_factory=dict)
     # arrays (.npz)

@@ -78,11 +78,13 @@ class Combined(Model):
         if offgoing not in OFFGOING_INPUTS:
             raise ModelError(f"Combined: `offgoing` must be one of {', '.join(OFFGOING_INPUTS)},"
                              f" got {offgoing!r}")
-        if not (isinstance(return_spring, (int, float)) and np.isfinite(return_spring)
-                and return_spring >= 0):
+        ok = (not isinstance(return_spring, bool)
+              and isinstance(return_spring, (int, float, np.number)))
+        if not (ok and np.isfinite(return_spring) and return_spring >= 0):
             raise ModelError(f"Combined: `return_spring` must be >= 0, got {return_spring!r}")
         self.offgoing = offgoing
-        self.return_spring = float(return_spring)
+        # used by the load share only: the capacity model is one structure whatever it says
+        self.return_spring = float(return_spring) if offgoing == "load_share" else 0.0
 
     def _static_key(self):
         return (self.offgoing, self.return_spring)

@@ -3,7 +3,8 @@
 Engine torque becomes a state (q7 = Ῡf) driven by its rate (a control), the on-coming
 clutch torque Ῡc1 is the other control, and the off-going clutch torque Ῡc0 is
 exogenous.  The paper also lists N̄p/N̄f, Ῡf/Ῡp and η as "states"; they are algebraic
-functions of the seven dynamic states, so here they are :meth:`ShiftControl.outputs`.
+functions of the seven dynamic states, so here they are :meth:`ShiftControl.outputs`
+(an optional eighth state, the propshaft torque low-passed, serves a jerk cost).
 η = N̄pῩp/(N̄fῩf) (the paper's printed denominator repeats N̄p: a typo).
 """
 
@@ -72,7 +73,7 @@ class ShiftControl(Model):
         return jnp.concatenate([dq6, yf_rate[None]])
 
     def outputs(self, q):
-        """(Ῡp, Ῡf, N̄p/N̄f, Ῡf/Ῡp, η) from states q (..., 7)."""
+        """(Ῡp, Ῡf, N̄p/N̄f, Ῡf/Ῡp, η) from states q (..., 7 or 8)."""
         nf, np_, yp, yf = q[..., 0], q[..., 2], q[..., 5], q[..., 6]
         return jnp.stack(
             [yp, yf, _safe_div(np_, nf), _safe_div(yf, yp), _safe_div(np_ * yp, nf * yf)],
