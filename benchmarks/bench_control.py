@@ -1,6 +1,6 @@
 """Control optimization end to end: numbers of issue 5 and the docs figures.
 
-python benchmarks/bench_control.py [--shifts 20] [--out docs] [--plant-evals 60]
+python benchmarks/bench_control.py [--shifts 20] [--seed 99] [--out docs] [--plant-evals 60]
 
 Prints gradient-check errors, the J reduction on the identified model (L-BFGS-B and
 line minimization), and the baseline-vs-optimized table on ``--shifts`` held-out plant
@@ -14,6 +14,9 @@ variations (seed 99; training variations use seed 7 / the fits seed 11) for
   calibration's, engine window from 0.1 s, propshaft-torque weight 3; how they were chosen,
   partly on the first 10 of these seed-99 variations, is in docs/control_results.md);
   three draws of the designs (k = 0-3, 4-7, 8-11), all printed,
+* ``model-DoE load-share``: the same on models with the load-share off-going input
+  (``Combined(offgoing="load_share")``) and ``TRANSFER_OPTIONS_LOAD_SHARE`` (the driver's
+  engine setpoint, chosen on seed 55),
 * ``plant-robust``: ``ControlOptions.plant_robust = True`` (the demo's choice): the phase-structured
   feedforward tuned on the mean cost over 6 plant variations from the better of the
   model-derived and the pre-tuned start.
@@ -48,24 +51,30 @@ def _eval(res, n, model_mapping, keep=False):
     else:
         def opt(p):
             return to_commands(res, throttle_pct=p.throttle_pct, params=p)
-    ev = evaluate_commands({"baseline": Commands.nominal(), "optimized": opt}, n, 99, keep)
+    ev = evaluate_commands({"baseline": Commands.nominal(), "optimized": opt}, n, SEED[0], keep)
     ev["change_pct"] = change_pct(ev["baseline"]["mean"], ev["optimized"]["mean"])
     return ev
 
 
-def _doe_optimum(draw: int):
+SEED = [99]  # the held-out variations' seed (--seed)
+
+
+def _doe_optimum(draw: int, offgoing: str = "capacity"):
     """The model-DoE optimum of one draw of the excitation designs (see the docstring)."""
     from shiftlab.control.excitation import transfer_optimum
+    from shiftlab.models import combined_options
 
     t0 = time.time()
-    r = transfer_optimum(design_seeds=[1000 + 4 * draw + k for k in range(4)])
-    print(f"model-DoE draw {draw}: 4 fits on 16 excited shifts each, J {r.cost_initial:.4g} "
-          f"-> {r.cost_final:.4g} ({r.status}), {time.time() - t0:.1f} s")
+    r = transfer_optimum(design_seeds=[1000 + 4 * draw + k for k in range(4)],
+                         model_options=combined_options(offgoing))
+    print(f"model-DoE ({offgoing}) draw {draw}: 4 fits on 16 excited shifts each, "
+          f"J {r.cost_initial:.4g} -> {r.cost_final:.4g} ({r.status}), "
+          f"{time.time() - t0:.1f} s")
     return r
 
 
 def _table(lab, ev, n):
-    print(f"\n{lab}: plant over {n} held-out variations (seed 99), "
+    print(f"\n{lab}: plant over {n} held-out variations (seed {SEED[0]}), "
           f"{ev['optimized']['n_ok']}/{n} ran")
     print(f"  {'metric':16s} {'baseline':>9s} {'optimized':>9s}  change")
     for k in EVAL_METRICS:
@@ -78,7 +87,9 @@ def main():
     ap.add_argument("--shifts", type=int, default=20)
     ap.add_argument("--out", default="docs")
     ap.add_argument("--plant-evals", type=int, default=60)
+    ap.add_argument("--seed", type=int, default=99, help="held-out variations' seed")
     a = ap.parse_args()
+    SEED[0] = a.seed
     exps = plant.ensemble(4, seed=11)
     t0 = time.time()
     fits = [quick_fit(e, max_iter=300) for e in exps]
@@ -105,6 +116,7 @@ def main():
         [ShiftControlProblem(f, e, opt) for f, e in zip(fits, exps, strict=True)]))
     print(f"robust (4 models): J {rob.cost_initial:.4g} -> {rob.cost_final:.4g}")
     doe = [_doe_optimum(draw) for draw in range(3)]
+    doe_ls = [_doe_optimum(draw, "load_share") for draw in range(3)]
     t0 = time.time()
     tuned = ControlResult.from_dict(single.to_dict())
     robust_plant_refine(tuned, ControlOptions(plant_max_evals=a.plant_evals))
@@ -113,6 +125,8 @@ def main():
     res = {}
     for lab, r, mm in (("model", single, True), ("robust-model", rob, True),
                        *((f"model-DoE draw {k}", d, True) for k, d in enumerate(doe)),
+                       *((f"model-DoE load-share draw {k}", d, True)
+                         for k, d in enumerate(doe_ls)),
                        ("plant-robust", tuned, False)):
         ev = _eval(r, a.shifts, mm, keep=(lab == "plant-robust"))
         if ev is None:
