@@ -94,8 +94,9 @@ def _print_summary(res, out):
 
     from shiftlab.cli.common import console
 
-    t = Table(title=escape(f"{res.model}: {res.status} after {res.iterations} iterations, "
-                           f"J {res.cost_start:.4g} -> {res.cost:.4g}"))
+    t = Table(title=escape(f"{res.model}{res.structure_label()}: {res.status} after "
+                           f"{res.iterations} iterations, J {res.cost_start:.4g} -> "
+                           f"{res.cost:.4g}"))
     for c in ("split", "shift", "channel", "fit %", "RMSE"):
         t.add_column(c, justify="right" if c in ("fit %", "RMSE") else "left")
     from shiftlab.identify.api import summary_rows

@@ -80,9 +80,7 @@ def fig3(result, exp: Experiment, scales=None, index=0, split="train", states=No
         a.set_ylabel(f"{_LABEL[n]} [{unit}]")
         a.legend(fontsize=7, loc="best")
     ax[-1].set_xlabel("time from shift command [s]")
-    og = (result.model_options or {}).get("offgoing", "capacity")
-    struct = "" if og == "capacity" else f" ({og.replace('_', '-')} off-going input)"
-    fig.suptitle(f"{result.model} model{struct}, {len(result.free)} parameters, "
+    fig.suptitle(f"{result.model} model{result.structure_label()}, {len(result.free)} parameters, "
                  f"{split}: {exp.name}")
     return fig
 

@@ -106,6 +106,11 @@ class FitResult:
     def success(self) -> bool:
         return self.status in ("converged", "line_search_failed")
 
+    def structure_label(self) -> str:
+        """" (load-share off-going input)" for a non-default structure, else "" (titles)."""
+        og = (self.model_options or {}).get("offgoing", "capacity")
+        return "" if og == "capacity" else f" ({og.replace('_', '-')} off-going input)"
+
     def theta_vector(self) -> np.ndarray:
         return np.array([self.theta[k] for k in self.param_names])
 
