@@ -15,8 +15,8 @@ variations (seed 99; training variations use seed 7 / the fits seed 11) for
   partly on the first 10 of these seed-99 variations, is in docs/control_results.md);
   three draws of the designs (k = 0-3, 4-7, 8-11), all printed,
 * ``model-DoE load-share``: the same on models with the load-share off-going input
-  (``Combined(offgoing="load_share")``) and ``TRANSFER_OPTIONS_LOAD_SHARE`` (the driver's
-  engine setpoint, chosen on seed 55),
+  (``Combined(**combined_options("load_share"))``, a 1 bar spring) and
+  ``TRANSFER_OPTIONS_LOAD_SHARE`` (the driver's engine setpoint, chosen on seed 55),
 * ``plant-robust``: ``ControlOptions.plant_robust = True`` (the demo's choice): the phase-structured
   feedforward tuned on the mean cost over 6 plant variations from the better of the
   model-derived and the pre-tuned start.

@@ -2,7 +2,9 @@
 
 Model: eq. (11) (:class:`shiftlab.models.ShiftControl`): engine torque is the state q7,
 its rate φ1 = dῩf/dt and the on-coming clutch torque φ2 = Ῡc1 are the controls, the
-off-going clutch torque ψ = Ῡc0 is exogenous (taken from a measured shift).
+off-going clutch torque ψ = Ῡc0 is exogenous (taken from a measured shift; under the
+load-share structure it is the off-going *capacity*, and the torque the clutch transmits
+follows the controls, see :class:`shiftlab.models.Combined`).
 
 Cost: eq. (12), J = ½∫(h(q) − s)ᵀQ(h(q) − s)dt on the outputs h = (Ῡp, Ῡf, N̄p/N̄f,
 Ῡf/Ῡp, η) with setpoints s (constant by default, time-varying allowed; (K, 5)), plus
@@ -262,11 +264,13 @@ class ControlOptions:
       smoothness term (the request path lags 50 ms; a rough profile cannot be delivered).
     * ``jerk_weight`` (0: off): ½ρ∫ṙ² dt with ṙ = (Ῡp − z)/τ, z' = ṙ, the propshaft
       torque's rate through a first-order filter of time constant ``jerk_filter_s`` (16
-      ms: the 10 Hz of the jerk metric) — the vehicle jerk is that rate times the final
-      drive over the wheel radius and the vehicle's inertia.  An extra state of eq. (11)
+      ms, a causal first-order stand-in for the jerk metric's zero-phase 10 Hz Butterworth
+      on vehicle speed) — the vehicle jerk is about that rate times the final drive over
+      the wheel radius and the vehicle mass.  An extra state of eq. (11)
       (:class:`ShiftControl`, ``jerk_tau``) and an extra cost row, so the gradient still
-      comes from the one adjoint solve.  Useful on a model that reproduces the
-      torque-phase kink (``offgoing = "load_share"``).
+      comes from the one adjoint solve.  Measured: it did not lower the plant's peak jerk
+      (on load-share models ρ 0.03 / 0.1 / 0.3: −9 / +3 / +49 %, without it −10 %;
+      docs/control_results.md).
     * ``plant_robust = True`` (off by default; ``shiftlab demo`` turns it on): the robust
       option over *plant variations* of shiftlab's truth plant — a simulation of one car,
       so it is only meaningful where that plant stands for the vehicle:

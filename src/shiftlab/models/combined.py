@@ -47,7 +47,8 @@ class Combined(Model):
     * ``"load_share"``: the torque the off-going clutch *transmits*,
       min(c(Ῡc0), max(Ῡf − c(Ῡc1), 0)) with c(x) = max(x − ``return_spring``, 0) (a
       clutch carries torque only above its return-spring pressure; ``return_spring`` =
-      p_rs·gain/T_scale, normalized).  While it is locked (before and through the torque
+      p_rs·gain/T_scale, normalized; None: 1 bar at the default 45 N·m/bar and 500 N·m,
+      as :func:`combined_options`).  While it is locked (before and through the torque
       phase) a clutch carries the load, not its capacity: the turbine torque, taken here
       as the engine torque (converter near coupling, inertia neglected), less what the
       on-coming clutch already carries; it lets go (transmits at most its capacity) when
@@ -72,9 +73,11 @@ class Combined(Model):
     # converter mode is no longer held by measured inputs (see IdentificationProblem)
     stability_default = "all"
 
-    def __init__(self, offgoing: str = "capacity", return_spring: float = 0.0):
+    def __init__(self, offgoing: str = "capacity", return_spring: float | None = None):
         from shiftlab.errors import ModelError
 
+        if return_spring is None:  # 1 bar at the default scales, as combined_options
+            return_spring = combined_options(offgoing)["return_spring"]
         if offgoing not in OFFGOING_INPUTS:
             raise ModelError(f"Combined: `offgoing` must be one of {', '.join(OFFGOING_INPUTS)},"
                              f" got {offgoing!r}")

@@ -2,9 +2,11 @@
 
 Engine torque becomes a state (q7 = Ῡf) driven by its rate (a control), the on-coming
 clutch torque Ῡc1 is the other control, and the off-going clutch torque Ῡc0 is
-exogenous.  The paper also lists N̄p/N̄f, Ῡf/Ῡp and η as "states"; they are algebraic
-functions of the seven dynamic states, so here they are :meth:`ShiftControl.outputs`
-(an optional eighth state, the propshaft torque low-passed, serves a jerk cost).
+exogenous (its capacity, under Combined's load-share structure: the torque it transmits
+then follows the controls).  The paper also lists N̄p/N̄f, Ῡf/Ῡp and η as "states";
+they are algebraic functions of the seven dynamic states, so here they are
+:meth:`ShiftControl.outputs` (an optional eighth state, the propshaft torque low-passed,
+serves a jerk cost).
 η = N̄pῩp/(N̄fῩf) (the paper's printed denominator repeats N̄p: a typo).
 """
 
