@@ -15,7 +15,6 @@ JSON (``control.json``) + CSV (``control.csv``).
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -230,15 +229,14 @@ class ControlResult:
 
     def save(self, folder) -> tuple[Path, Path]:
         """Write ``control.json`` and ``control.csv`` into ``folder``."""
-        from shiftlab.atomic import write_json_atomic
+        from shiftlab.atomic import replace_atomic, write_json_atomic
 
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         pj = write_json_atomic(folder / "control.json", self.to_dict())
-        pc = folder / "control.csv"
-        tmp = folder / ".control.csv.tmp"  # never half-written: temp file, then rename
-        self.to_frame().to_csv(tmp, index=False, float_format="%.9g")
-        os.replace(tmp, pc)
+        frame = self.to_frame()
+        pc = replace_atomic(folder / "control.csv",
+                            lambda f: frame.to_csv(f, index=False, float_format="%.9g"), "w")
         return pj, pc
 
     @classmethod

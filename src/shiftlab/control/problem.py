@@ -46,6 +46,7 @@ from shiftlab.data import Experiment, Scales
 from shiftlab.device import jit_arg, to_device
 from shiftlab.errors import ConfigError, DataError, ModelError
 from shiftlab.models import Combined, ShiftControl
+from shiftlab.models.shift_control import propshaft_torque_rate
 
 OUTPUT_NAMES = ShiftControl.output_names
 CONTROL_NAMES = ShiftControl.control_names  # ("engine_torque_rate", "oncoming_clutch")
@@ -87,7 +88,7 @@ class ControlOutputs:
         under = jnp.maximum(self.yf_min * f - yf, 0.0)
         rows = [h, over[..., None], under[..., None]]
         if self.jerk_tau > 0:
-            rows.append(((q[..., 5] - q[..., 7]) / self.jerk_tau)[..., None])
+            rows.append(propshaft_torque_rate(q, self.jerk_tau)[..., None])
         return jnp.concatenate(rows, axis=-1)
 
 
@@ -128,13 +129,11 @@ def model_options(fit) -> dict:
     QuickFit; {} for a bare θ or an older file: Combined's defaults)."""
     if isinstance(fit, dict):
         d = fit.get("model_options")
-    else:
+    else:  # a FitResult-like object, or a model (itself, or as its ``model``)
         d = getattr(fit, "model_options", None)
-        m = getattr(fit, "_combined", None) or getattr(fit, "model", None)  # a model itself
-        if d is None and isinstance(fit, (Combined, ShiftControl)):
-            m = fit._combined if isinstance(fit, ShiftControl) else fit
-        if d is None and isinstance(m, Combined):
-            d = m.options()
+        for m in (fit, getattr(fit, "model", None)):
+            if d is None and isinstance(m, (Combined, ShiftControl)):
+                d = m.options()
     if d is None:
         return {}
     if not isinstance(d, dict) or set(d) - {"offgoing", "return_spring"}:
@@ -409,14 +408,14 @@ class ShiftControlProblem:
                                 "time grid relative to the shift command")
         #: Combined's structural options the fit was identified with ({} = defaults)
         self.model_options = model_options(fit)
-        self.jerk_tau = opt.jerk_filter_s if opt.jerk_weight > 0 else 0.0
+        jerk_tau = opt.jerk_filter_s if opt.jerk_weight > 0 else 0.0
         h = float(np.max(np.diff(self.t)))
-        if self.jerk_tau and h > 2.0 * self.jerk_tau:  # RK4 on z' = (Ῡp − z)/τ: h/τ < 2.8
-            raise ConfigError(f"jerk_filter_s = {self.jerk_tau:g} s is too short for the "
+        if jerk_tau and h > 2.0 * jerk_tau:  # RK4 on z' = (Ῡp − z)/τ: h/τ < 2.8
+            raise ConfigError(f"jerk_filter_s = {jerk_tau:g} s is too short for the "
                               f"{h:g} s grid of {e0.name} (the filter's RK4 step is unstable "
                               f"beyond h/τ ≈ 2.8); use jerk_filter_s >= {h / 2:g} s or "
                               "resample the shift finer")
-        self.model = ShiftControl(self.theta, jerk_tau=self.jerk_tau, **self.model_options)
+        self.model = ShiftControl(self.theta, jerk_tau=jerk_tau, **self.model_options)
         sc = self.scales
         self.measured_inputs = np.stack([s.signals(["engine_torque", "oncoming_clutch",
                                                     "offgoing_clutch"], sc) for s in shifts])
@@ -458,6 +457,11 @@ class ShiftControlProblem:
             s_full, (len(shifts), K, 5 + n_extra)).copy(), output=out_map, Q=self.Q,
             adjoint=adjoint or DiscreteAdjoint())
         self._jit_outputs = jax.jit(ShiftControl().outputs)
+
+    @property
+    def jerk_tau(self) -> float:
+        """The control model's jerk-filter time constant [s] (0: no jerk term)."""
+        return self.model.jerk_tau
 
     # --- setpoints ---------------------------------------------------------------------
     def _setpoints(self, setpoints):
@@ -688,7 +692,7 @@ class RobustControlProblem:
                    for a, b in zip(p.knots, p0.knots, strict=True)):
                 raise ConfigError("robust members need identical knots; set "
                                   "`clutch_window_start_s` and `knot_spacing_s` explicitly")
-            if p.jerk_tau != p0.jerk_tau or p.Q.shape != p0.Q.shape:
+            if p.jerk_tau != p0.jerk_tau:
                 raise ConfigError(f"robust member {k} has another jerk term (jerk_weight / "
                                   "jerk_filter_s) than member 1; give every member the same "
                                   "control options")

@@ -452,15 +452,8 @@ class IdentificationProblem:
         base = self.base_model
         E, K = self.y.shape[:2]
         ks = np.unique(np.linspace(0, K - 1, min(self.stability_points, K)).round().astype(int))
-        bi = [i for i in self.unmeas_idx if i not in self.gain_idx]
-        q = np.zeros((E, ks.size, base.n_states))
-        q[..., self.meas_idx] = self.y_smooth[:, ks, :]
-        names = base.state_names
-        for i in bi:
-            stem = names[i].rsplit("_", 1)[0]
-            if stem in names and names.index(stem) in self.meas_idx:
-                q[..., i] = q[..., names.index(stem)]
-        q = q.reshape(-1, base.n_states)
+        ys = self.y_smooth[:, ks, :]
+        q = _rule_start(base, ys.reshape(-1, ys.shape[-1]), self.meas_idx, self.rule_idx)
         u = self.u[:, ks, :].reshape(-1, self.u.shape[-1])
         blocks = linear_blocks(base, q, u) if mode == "linear" else None
         if blocks == []:

@@ -30,9 +30,12 @@ def combined_options(offgoing: str = "capacity", return_spring_bar: float = 1.0,
     torque scale (:class:`shiftlab.data.Scales`, default 45 N·m/bar, 500 N·m)."""
     if offgoing != "load_share":
         return {"offgoing": offgoing, "return_spring": 0.0}
-    gain = 45.0 if scales is None else scales.clutch_gain_Nm_per_bar
-    torque = 500.0 if scales is None else scales.torque_Nm
-    return {"offgoing": offgoing, "return_spring": float(return_spring_bar) * gain / torque}
+    if scales is None:
+        from shiftlab.data import Scales
+
+        scales = Scales()
+    return {"offgoing": offgoing, "return_spring": float(return_spring_bar)
+            * scales.clutch_gain_Nm_per_bar / scales.torque_Nm}
 
 
 class Combined(Model):

@@ -22,6 +22,12 @@ from shiftlab.models.combined import Combined
 _DEN_EPS = 1e-6
 
 
+def propshaft_torque_rate(q, jerk_tau: float):
+    """(Ῡp − z)/τ [1/s (T/T_scale)] from states q (..., 8): dῩp/dt through the jerk filter
+    of time constant ``jerk_tau`` [s] (:class:`ShiftControl`)."""
+    return (q[..., 5] - q[..., 7]) / jerk_tau
+
+
 def _safe_div(a, b):
     return a / jnp.where(jnp.abs(b) > _DEN_EPS, b, _DEN_EPS)
 
@@ -64,8 +70,12 @@ class ShiftControl(Model):
         return (self.jerk_tau, *self._combined._static_key())
 
     def propshaft_torque_rate(self, q):
-        """(Ῡp − z)/τ [1/s (T/T_scale)] from states q (..., 8): dῩp/dt through the filter."""
-        return (q[..., 5] - q[..., 7]) / self.jerk_tau
+        """:func:`propshaft_torque_rate` with this model's filter."""
+        return propshaft_torque_rate(q, self.jerk_tau)
+
+    def options(self) -> dict:
+        """The structural options of its Combined part (:meth:`Combined.options`)."""
+        return self._combined.options()
 
     def rhs(self, q, theta, u):
         yf_rate, yc1, yc0 = jnp.unstack(u)
