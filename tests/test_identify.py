@@ -445,6 +445,110 @@ def test_torque_path_refit_shares_the_outer_fits_programs(monkeypatch):
     assert lowered.count("jit(res_and_jac)") == 1, lowered
 
 
+def test_pre_window_gains_train_as_validation_calibrates_and_are_differentiated():
+    """nuisance_fit="pre_window": training sets each shift's gain by the validation's
+    pre-command-window calibration at every θ (a converged minimizer of the window's
+    cost), chained through the rule's hidden start torques; the cost's gradient and the
+    residual Jacobian include ∂g/∂θ (central differences), and a training shift
+    validated scores exactly its training fit."""
+    from shiftlab import plant
+    from shiftlab.adjoint import central_difference, rel_error
+    from shiftlab.errors import ConfigError
+    from shiftlab.identify import validation
+    from shiftlab.identify.fit import Variables
+    from shiftlab.models import Combined
+
+    shifts = plant.ensemble(3, seed=0)
+    m = Combined()
+    prob = IdentificationProblem(m, shifts, nuisance_fit="pre_window", stability="none")
+    gi = prob.gain_idx
+    assert prob.follow_idx == prob.rule_idx + gi and not prob.q0_mask.any()
+    th = m.nominal_theta() * (1 + 0.05 * np.random.default_rng(3).standard_normal(38))
+    q0 = prob.initial_states(th)
+    vals, d = prob.followed_states(th, q0)
+    g = vals[:, -1]
+    assert np.ptp(g) > 0.01  # the gains differ between shifts
+    # each gain minimizes its window's cost: ½‖√(hQ)(ŷ − y)‖² over t < 0 + the prior
+    K = int(np.sum(prob.t < 0))
+    sw = np.sqrt(np.diag(prob.Q) * np.median(np.diff(prob.t)))
+    c = prob.nuisance_weight / 3 / prob.nuisance_sigma ** 2
+    q = q0.copy()
+    q[:, prob.rule_idx] = vals[:, :2]
+
+    def window_cost(e, eta):
+        qq = q.copy()
+        qq[e, gi] = np.exp(eta)
+        yh = prob.predict(th, qq)[e, :K][:, prob.meas_idx]
+        return 0.5 * np.sum(((yh - prob.y[e, :K]) * sw) ** 2) + 0.5 * c * eta ** 2
+
+    for e in range(3):
+        eta = np.log(g[e])
+        f0, fp, fm = (window_cost(e, eta + s) for s in (0.0, 1e-4, -1e-4))
+        assert f0 <= min(fp, fm) and abs(fp - fm) / 2e-4 <= 1e-6 * (fp + fm - 2 * f0) / 1e-8
+
+    def followed(t):
+        return prob.followed_states(t, q0)[0]
+
+    for k in (8, 20, 30):  # θ9 (engine torque), θ21, θ31 (torque path, via the rule)
+        e = np.eye(38)[k] * 1e-6 * abs(th[k])
+        fd = (followed(th + e) - followed(th - e)) / (2 * e[k])
+        np.testing.assert_allclose(d[:, :, k], fd, rtol=1e-5, atol=1e-9)
+    v = Variables(prob, th, q0, prob.cost())
+    assert v.size == int(prob.free.sum())  # neither gains nor start torques are variables
+    z = v.pack(th, q0)
+    f, grad = v.fun_grad(z)
+    idx = [8, 20, 30]
+    fd = central_difference(lambda dz: v.fun(z + np.eye(z.size)[idx].T @ dz),
+                            np.zeros(len(idx)), rel_step=1e-6)
+    assert rel_error(grad[idx], fd) <= 1e-6
+    r0, Jr = v.residuals(z)
+    assert rel_error(Jr.T @ r0, grad) <= 1e-8
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = fit(prob, theta0=th, optimizer=GaussNewton(max_iter=3), covariance=False)
+    th_hat = res.theta_vector()
+    val = validation(prob, th_hat, shifts)
+    np.testing.assert_allclose(val["q0"], res.q0_array, rtol=1e-12, atol=1e-14)
+    for e in shifts:
+        for ch, mtr in val["metrics"][e.name].items():
+            assert mtr["fit"] == pytest.approx(res.fit["train"][e.name][ch], abs=1e-9)
+    with pytest.raises(ConfigError, match=r"needs `estimate_q0 = \"rule\"` \(got \"none\"\)"):
+        IdentificationProblem(m, shifts, nuisance_fit="pre_window", estimate_q0="none")
+    with pytest.raises(ConfigError, match=r"\"auto\" resolves to \"unmeasured\" for one"):
+        IdentificationProblem(m, shifts[:1], nuisance="engine_torque",
+                              nuisance_fit="pre_window")
+    with pytest.raises(ConfigError, match="`nuisance_fit` must be one of joint, pre_window"):
+        IdentificationProblem(m, shifts, nuisance_fit="window")
+    late = [Experiment(e.time + 1.0, e.channels, e.metadata, e.name) for e in shifts]
+    with pytest.raises(ConfigError, match=r"these shifts have 0 \(their time starts at 0\.7 s\)"):
+        fit(IdentificationProblem(m, late, nuisance_fit="pre_window"), covariance=False,
+            optimizer=GaussNewton(max_iter=1))
+    vl = validation(prob, th_hat, late[:1])  # a held-out shift without a window: g = 1
+    assert vl["gains"][0, 0] == 1.0 and "too short" in vl["calibration"][0]["note"]
+    with pytest.warns(UserWarning, match="no per-shift gains"):
+        IdentificationProblem(m, shifts[:1], nuisance_fit="pre_window")
+
+
+def test_pre_window_gradient_of_the_converter_fit_from_its_start():
+    """The converter's knife-edge fit (Fig. 2): the calibration converges there too, so
+    the gradient through it matches central differences of the cost at the
+    equation-error start."""
+    from shiftlab import plant
+    from shiftlab.adjoint import central_difference, rel_error
+    from shiftlab.identify import start_point
+    from shiftlab.identify.fit import Variables
+
+    prob = IdentificationProblem(TorqueConverter(), plant.ensemble(4, seed=0),
+                                 nuisance_fit="pre_window")
+    th, _ = start_point(prob, via_residuals=True)
+    q0 = prob.initial_states(th)
+    v = Variables(prob, th, q0, prob.cost())
+    z = v.pack(th, q0)
+    _, grad = v.fun_grad(z)
+    fd = central_difference(v.fun, z, rel_step=1e-6)
+    assert rel_error(grad, fd) <= 1e-6
+
+
 def test_identify_files_names_both_files_of_one_name(tmp_path):
     from shiftlab import plant
     from shiftlab.data import write_experiment
@@ -507,3 +611,68 @@ def test_rule_start_trains_as_validation_starts_and_is_differentiated():
     np.testing.assert_allclose(res.train_states,
                                prob.predict(th_hat, prob.initial_states(th_hat)),
                                rtol=1e-10, atol=1e-12)
+
+
+def test_cli_nuisance_fit_pre_window(tmp_path):
+    """``shiftlab identify --nuisance-fit pre_window``: result.json says how the gains
+    were set; a bad value is a clear error; the default leaves identify checkpoints'
+    fingerprint as it was before the option."""
+    import dataclasses
+
+    from shiftlab import plant
+    from shiftlab.data import write_experiment
+    from shiftlab.errors import ConfigError
+    from shiftlab.identify.api import LATER_OPTIONS
+    from shiftlab.identify.options import IdentifyOptions
+    from test_cli_e2e import run
+
+    files = [write_experiment(e, tmp_path / f"{e.name}.csv")
+             for e in plant.ensemble(3, seed=4)]
+    out = tmp_path / "fit"
+    run("identify", "--train", *files[:2], "--validate", files[2], "--out", out,
+        "--nuisance-fit", "pre_window", "--max-iter", 5, "--json")
+    res = json.loads((out / "result.json").read_text())
+    assert res["nuisance"]["fit"] == "pre_window"
+    assert res["nuisance"]["protocol"].startswith("training and validation alike")
+    assert set(res["fit"]["train"]) == {"shift_000.csv", "shift_001.csv"}
+    bad = run("identify", "--train", *files[:2], "--out", tmp_path / "bad",
+              "--nuisance-fit", "window", ok=False)
+    assert bad.exit_code != 0 and "Traceback" not in bad.output
+    assert "nuisance_fit" in bad.output and "pre_window" in bad.output
+    with pytest.raises(ConfigError, match="nuisance_fit"):
+        IdentifyOptions(nuisance_fit="both")
+    assert dataclasses.asdict(IdentifyOptions())["nuisance_fit"] == LATER_OPTIONS[
+        "nuisance_fit"]
+
+
+def test_training_shifts_are_validated_as_held_out_ones():
+    """With per-shift estimates (the joint gains), result.fit has "train_validated": the
+    training shifts scored as a new shift would be; a large gap to "train" is warned."""
+    from shiftlab import plant
+    from shiftlab.identify.fit import _warn_train_validated
+
+    shifts = plant.ensemble(3, seed=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = fit(IdentificationProblem(TorqueConverter(), shifts),
+                optimizer=GaussNewton(max_iter=5), covariance=False)
+        rp = fit(IdentificationProblem(TorqueConverter(), shifts, nuisance_fit="pre_window"),
+                 optimizer=GaussNewton(max_iter=2), covariance=False)
+    assert set(r.fit["train_validated"]) == set(r.fit["train"])
+    assert "train_validated" not in rp.fit  # nothing estimated per shift: train is it
+    prob = IdentificationProblem(TorqueConverter(), shifts)
+    ch = prob.measured[0]
+    m = {"train": {"a": {ch: {"fit": 90.0}}, "b": {ch: {"fit": 88.0}}},
+         "train_validated": {"a": {ch: {"fit": 70.0}}, "b": {ch: {"fit": -50.0}}}}
+    for c in prob.measured[1:]:  # the other channel generalizes
+        for split in m:
+            m[split]["a"][c] = m[split]["b"][c] = {"fit": 80.0}
+    warn = []
+    _warn_train_validated(m, prob, warn)
+    assert len(warn) == 1 and f"{ch} 10.0 % (median) against 89.0 %" in warn[0]
+    assert "estimated gains" in warn[0] and 'nuisance_fit = "pre_window"' in warn[0]
+    assert "estimate_q0" not in warn[0]  # its start values are not estimated
+    m["train_validated"] = m["train"]
+    warn = []
+    _warn_train_validated(m, prob, warn)
+    assert warn == []

@@ -25,6 +25,11 @@ def identify(
                                  help="combined: the off-going clutch input, capacity "
                                       "(pressure x gain, the paper's) or load_share (the "
                                       "torque it transmits)"),
+    nuisance_fit: str = typer.Option(None, "--nuisance-fit",
+                                     help="how training sets the per-shift engine-torque "
+                                          "gains: joint (estimated with θ) or pre_window "
+                                          "(calibrated on each shift's pre-command window, "
+                                          "as validation does)"),
     force: bool = typer.Option(False, "--force", help="overwrite an existing result"),
     resume: Path = typer.Option(None, "--resume",
                                 help="continue the interrupted run whose --out was DIR "
@@ -56,6 +61,8 @@ def identify(
         over["max_iter"] = max_iter
     if offgoing is not None:
         over["offgoing"] = offgoing
+    if nuisance_fit is not None:
+        over["nuisance_fit"] = nuisance_fit
     if profile and not opts.profile_ci:  # a config's name list stays as it is
         over["profile_ci"] = True
     opts = IdentifyOptions(**{**dataclasses.asdict(opts), **over})

@@ -28,6 +28,11 @@ def build_model(name: str, model_options: dict | None = None):
     return Combined(**(model_options or {})) if name == "combined" else models[name]()
 
 
+#: options added after identify checkpoints existed, with their defaults: left out of the
+#: fingerprint at their default, so a checkpoint written before them still resumes
+LATER_OPTIONS = {"offgoing": "capacity", "nuisance_fit": "joint"}
+
+
 def identify_experiments(train, validate=(), options: IdentifyOptions | None = None,
                          callback=None, theta0=None, checkpoint=None,
                          resume=None, backend=None) -> FitResult:
@@ -44,7 +49,8 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
         Q="auto" if o.weighting == "variance" else 1.0, weights=o.weights, R0=o.R0,
         Rbar=o.Rbar, fixed=o.fixed or None, bounds=bounds, estimate_q0=o.estimate_q0,
         substeps=o.substeps, savgol_window=o.savgol_window, nuisance=o.nuisance,
-        nuisance_weight=o.nuisance_weight, input_delay_s=o.input_delay_s or None,
+        nuisance_weight=o.nuisance_weight, nuisance_fit=o.nuisance_fit,
+        input_delay_s=o.input_delay_s or None,
         stability=o.stability, stability_weight=o.stability_weight,
         stability_margin=o.stability_margin, torque_path=o.torque_path, backend=backend)
     from shiftlab.data.validate import check_excitation
@@ -119,8 +125,11 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
         from shiftlab.checkpoint import Checkpoint, fingerprint
 
         o = dataclasses.asdict(options or IdentifyOptions())
-        if o["offgoing"] == "capacity":  # the paper's structure: as before the option (a
-            del o["offgoing"], o["return_spring_bar"]  # checkpoint from then resumes)
+        for k, default in LATER_OPTIONS.items():  # at their default: as before the option
+            if o[k] == default:  # existed (a checkpoint from then resumes)
+                del o[k]
+        if "offgoing" not in o:  # the spring is ignored with the capacity input
+            del o["return_spring_bar"]
         o.pop("max_iter")  # resuming with a higher limit is fine
         o.pop("profile_ci")  # computed after the fit: does not change it
         fp = fingerprint("identify", train, o)

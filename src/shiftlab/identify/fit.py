@@ -53,9 +53,12 @@ class Variables:
         self._Lq = psd_factor(d.Q)
         self._Lbar = psd_factor(d.Rbar) if np.any(np.asarray(d.Rbar)) else None
         self._L0 = psd_factor(d.R0) if np.any(np.asarray(d.R0)) else None
-        #: estimate_q0="rule": the unmeasured q0 follow the first-sample rule at θ
-        self.rule = problem.estimate_q0 == "rule" and bool(problem.rule_idx)
-        self._rule_at = None  # (θ, q_u, ∂q_u/∂θ) of the last θ
+        #: q0 entries set from θ (estimate_q0="rule": the unmeasured ones by the
+        #: first-sample rule; nuisance_fit="pre_window": the gains)
+        self.follow_idx = problem.follow_idx
+        problem.check_pre_window()
+        self.follows = bool(self.follow_idx)
+        self._followed_at = None  # (θ, values, ∂/∂θ) of the last θ
 
     def prior(self, q0):
         """(½·c·Σ (log g)², d/d zq) of the gain prior (zeros without nuisance)."""
@@ -68,6 +71,21 @@ class Variables:
         lg = np.log(g)
         gz[self._gpos] = self._gc * lg / g * Q0_SCALE
         return 0.5 * self._gc * float(lg @ lg), gz
+
+    def followed_gain_prior(self, theta, q0):
+        """The same prior on gains that follow θ (nuisance_fit="pre_window"): (residual
+        rows √c·log g (E·n_g,), their Jacobian wrt θ (E·n_g, p)); empty without them.
+        It anchors the gains' geometric mean at 1, as in the joint fit (the pre-window
+        calibration alone leaves the engine-torque scale of θ nearly free to trade
+        against every gain at once)."""
+        p = self.problem
+        if not p.gains_follow:
+            return np.zeros(0), np.zeros((0, p.model.n_params))
+        ng = len(p.gain_idx)
+        g = np.asarray(q0, float)[:, p.gain_idx].reshape(-1)
+        dg = self.followed(theta)[1][:, -ng:, :].reshape(g.size, -1)
+        sc = np.sqrt(self._gc)
+        return sc * np.log(np.maximum(g, 1e-300)), (sc / g)[:, None] * dg
 
     @property
     def size(self) -> int:
@@ -84,16 +102,16 @@ class Variables:
         th[self.fi] = z[: self.fi.size] * self.s_theta[self.fi]
         q0 = self.q0s.copy()
         q0[self.qmask] += Q0_SCALE * z[self.fi.size:]
-        if self.rule:
-            q0[:, self.problem.rule_idx] = self.rule_states(th)[0]
+        if self.follows:
+            q0[:, self.follow_idx] = self.followed(th)[0]
         return th, q0
 
-    def rule_states(self, theta):
-        """:meth:`IdentificationProblem.rule_states` at θ (the last θ's are kept)."""
-        last = self._rule_at
+    def followed(self, theta):
+        """:meth:`IdentificationProblem.followed_states` at θ (the last θ's are kept)."""
+        last = self._followed_at
         if last is None or not np.array_equal(last[0], theta):
-            last = self._rule_at = (np.array(theta, float),
-                                    *self.problem.rule_states(theta))
+            last = self._followed_at = (np.array(theta, float),
+                                    *self.problem.followed_states(theta, self.q0s))
         return last[1], last[2]
 
     def bounds(self):
@@ -113,17 +131,21 @@ class Variables:
             return last[1]
         th, q0 = self.unpack(z)
         s = self.stability.value(th) if self.stability is not None else 0.0
-        f = self.cost.value(th, q0) + self.prior(q0)[0] + s
+        rg = self.followed_gain_prior(th, q0)[0]
+        f = self.cost.value(th, q0) + self.prior(q0)[0] + s + 0.5 * float(rg @ rg)
         self._last_fun = (z.copy(), f)
         return f
 
     def fun_grad(self, z):
         th, q0 = self.unpack(z)
         J, gt, gq = self.cost.value_and_grad(th, q0)
-        if self.rule:  # q_u(θ): the chain rule through the first-sample rule
+        if self.follows:  # q0 entries set from θ: the chain rule through them
             gt = np.asarray(gt) + np.einsum(
-                "er,erp->p", np.asarray(gq)[:, self.problem.rule_idx], self.rule_states(th)[1])
+                "er,erp->p", np.asarray(gq)[:, self.follow_idx], self.followed(th)[1])
         Jp, gp = self.prior(q0)
+        rg, Jg = self.followed_gain_prior(th, q0)
+        if rg.size:
+            Jp, gt = Jp + 0.5 * float(rg @ rg), np.asarray(gt) + Jg.T @ rg
         if self.stability is not None:
             Js, gs = self.stability.value_and_grad(th)
             J, gt = J + Js, np.asarray(gt) + gs
@@ -181,8 +203,8 @@ class Variables:
         p = self.problem
         th, q0 = self.unpack(z)
         states, valid, jt, jq = sensitivities(p, th, q0)
-        if self.rule:
-            jt = p.chain_q0(jt, jq, self.rule_states(th)[1])
+        if self.follows:
+            jt = p.chain_q0(jt, jq, self.followed(th)[1])
         yhat = states[..., p.meas_idx]
         sw = np.sqrt(np.asarray(self.cost.data.w))[None, :, None]  # (1, K, 1)
         Lq = self._Lq  # Q = Lq Lqᵀ: rows √w_k Lqᵀ(ŷ_k − y_k)
@@ -204,6 +226,12 @@ class Variables:
             rows_r.append(sc * lg)
             Jg = np.zeros((g.size, Jr.shape[1]))
             Jg[np.arange(g.size), self.fi.size + self._gpos] = sc / g * Q0_SCALE
+            rows_J.append(Jg)
+        rg, Jgt = self.followed_gain_prior(th, q0)
+        if rg.size:
+            rows_r.append(rg)
+            Jg = np.zeros((rg.size, Jr.shape[1]))
+            Jg[:, : self.fi.size] = Jgt[:, self.fi] * self.s_theta[self.fi]
             rows_J.append(Jg)
         if self.stability is not None:
             rs, Js = self.stability.residuals(th)
@@ -299,10 +327,11 @@ def _objective(problem: IdentificationProblem, theta, via_residuals: bool) -> fl
     """J + gain prior + stability penalty at θ with first-sample q0 (θ̄, R̄ as
     ``problem.cost()``); inf outside the valid region."""
     q0 = problem.initial_states(theta)
-    if not via_residuals:
+    if not via_residuals and not problem.gains_follow:
         return problem.objective(theta, q0)
-    v = Variables(problem, theta, q0, problem.cost())
-    return v.residual_fun(v.pack(theta, q0))
+    v = Variables(problem, theta, q0, problem.cost())  # gains that follow θ: its own
+    z = v.pack(theta, q0)
+    return v.residual_fun(z) if via_residuals else v.fun(z)
 
 
 def _model_options(model) -> dict:
@@ -314,7 +343,8 @@ def _model_options(model) -> dict:
 
 def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
         init: str = "equation-error", validate=(), callback=None, covariance: bool = True,
-        polish: bool = False, options: dict | None = None) -> FitResult:
+        polish: bool = False, options: dict | None = None,
+        train_validated: bool = True) -> FitResult:
     """Identify θ (and every shift's q0) of ``problem``.
 
     theta0: start θ (default: equation-error fit; ``init="nominal"`` uses the model's
@@ -322,6 +352,9 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
     the CLI default to, Gauss-Newton/LM, chosen by measurement).  validate:
     held-out Experiments simulated from their first samples.  callback(it, J, |g|) is
     called once per iteration.  polish: finish with a few Gauss-Newton steps.
+    train_validated: with two or more shifts and per-shift estimates, also validate the
+    training shifts as held-out ones (``fit["train_validated"]``; a warning when that is
+    more than 10 points below the training fit); False skips it (internal refits).
     """
     validate = list(validate or ())
     _check_unique_names(problem.experiments, validate)
@@ -345,11 +378,14 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
         th0, q0, problem, init_info = _canonical_start(problem, th0, q0, init_info)
     timings["init_s"] = time.perf_counter() - t0
     q0s = problem.initial_states(th0) if q0 is None else np.asarray(q0, float)
-    if q0 is not None and problem.estimate_q0 == "rule" and problem.rule_idx:
-        warnings.warn("estimate_q0='rule': the unmeasured states of the given q0 are "
-                      "replaced by the first-sample rule at every θ; pass "
-                      "estimate_q0='unmeasured' to start from (and estimate) them",
-                      stacklevel=2)
+    if q0 is not None and problem.follow_idx:
+        what = [w for w, on in (
+            ("its unmeasured states by the first-sample rule", bool(problem.rule_idx)),
+            ("its gains by the pre-window calibration", problem.gains_follow)) if on]
+        how = ("nuisance_fit='joint' and estimate_q0='unmeasured'" if problem.gains_follow
+               else "estimate_q0='unmeasured'")
+        warnings.warn(f"the given q0 is replaced at every θ ({' and '.join(what)}); pass "
+                      f"{how} to start from (and estimate) them", stacklevel=2)
     ref = problem.theta_ref if problem.theta_ref is not None else th0
     Rbar = problem.Rbar
     if np.ndim(Rbar) == 0:
@@ -402,6 +438,13 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
             metrics["validate_plain"] = vres["metrics_plain"]
         vstates, vq0 = vres["states"], vres["q0"]
         vnames = [e.name for e in validate]
+        for name, info in zip(vnames, vres.get("calibration", ()), strict=False):
+            if "note" in info:
+                warn.append(f"validation shift {name}: engine-torque gain calibration: "
+                            f"{info['note']}")
+    if train_validated and problem.n_experiments >= 2 and problem.q0_mask.any():
+        metrics["train_validated"] = validation(problem, theta, problem.experiments)["metrics"]
+        _warn_train_validated(metrics, problem, warn)
     timings["validate_s"] = time.perf_counter() - t0
     # --- uncertainty
     ci, std, poor, noise, cov, corr = {}, {}, [], {}, None, None
@@ -502,6 +545,34 @@ def _stability_info(problem, theta, warn: list) -> dict:
     return info
 
 
+#: warn when the training shifts, validated as held-out ones, fit this many points (NRMSE
+#: %, median over the shifts) worse than with their estimated start values and gains
+TRAIN_VALIDATED_GAP = 10.0
+
+
+def _warn_train_validated(metrics, problem, warn) -> None:
+    """Warn when the fit leans on per-shift estimates that a new shift will not get."""
+    def med(split, c):
+        return float(np.median([d[c]["fit"] for d in metrics[split].values()]))
+
+    worse = [(c, med("train", c), med("train_validated", c)) for c in problem.measured]
+    worse = [w for w in worse if not w[2] >= w[1] - TRAIN_VALIDATED_GAP]
+    if not worse:
+        return
+    gains = bool(problem.nuisance) and not problem.gains_follow
+    starts = problem.estimate_q0 in ("unmeasured", "all")
+    what = " and ".join(w for w, on in (("start values", starts), ("gains", gains)) if on)
+    tips = ([] if not gains else ['nuisance_fit = "pre_window"']) + (
+        [] if not starts else ['estimate_q0 = "rule" (for shifts that start quasi-steady)'])
+    warn.append(
+        "the training shifts, validated as held-out ones (first-sample start"
+        + (", gain calibrated on the pre-command window" if problem.nuisance else "")
+        + "), fit " + ", ".join(f"{c} {v:.1f} % (median) against {t:.1f} %"
+                                for c, t, v in worse)
+        + f" with their estimated {what}: the fit leans on per-shift estimates a new shift "
+        "will not get (result.json fit.train_validated); try " + " and ".join(tips))
+
+
 def _nuisance_info(problem, q0, vq0, vnames) -> dict:
     if not problem.nuisance:
         return {}
@@ -511,10 +582,11 @@ def _nuisance_info(problem, q0, vq0, vnames) -> dict:
         return {n: dict(zip(problem.nuisance, map(float, q[i, gi]), strict=True))
                 for i, n in enumerate(names)}
 
-    from shiftlab.identify.nuisance import PROTOCOL
+    from shiftlab.identify.nuisance import PROTOCOL, PROTOCOL_PRE_WINDOW
 
     out = {"inputs": list(problem.nuisance), "weight": problem.nuisance_weight,
-           "sigma": problem.nuisance_sigma, "protocol": PROTOCOL,
+           "sigma": problem.nuisance_sigma, "fit": problem.nuisance_fit,
+           "protocol": PROTOCOL_PRE_WINDOW if problem.gains_follow else PROTOCOL,
            "train": d(q0, problem.names)}
     if vq0 is not None:
         out["validate"] = d(vq0, vnames)
@@ -531,7 +603,8 @@ def validation(problem: IdentificationProblem, theta, experiments,
 
     Protocol: q0 by the first-sample rule; with nuisance gains, each shift's gain is
     calibrated on its pre-command window only (t < 0,
-    :func:`shiftlab.identify.nuisance.calibrate_pre_window`), then the whole shift is
+    :func:`shiftlab.identify.nuisance.calibrate_pre_window`, the calibration
+    ``nuisance_fit = "pre_window"`` trains with), then the whole shift is
     simulated.  Returns {"metrics", "states", "q0", "gains"} and, with nuisance,
     "metrics_plain" / "states_plain" (gain = 1: the plain first-sample validation).
     """
@@ -549,7 +622,7 @@ def validation(problem: IdentificationProblem, theta, experiments,
     st, met = score(q0)
     out = {"metrics": met, "states": st, "q0": q0, "problem": vp}
     if vp.gain_idx and calibrate:
-        gains, info = calibrate_pre_window(
+        gains, info = calibrate_pre_window(  # what nuisance_fit="pre_window" trains with
             vp.model, theta, q0, vp.t, vp.u, vp.y, np.diag(problem.Q),
             weight=problem.nuisance_weight, sigma=problem.nuisance_sigma,
             n_train=problem.n_experiments, substeps=vp.substeps, meas_idx=vp.meas_idx)
@@ -603,8 +676,8 @@ def gauss_newton_covariance(problem: IdentificationProblem, theta, q0, variables
 
     p = problem
     yhat, jt, jq = output_jacobian(p, theta, q0)
-    if p.estimate_q0 == "rule" and p.rule_idx:
-        jt = p.chain_q0(jt, jq, p.rule_states(theta)[1])
+    if p.follow_idx:
+        jt = p.chain_q0(jt, jq, p.followed_states(theta, q0)[1])
     E, K, m = p.y.shape
     fi = np.flatnonzero(p.free)
     qmask = p.q0_mask

@@ -19,30 +19,38 @@ Validation protocol ("nuisance calibrated on the pre-command window only").  A n
 shift's gain is estimated *only* from its samples before the shift command (t < 0, the
 0.3 s pre-shift window of a plant shift): with θ fixed, the pre-window is simulated
 from its first sample and log g minimized over the same weighted output error plus the
-same prior (1-D Gauss-Newton).  Then the whole shift is simulated from its first
-samples with that gain.  No sample at t ≥ 0 is used.  The plain first-sample
-validation (g = 1) is reported next to it (``fit["validate_plain"]``).
+same prior (Newton iterations to convergence, :func:`pre_window_gains`; training
+follows the same function with ``nuisance_fit = "pre_window"``).  Then the whole shift
+is simulated from its first samples with that gain.  No sample at t ≥ 0 is used.  The
+plain first-sample validation (g = 1) is reported next to it
+(``fit["validate_plain"]``).
 """
 
 from __future__ import annotations
 
-from functools import partial
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from shiftlab.device import jit_arg, to_device
+from shiftlab.device import jit_arg
 from shiftlab.integrate import forward_states, make_step
 from shiftlab.models.base import Model
 
 PROTOCOL = ("training: gains estimated jointly with θ (prior on log g, Σ log g = 0); "
             "validation: gain calibrated on the pre-command window only (t < 0), then "
             "the whole shift simulated from its first samples")
+PROTOCOL_PRE_WINDOW = ("training and validation alike: each shift's gain calibrated on its "
+                       "pre-command window only (t < 0) at the current θ, then the whole "
+                       "shift simulated from its first samples")
 
 #: default per-shift nuisance inputs and the prior σ of their log-gain (plant.md: 5 %)
 DEFAULT_NUISANCE = ("engine_torque",)
 NUISANCE_SIGMA = 0.05
+#: how training sets the gains: "joint" (estimated with θ under the prior) or
+#: "pre_window" (calibrated on each shift's pre-command window at every θ, as validation)
+NUISANCE_FITS = ("joint", "pre_window")
 
 
 class InputGainModel(Model):
@@ -112,68 +120,116 @@ def gain_prior(log_g, weight: float, sigma: float, n_shifts: int):
     return 0.5 * c * float(np.sum(log_g ** 2)), c * log_g
 
 
-@partial(jax.jit, static_argnums=(0, 1, 2))
-def _pre_window(model, substeps, meas_idx, theta, q0, u, h):
+#: pre-window calibration: Newton steps on log g (a Gauss-Newton step where the Hessian
+#: is not positive definite), each at most PRE_WINDOW_MAX_STEP, until a step is below
+#: PRE_WINDOW_TOL (quadratic convergence: 5-12 steps on plant shifts) or ``iters`` steps
+PRE_WINDOW_TOL = 1e-12
+PRE_WINDOW_MAX_STEP = 0.25
+#: a calibration counts as converged when its last step is below this
+PRE_WINDOW_CONVERGED = 1e-8
+
+
+@functools.lru_cache(maxsize=16)
+def pre_window_program(model: InputGainModel, substeps: int, meas_idx: tuple):
+    """jit (θ, q0 (n,), u (K, n_in), y (K, m), h (K-1,), sw (m,), c, iters) -> (log g
+    (n_g,), ∂ log g/∂θ (n_g, p), ∂ log g/∂q0 (n_g, n), last step, steps) of one shift.
+
+    Minimizes ½‖sw·(ŷ − y)‖² + ½·c·‖log g‖² over the window's K samples (ŷ simulated
+    from q0 with the gains set, their entries of q0 ignored) by Newton steps from log g =
+    0.  The derivative is the implicit function theorem's at the minimizer: with F the
+    cost's gradient in log g, ∂ log g/∂x = −(∂F/∂ log g)⁻¹ ∂F/∂x (x = θ, q0), exact when
+    the iteration has converged (the returned last step says how far it has).
+    """
+    gi = jnp.asarray(model.gain_state_idx)
+    meas = jnp.asarray(meas_idx)
     step = make_step(model.rhs, substeps)
 
-    def sim(q):
-        return forward_states(step, theta, q[None], u[None], h)[0][:, list(meas_idx)]
+    def resid(eta, theta, q, u, y, h, sw):
+        qq = q.at[gi].set(jnp.exp(eta))
+        yh = forward_states(step, theta, qq[None], u[None], h)[0][:, meas]
+        return ((yh - y) * sw).ravel()
 
-    return sim(q0), jax.jacfwd(sim)(q0)
+    def one(theta, q, u, y, h, sw, c, iters):
+        eye = jnp.eye(gi.size, dtype=q.dtype)
+
+        def F(eta, theta, q):  # ∇ of the window's cost in log g, and the residuals' J
+            J = jax.jacfwd(resid)(eta, theta, q, u, y, h, sw)
+            return J.T @ resid(eta, theta, q, u, y, h, sw) + c * eta, J
+
+        def newton(state):
+            k, eta, _ = state
+            g, J = F(eta, theta, q)
+            A = jax.jacfwd(lambda e: F(e, theta, q)[0])(eta)
+            pd = jnp.all(jnp.linalg.eigvalsh(0.5 * (A + A.T)) > 0)
+            d = -jnp.linalg.solve(jnp.where(pd, A, J.T @ J + c * eye), g)
+            d = jnp.clip(d, -PRE_WINDOW_MAX_STEP, PRE_WINDOW_MAX_STEP)
+            return k + 1, eta + d, jnp.max(jnp.abs(d))
+
+        k, eta, last = jax.lax.while_loop(
+            lambda s: (s[0] < iters) & (s[2] > PRE_WINDOW_TOL), newton,
+            (0, jnp.zeros(gi.size, q.dtype), jnp.asarray(jnp.inf, q.dtype)))
+        A, B_th, B_q = jax.jacfwd(lambda e, t_, q_: F(e, t_, q_)[0], argnums=(0, 1, 2))(
+            eta, theta, q)
+        return eta, -jnp.linalg.solve(A, B_th), -jnp.linalg.solve(A, B_q), last, k
+
+    return jax.jit(one)  # one shift: a validation set of any size reuses the program
+
+
+def pre_window_gains(model: InputGainModel, theta, q0, t, u, y, Qdiag, *,
+                     t_end: float = 0.0, weight: float = 1e-3, sigma: float = NUISANCE_SIGMA,
+                     n_train: int = 1, substeps: int = 1, meas_idx=None, iters: int = 40,
+                     failed: str = "one"):
+    """Gains of shifts calibrated on their samples with t < ``t_end`` only: (g (E, n_g),
+    ∂g/∂θ (E, n_g, p), ∂g/∂q0 (E, n_g, n), info per shift).
+
+    q0 (E, n): start states (gain entries ignored); t (K,); u (E, K, n_in); y (E, K, m)
+    measured outputs; ``Qdiag`` (m,) the training problem's channel weights.  Minimizes
+    ½ Σ_{t_k < t_end} h·(ŷ − y)ᵀQ(ŷ − y) + the training prior ½·w/n_train·(log g/σ)² over
+    log g with θ fixed (:func:`pre_window_program`).  A window of fewer than 3 samples
+    gives g = 1 (zero derivative); a calibration that does not converge or whose window
+    simulates non-finite gives g = 1 (``failed = "one"``, validation) or NaN (``"nan"``,
+    training: the trial point is then rejected); ``info`` says which.
+    """
+    q0 = np.asarray(q0, float)
+    E, n = q0.shape
+    ng, p = len(model.gain_state_idx), len(model.param_names)
+    K = int(np.sum(np.asarray(t) < t_end))
+    if K < 3:
+        note = {"samples": K, "note": "pre-window too short; gain = 1"}
+        return (np.ones((E, ng)), np.zeros((E, ng, p)), np.zeros((E, ng, n)),
+                [dict(note) for _ in range(E)])
+    h = np.diff(np.asarray(t, float)[:K])
+    sw = np.sqrt(np.asarray(Qdiag, float) * float(np.median(np.diff(t))))
+    c = weight / max(n_train, 1) / sigma ** 2
+    prog = pre_window_program(model, int(substeps), tuple(int(i) for i in meas_idx))
+    theta, h, sw, u, y = jit_arg(theta), jit_arg(h), jit_arg(sw), np.asarray(u), np.asarray(y)
+    g, dth, dq = np.ones((E, ng)), np.zeros((E, ng, p)), np.zeros((E, ng, n))
+    infos = []
+    for e in range(E):
+        eta, a, b, last, k = (np.asarray(o) for o in prog(
+            theta, jit_arg(q0[e]), jit_arg(u[e, :K]), jit_arg(y[e, :K]), h, sw, float(c),
+            int(iters)))
+        ok = bool(float(last) <= PRE_WINDOW_CONVERGED and np.isfinite(eta).all()
+                  and np.isfinite(a).all() and np.isfinite(b).all())
+        info = {"samples": K, "iterations": int(k), "last_step": float(last)}
+        if ok:
+            g[e] = np.exp(eta)
+            dth[e], dq[e] = g[e][:, None] * a, g[e][:, None] * b
+        else:
+            g[e] = np.nan if failed == "nan" else 1.0
+            info["note"] = ("calibration did not converge or the window simulates "
+                            f"non-finite; gain = {'NaN' if failed == 'nan' else 1}")
+        infos.append(info)
+    return g, dth, dq, infos
 
 
 def calibrate_pre_window(model: InputGainModel, theta, q0, t, u, y, Qdiag, *,
                          t_end: float = 0.0, weight: float = 1e-3,
                          sigma: float = NUISANCE_SIGMA, n_train: int = 1,
-                         substeps: int = 1, meas_idx=None, iters: int = 15):
-    """Gains (E, n_gain) of shifts from their samples with t < ``t_end`` only.
-
-    q0 (E, n): start states (gain entries ignored); t (K,); u (E, K, n_in); y (E, K, m)
-    measured outputs; ``Qdiag`` (m,) the training problem's channel weights.  Minimizes
-    ½ Σ_{t_k < t_end} h·(ŷ − y)ᵀQ(ŷ − y) + the training prior (per shift) over log g
-    with θ fixed, by damped Gauss-Newton.  Returns (gains, info per shift).
-    """
-    theta = jit_arg(theta)
-    K = int(np.sum(np.asarray(t) < t_end))
-    gi = model.gain_state_idx
-    E = q0.shape[0]
-    out = np.ones((E, len(gi)))
-    infos = []
-    if K < 3:
-        return out, [{"samples": K, "note": "pre-window too short; gain = 1"}] * E
-    h = to_device(np.diff(np.asarray(t)[:K]))
-    sw = np.sqrt(np.asarray(Qdiag, float) * float(np.median(np.diff(t))))
-    c = weight / max(n_train, 1) / sigma ** 2
-    for e in range(E):
-        eta = np.zeros(len(gi))
-
-        def resid(eta, e=e):
-            q = np.asarray(q0[e], float).copy()
-            q[gi] = np.exp(eta)
-            yh, jq = _pre_window(model, int(substeps), tuple(meas_idx), theta,
-                                 jit_arg(q), jit_arg(u[e, :K]), h)
-            yh, jq = np.asarray(yh), np.asarray(jq)[..., gi] * np.exp(eta)  # d/d log g
-            r = np.concatenate([((yh - y[e, :K]) * sw).ravel(), np.sqrt(c) * eta])
-            J = np.vstack([(jq * sw[None, :, None]).reshape(-1, len(gi)),
-                           np.sqrt(c) * np.eye(len(gi))])
-            return r, J
-
-        r, J = resid(eta)
-        f = 0.5 * r @ r
-        lam = 1e-6
-        for _ in range(iters):
-            g = J.T @ r
-            H = J.T @ J
-            step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
-            r2, J2 = resid(eta + step)
-            f2 = 0.5 * r2 @ r2
-            if np.isfinite(f2) and f2 <= f:
-                eta, r, J, f = eta + step, r2, J2, f2
-                lam = max(lam / 10, 1e-9)
-                if np.max(np.abs(step)) < 1e-9:
-                    break
-            else:
-                lam *= 10
-        out[e] = np.exp(eta)
-        infos.append({"samples": K, "cost": float(f)})
-    return out, infos
+                         substeps: int = 1, meas_idx=None, iters: int = 40):
+    """(gains (E, n_g), info per shift) of :func:`pre_window_gains` (same arguments): the
+    validation protocol's calibration of held-out shifts."""
+    g, _, _, info = pre_window_gains(model, theta, q0, t, u, y, Qdiag, t_end=t_end,
+                                     weight=weight, sigma=sigma, n_train=n_train,
+                                     substeps=substeps, meas_idx=meas_idx, iters=iters)
+    return g, info

@@ -29,7 +29,12 @@ class IdentifyOptions:
     nuisance: inputs with a per-shift gain ("auto": engine_torque when >= 2 training
     shifts; [] for none), estimated in training under a log-prior of weight
     nuisance_weight and, for validation shifts, on their pre-command window only (see
-    :mod:`shiftlab.identify.nuisance`).  input_delay_s: engine-torque measurement delay
+    :mod:`shiftlab.identify.nuisance`).  nuisance_fit: how training sets those gains:
+    ``joint`` (default: estimated with θ) or ``pre_window`` (calibrated on each training
+    shift's pre-command window at every θ, exactly as a validation shift's; the fit
+    cannot lean on gains a new shift will not get; needs estimate_q0 rule - auto's choice
+    for two or more shifts - and a pre-command window, t < 0;
+    docs/identification_results.md).  input_delay_s: engine-torque measurement delay
     [s] compensated by advancing that input (0: none).  stability: keep the model's
     Jacobian Hurwitz at the training states (Routh-Hurwitz penalty of weight
     stability_weight, decay margin stability_margin [1/s];
@@ -69,6 +74,7 @@ class IdentifyOptions:
     covariance: bool = True
     nuisance: list[str] | str = "auto"
     nuisance_weight: float = 1e-3
+    nuisance_fit: str = "joint"
     input_delay_s: float = 0.0
     stability: str = "auto"
     stability_weight: float = 1e3
@@ -95,6 +101,11 @@ class IdentifyOptions:
                 or not 0 <= self.return_spring_bar < 10):
             raise ConfigError("`return_spring_bar` must be a pressure in [0, 10) bar, got "
                               f"{self.return_spring_bar!r}")
+        from shiftlab.identify.nuisance import NUISANCE_FITS
+
+        if self.nuisance_fit not in NUISANCE_FITS:
+            raise ConfigError(f"`nuisance_fit` must be one of {', '.join(NUISANCE_FITS)}, "
+                              f"got `{self.nuisance_fit}`")
         if self.optimizer not in OPTIMIZERS:
             raise ConfigError(f"`optimizer` must be one of {', '.join(OPTIMIZERS)}, "
                               f"got `{self.optimizer}`")

@@ -21,6 +21,7 @@ the same way.
 from __future__ import annotations
 
 import functools
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -36,6 +37,7 @@ from shiftlab.device import jit_arg, jit_fast, to_device
 from shiftlab.errors import ConfigError, DataError, suggest
 from shiftlab.identify.nuisance import (
     DEFAULT_NUISANCE,
+    NUISANCE_FITS,
     NUISANCE_SIGMA,
     InputGainModel,
     base_model,
@@ -105,6 +107,17 @@ class IdentificationProblem:
     there are at least 2 shifts (on one shift a gain is pure θ scale), estimated with q0
     under the prior ½·nuisance_weight/E·Σ (log g / nuisance_sigma)², which also fixes
     Σ log g = 0 (the gain's mean is confounded with θ).  None / () for none.
+    nuisance_fit: "joint" (default: the gains are estimated with θ as above) or
+    "pre_window": each training shift's gain is calibrated on its pre-command window at
+    every θ, as validation calibrates a new shift (:func:`shiftlab.identify.nuisance.
+    pre_window_program`, differentiated through, like the rule; the gain prior is kept
+    on the followed gains), so a fit cannot buy its training fit with gains a new shift
+    will not get; needs ``estimate_q0`` "rule" (auto's choice for two or more shifts) and
+    a pre-command window (t < 0).  Measured on the Fig. 2 converter fit
+    (docs/identification_results.md): the joint fit's training shifts, validated as
+    held-out ones, fit at median −1658 % (its θ sits on a knife's edge only its estimated
+    gains balance); "pre_window" fits them at 79 / 83 % and 10 extra held-out shifts at a
+    median 68 / 68 % against 57 / 54 %, but shift_010 at 29 / 46 % against 64 / 65 %.
     input_delay_s: input name -> delay [s] of its measurement (a float means
     ``engine_torque``); the input is advanced by it (u(t) := u_meas(t + d), last value
     held), e.g. the ECU's 10 ms engine-torque delay.
@@ -121,7 +134,8 @@ class IdentificationProblem:
     diverged on the held-out shift, and so did the control problem built on it;
     constraining only eq. 4 still left the converter at +12.7 1/s and the control
     diverging; eq. 3 alone, driven by measured Υp and Np, validated better
-    unconstrained (58 % vs 36 % engine-speed fit).
+    unconstrained (64 % vs 57 % engine-speed fit on shift_010; 57 % vs 29 % median over 10
+    more held-out shifts).
     stability_points: points per shift (evenly spaced samples).
     torque_path: "free" (the paper's 18 entries of eq. 4's torque path, 6 of them not
     identifiable) or "canonical" (its observability canonical form: 6 entries fixed, the
@@ -136,7 +150,8 @@ class IdentificationProblem:
                  R0=0.0, Rbar=0.0, theta_ref=None, free=None, fixed=None, bounds=None,
                  estimate_q0="auto", substeps: int = 1, adjoint=None,
                  savgol_window: int = 11, nuisance="auto", nuisance_weight: float = 1e-3,
-                 nuisance_sigma: float = NUISANCE_SIGMA, input_delay_s=None,
+                 nuisance_sigma: float = NUISANCE_SIGMA, nuisance_fit: str = "joint",
+                 input_delay_s=None,
                  stability="auto", stability_weight: float = STABILITY_WEIGHT,
                  stability_margin: float = 0.0, stability_points: int = 40,
                  torque_path: str = "auto", backend=None):
@@ -160,6 +175,12 @@ class IdentificationProblem:
         self.nuisance = tuple(nuisance or ())
         self.nuisance_weight = float(nuisance_weight)
         self.nuisance_sigma = float(nuisance_sigma)
+        if nuisance_fit not in NUISANCE_FITS:
+            raise ConfigError(f"`nuisance_fit` must be one of {', '.join(NUISANCE_FITS)}, "
+                              f"got {nuisance_fit!r}")
+        #: "joint" (training estimates the gains with θ) or "pre_window" (they follow θ
+        #: by the validation's pre-window calibration)
+        self.nuisance_fit = nuisance_fit
         if self.nuisance:
             for i in self.nuisance:
                 if i not in model.input_names:
@@ -277,6 +298,20 @@ class IdentificationProblem:
             qm[:, self.unmeas_idx] = True
         else:
             qm[:, self.gain_idx] = bool(self.nuisance)
+        if nuisance_fit == "pre_window" and not self.nuisance:
+            warnings.warn("nuisance_fit = \"pre_window\" has no per-shift gains to calibrate "
+                          "(one training shift, or nuisance = []): it does nothing here",
+                          stacklevel=2)
+        if self.gains_follow:
+            if mode != "rule":
+                got = (f"\"{estimate_q0}\" (\"auto\" resolves to \"{mode}\" for one shift)"
+                       if estimate_q0 == "auto" else f"\"{mode}\"")
+                raise ConfigError(
+                    f"`nuisance_fit = \"pre_window\"` needs `estimate_q0 = \"rule\"` (got {got}): "
+                    "each shift then starts as validation starts it, and its gain is "
+                    "calibrated from that start; set estimate_q0 = \"rule\" or nuisance_fit "
+                    "= \"joint\"")
+            qm[:, self.gain_idx] = False
         self.q0_mask = qm
         self.param_names = names
         mode = {True: "all", False: "none"}.get(stability, stability) if isinstance(
@@ -394,10 +429,73 @@ class IdentificationProblem:
         return (np.where(ok[:, None], qu, fb[:, ri]),
                 np.where(ok[:, None, None], dq, 0.0))
 
-    def chain_q0(self, jt, jq, dq):
-        """∂ŷ/∂θ with the rule's q0(θ) (estimate_q0="rule"): jt + ∂ŷ/∂q_u · ∂q_u/∂θ, from
-        :func:`sensitivities`' jt (E,K,m,p), jq (E,K,m,n) and :meth:`rule_states`' dq."""
-        return jt + np.einsum("ekmr,erp->ekmp", jq[..., self.rule_idx], dq)
+    @property
+    def gains_follow(self) -> bool:
+        """True when training sets the per-shift gains by the pre-window calibration at
+        every θ (``nuisance_fit = "pre_window"``, with nuisance gains)."""
+        return bool(self.nuisance) and self.nuisance_fit == "pre_window"
+
+    @property
+    def follow_idx(self) -> list[int]:
+        """q0 entries that training sets from θ: the rule's unmeasured states
+        (estimate_q0="rule") and, with :attr:`gains_follow`, the gains."""
+        idx = self.rule_idx if self.estimate_q0 == "rule" else []
+        return idx + (self.gain_idx if self.gains_follow else [])
+
+    def followed_states(self, theta, q0):
+        """(values (E, r), ∂/∂θ (E, r, p)) of the :attr:`follow_idx` entries at θ: the
+        first-sample rule's (:meth:`rule_states`) and then the gains calibrated on each
+        shift's pre-command window from that start (:meth:`pre_window_gains`), their
+        derivative chained through the rule.  ``q0``: the other entries (held)."""
+        E, p = len(self.experiments), self.model.n_params
+        q = np.array(q0, float)
+        vals, ders = [], []
+        ri = self.rule_idx if self.estimate_q0 == "rule" else []
+        dqu = np.zeros((E, 0, p))
+        if ri:
+            qu, dqu = self.rule_states(theta)
+            q[:, ri] = qu
+            vals.append(qu), ders.append(dqu)
+        if self.gains_follow:
+            g, dth, dq = self.pre_window_gains(theta, q)[:3]
+            if ri:
+                dth = dth + np.einsum("egr,erp->egp", dq[..., ri], dqu)
+            vals.append(g), ders.append(dth)
+        if not vals:
+            return np.zeros((E, 0)), np.zeros((E, 0, p))
+        return np.concatenate(vals, axis=1), np.concatenate(ders, axis=1)
+
+    def check_pre_window(self) -> None:
+        """Refuse training shifts without a pre-command window under
+        ``nuisance_fit = "pre_window"`` (a held-out shift without one gets g = 1)."""
+        k_pre = int(np.sum(self.t < 0.0))
+        if self.gains_follow and k_pre < 3:
+            raise ConfigError(
+                f"`nuisance_fit = \"pre_window\"` calibrates each training shift's gain on its "
+                f"samples before the shift command (t < 0); these shifts have {k_pre} "
+                f"(their time starts at {self.t[0]:g} s): put t = 0 at the shift command "
+                "with a pre-command window of at least 3 samples, or use nuisance_fit = "
+                "\"joint\"")
+
+    def pre_window_gains(self, theta, q0):
+        """(g, ∂g/∂θ, ∂g/∂q0, info) of every training shift calibrated on its
+        pre-command window from start ``q0`` at θ: validation's calibration
+        (:func:`shiftlab.identify.nuisance.pre_window_gains`, this problem's channel
+        weights and gain prior); a failed calibration gives NaN (the point is invalid)."""
+        from shiftlab.identify.nuisance import pre_window_gains
+
+        return pre_window_gains(
+            self.model, theta, q0, self.t, self.u, self.y, np.diag(self.Q),
+            weight=self.nuisance_weight, sigma=self.nuisance_sigma,
+            n_train=self.n_experiments, substeps=self.substeps, meas_idx=self.meas_idx,
+            failed="nan")
+
+    def chain_q0(self, jt, jq, dq, idx=None):
+        """∂ŷ/∂θ with q0 entries ``idx`` (default :attr:`follow_idx`) set from θ:
+        jt + ∂ŷ/∂q_idx · ∂q_idx/∂θ, from :func:`sensitivities`' jt (E,K,m,p), jq (E,K,m,n)
+        and :meth:`followed_states`' derivative dq (E, r, p)."""
+        idx = self.follow_idx if idx is None else idx
+        return jt + np.einsum("ekmr,erp->ekmp", jq[..., idx], dq)
 
     def without_nuisance(self) -> IdentificationProblem:
         """The same problem (data, weights, delays) on the base model, no gains."""
@@ -426,7 +524,8 @@ class IdentificationProblem:
         kw = {**self._kw, "estimate_q0": self.estimate_q0}  # resolved, not "auto"
         return IdentificationProblem(self.model, experiments, nuisance=self.nuisance,
                                      nuisance_weight=self.nuisance_weight,
-                                     nuisance_sigma=self.nuisance_sigma, **kw)
+                                     nuisance_sigma=self.nuisance_sigma,
+                                     nuisance_fit=self.nuisance_fit, **kw)
 
     # --- stability ----------------------------------------------------------------------
     @property

@@ -31,7 +31,7 @@ def _constrained_fit(problem, theta, q0, k_index, max_iter):
     p = problem.with_free(free)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        r = fit(p, theta0=theta, q0=q0, covariance=False,
+        r = fit(p, theta0=theta, q0=q0, covariance=False, train_validated=False,
                 optimizer=GaussNewton(max_iter=max_iter))
     return r.cost, r.theta_vector(), r.q0_array
 

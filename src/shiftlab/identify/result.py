@@ -41,7 +41,10 @@ class FitResult:
     theta: name -> value; q0: shift name -> {state: value}; fit: {"train"|"validate":
     {shift: {channel: NRMSE %}}}; metrics: same nesting with fit, rmse (physical unit),
     residual whiteness (with nuisance gains also "validate_plain": the gain-1 first-sample
-    validation next to the pre-window-calibrated one in "validate"); ci: name -> [lo, hi]
+    validation next to the pre-window-calibrated one in "validate"; with two or more
+    training shifts and start values or gains estimated per shift, "train_validated":
+    the training shifts validated as held-out ones, what a new shift would score - a
+    warning says when it is > 10 points below "train"); ci: name -> [lo, hi]
     (95 %); std: name -> σ; poorly_identifiable: names; timings: seconds; status /
     message: optimizer outcome.
     """
