@@ -272,11 +272,14 @@ def main(quick=False, budget_s=None):
     return rows
 
 
-def experiments(out=None, max_iter=200, offgoing="capacity", only=(2, 3, 4)):
+def experiments(out=None, max_iter=200, offgoing="capacity", only=(2, 3, 4),
+                nuisance_fit="joint"):
     """Issue-4 experiments 2-4 on plant shifts (seed 0) and the figures in ``out``.
 
     ``offgoing``: the Combined model's off-going clutch input (capacity, the paper's; or
-    load_share), for experiments 3 and 4; ``only``: which experiments to run.
+    load_share), for experiments 3 and 4; ``only``: which experiments to run;
+    ``nuisance_fit``: how training sets the per-shift gains (joint or pre_window; the
+    figures get a ``_pre_window`` suffix).
 
     Validation protocol: q0 from the first samples; the per-shift engine-torque gain of a
     held-out shift calibrated on its pre-command window (t < 0) only; the plain gain-1
@@ -310,33 +313,37 @@ def experiments(out=None, max_iter=200, offgoing="capacity", only=(2, 3, 4)):
                                    for k, v in r.nuisance["train"].items()})
             print("  gain validate", r.nuisance.get("validate"), "truth 1/(1+bias)",
                   round(1 / (1 + va.metadata["engine_torque_bias"]), 3))
-        v = validation(prob, r.theta_vector(), extra)
-        for key in ("metrics", "metrics_plain"):
-            if key in v:
-                f = np.array([[m["fit"] for m in d.values()] for d in v[key].values()])
-                print(f"  extra held-out shifts 11-20 ({key}): median "
-                      f"{np.round(np.median(f, 0), 1)}, min {np.round(f.min(0), 1)}")
+        for what, shifts in (("extra held-out shifts 11-20", extra),
+                             ("training shifts validated as held-out ones", prob.experiments)):
+            v = validation(prob, r.theta_vector(), shifts)
+            for key in ("metrics", "metrics_plain"):
+                if key in v:
+                    f = np.array([[m["fit"] for m in d.values()] for d in v[key].values()])
+                    print(f"  {what} ({key}): median "
+                          f"{np.round(np.median(f, 0), 1)}, min {np.round(f.min(0), 1)}")
 
-    sfx = "" if offgoing == "capacity" else f"_{offgoing}"
+    og = "" if offgoing == "capacity" else f"_{offgoing}"
+    nf = "" if nuisance_fit == "joint" else f"_{nuisance_fit}"  # 1 shift: no gains
+    kw = dict(nuisance_fit=nuisance_fit)
     if 2 in only:  # Fig. 2
-        prob = IdentificationProblem(TorqueConverter(), tr)
+        prob = IdentificationProblem(TorqueConverter(), tr, **kw)
         r2 = fit(prob, validate=[va], optimizer=GaussNewton(max_iter=max_iter),
                  covariance=False)
         show("2. Fig. 2 TC 10/1", r2, prob)
-        plots.fig2(r2, tr[0], va).savefig(f"{out}/fig2_torque_converter.png", dpi=110)
+        plots.fig2(r2, tr[0], va).savefig(f"{out}/fig2_torque_converter{nf}.png", dpi=110)
     if 3 in only:  # Fig. 3
         p3 = IdentificationProblem(Combined(**combined_options(offgoing)), tr[:1])
         r3 = fit(p3, validate=[va], optimizer=GaussNewton(max_iter=max_iter),
                  covariance=False)
         show(f"3. Fig. 3 Combined 1 shift (offgoing {offgoing})", r3, p3)
-        plots.fig3(r3, tr[0]).savefig(f"{out}/fig3_combined_single{sfx}.png", dpi=110)
+        plots.fig3(r3, tr[0]).savefig(f"{out}/fig3_combined_single{og}.png", dpi=110)
     if 4 in only:  # Combined 10/1
-        p4 = IdentificationProblem(Combined(**combined_options(offgoing)), tr)
+        p4 = IdentificationProblem(Combined(**combined_options(offgoing)), tr, **kw)
         r4 = fit(p4, validate=[va], optimizer=GaussNewton(max_iter=max_iter),
                  covariance=False)
         show(f"4. Combined 10/1 (offgoing {offgoing})", r4, p4)
         plots.fig3(r4, va, split="validate").savefig(
-            f"{out}/identify_combined_validation{sfx}.png", dpi=110)
+            f"{out}/identify_combined_validation{og}{nf}.png", dpi=110)
 
 
 if __name__ == "__main__":
@@ -345,7 +352,9 @@ if __name__ == "__main__":
         experiments(offgoing=a[a.index("--offgoing") + 1] if "--offgoing" in a else "capacity",
                     only=tuple(int(k) for k in a[a.index("--only") + 1].split(","))
                     if "--only" in a else (2, 3, 4),
-                    out=a[a.index("--out") + 1] if "--out" in a else None)
+                    out=a[a.index("--out") + 1] if "--out" in a else None,
+                    nuisance_fit=a[a.index("--nuisance-fit") + 1] if "--nuisance-fit" in a
+                    else "joint")
     elif "--ours-only" in sys.argv:  # child of _cache_walls
         import json
 
