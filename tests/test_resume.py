@@ -158,8 +158,19 @@ def shift(tmp_path_factory):
     return write_experiment(ensemble(1, seed=3)[0], d / "shift.csv")
 
 
-N_ITER = 30  # far more than the 2 checkpoints the kill waits for: it lands mid-run even
-#             when the iterations are fast (with 8 the kill lost that race once)
+N_ITER = 30  # far more than the 2 checkpoints the kill waits for
+#: the killed child sleeps this long after each checkpoint it writes (test-only, through
+#: its ``-c`` command line): its run then takes >= N_ITER·PACE_S, so the kill after the
+#: second checkpoint always lands mid-run however fast the iterations are (unpaced, the
+#: run could finish between the poll that saw checkpoint 2 and the kill)
+PACE_S = 0.05
+
+
+def _paced_cmd(*args):
+    pace = ("import time; from shiftlab.checkpoint import Checkpoint as C; s = C.save; "
+            f"C.save = lambda self, *a, **k: (s(self, *a, **k), time.sleep({PACE_S}))[0]; ")
+    return [sys.executable, "-c", pace + "from shiftlab.cli import main; main()",
+            *map(str, args)]
 
 
 def _wait_checkpoint(folder: Path, proc, at_least: int, timeout: float = 240.0) -> int:
@@ -186,7 +197,7 @@ def test_sigkill_then_resume_gives_the_same_theta(shift, tmp_path):
     env = {**os.environ, "PYTHONHASHSEED": "0"}
     pa = subprocess.Popen(_cmd(*args, "--out", a, "--json"), stdout=subprocess.PIPE,
                           stderr=subprocess.PIPE, text=True, env=env)
-    pb = subprocess.Popen(_cmd(*args, "--out", b), stdout=subprocess.DEVNULL,
+    pb = subprocess.Popen(_paced_cmd(*args, "--out", b), stdout=subprocess.DEVNULL,
                           stderr=subprocess.PIPE, text=True, env=env)
     try:
         killed_at = _wait_checkpoint(b, pb, 2)
