@@ -639,6 +639,10 @@ def test_cli_nuisance_fit_pre_window(tmp_path):
               "--nuisance-fit", "window", ok=False)
     assert bad.exit_code != 0 and "Traceback" not in bad.output
     assert "nuisance_fit" in bad.output and "pre_window" in bad.output
+    one = run("identify", "--train", files[0], "--out", tmp_path / "one",
+              "--nuisance-fit", "pre_window", ok=False)  # one shift: no gains to calibrate
+    assert one.exit_code != 0 and "Traceback" not in one.output
+    assert "has none (1 training shift(s)" in one.output
     with pytest.raises(ConfigError, match="nuisance_fit"):
         IdentifyOptions(nuisance_fit="both")
     assert dataclasses.asdict(IdentifyOptions())["nuisance_fit"] == LATER_OPTIONS[

@@ -53,6 +53,11 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
         input_delay_s=o.input_delay_s or None,
         stability=o.stability, stability_weight=o.stability_weight,
         stability_margin=o.stability_margin, torque_path=o.torque_path, backend=backend)
+    if o.nuisance_fit == "pre_window" and not prob.nuisance:
+        raise ConfigError(
+            "`nuisance_fit = \"pre_window\"` calibrates per-shift gains, and this run has "
+            f"none ({len(prob.experiments)} training shift(s); nuisance = {o.nuisance!r}): "
+            "give two or more training shifts, or drop nuisance_fit")
     from shiftlab.data.validate import check_excitation
 
     for e, exp in enumerate(prob.experiments):  # a stuck channel: nothing to identify
