@@ -125,21 +125,16 @@ def gain_prior(log_g, weight: float, sigma: float, n_shifts: int):
 #: PRE_WINDOW_TOL (quadratic convergence: 5-12 steps on plant shifts) or ``iters`` steps
 PRE_WINDOW_TOL = 1e-12
 PRE_WINDOW_MAX_STEP = 0.25
+#: step in log g of the central differences of the gradient that make the Newton
+#: Hessian (first-order programs only: the in-loop second-order AD tripled the compile)
+HESSIAN_STEP = 1e-5
 #: a calibration counts as converged when its last step is below this
 PRE_WINDOW_CONVERGED = 1e-8
 
 
-@functools.lru_cache(maxsize=16)
-def pre_window_program(model: InputGainModel, substeps: int, meas_idx: tuple):
-    """jit (θ, q0 (n,), u (K, n_in), y (K, m), h (K-1,), sw (m,), c, iters) -> (log g
-    (n_g,), ∂ log g/∂θ (n_g, p), ∂ log g/∂q0 (n_g, n), last step, steps) of one shift.
-
-    Minimizes ½‖sw·(ŷ − y)‖² + ½·c·‖log g‖² over the window's K samples (ŷ simulated
-    from q0 with the gains set, their entries of q0 ignored) by Newton steps from log g =
-    0.  The derivative is the implicit function theorem's at the minimizer: with F the
-    cost's gradient in log g, ∂ log g/∂x = −(∂F/∂ log g)⁻¹ ∂F/∂x (x = θ, q0), exact when
-    the iteration has converged (the returned last step says how far it has).
-    """
+def _window_gradient(model, substeps, meas_idx):
+    """F(η, θ, q0, u, y, h, sw, c) = ∇_η of ½‖sw·(ŷ − y)‖² + ½·c·‖η‖² over a window
+    (η = log g; ŷ simulated from q0 with the gains set) and the residuals' Jacobian."""
     gi = jnp.asarray(model.gain_state_idx)
     meas = jnp.asarray(meas_idx)
     step = make_step(model.rhs, substeps)
@@ -149,72 +144,113 @@ def pre_window_program(model: InputGainModel, substeps: int, meas_idx: tuple):
         yh = forward_states(step, theta, qq[None], u[None], h)[0][:, meas]
         return ((yh - y) * sw).ravel()
 
-    def one(theta, q, u, y, h, sw, c, iters):
-        eye = jnp.eye(gi.size, dtype=q.dtype)
+    def F(eta, theta, q, u, y, h, sw, c):
+        J = jax.jacfwd(resid)(eta, theta, q, u, y, h, sw)
+        return J.T @ resid(eta, theta, q, u, y, h, sw) + c * eta, J
 
-        def F(eta, theta, q):  # ∇ of the window's cost in log g, and the residuals' J
-            J = jax.jacfwd(resid)(eta, theta, q, u, y, h, sw)
-            return J.T @ resid(eta, theta, q, u, y, h, sw) + c * eta, J
+    return F
+
+
+@functools.lru_cache(maxsize=16)
+def pre_window_program(model: InputGainModel, substeps: int, meas_idx: tuple):
+    """jit (θ, q0 (n,), u (K, n_in), y (K, m), h (K-1,), sw (m,), c, iters) -> (log g
+    (n_g,), last step, steps) of one shift.
+
+    Minimizes ½‖sw·(ŷ − y)‖² + ½·c·‖log g‖² over the window's K samples (ŷ simulated
+    from q0 with the gains set, their entries of q0 ignored) by Newton steps from log g =
+    0 (the Hessian by central differences of the gradient: a first-order program).
+    """
+    F = _window_gradient(model, substeps, meas_idx)
+    ng = len(model.gain_state_idx)
+
+    def one(theta, q, u, y, h, sw, c, iters):
+        eye = jnp.eye(ng, dtype=q.dtype)
 
         def newton(state):
             k, eta, _ = state
-            g, J = F(eta, theta, q)
-            A = jax.jacfwd(lambda e: F(e, theta, q)[0])(eta)
-            pd = jnp.all(jnp.linalg.eigvalsh(0.5 * (A + A.T)) > 0)
-            d = -jnp.linalg.solve(jnp.where(pd, A, J.T @ J + c * eye), g)
+            pts = eta + jnp.concatenate([jnp.zeros((1, ng)), HESSIAN_STEP * eye,
+                                         -HESSIAN_STEP * eye])  # one batched program
+            gs, Js = jax.vmap(lambda e: F(e, theta, q, u, y, h, sw, c))(pts)
+            g, J = gs[0], Js[0]
+            A = ((gs[1:ng + 1] - gs[ng + 1:]) / (2 * HESSIAN_STEP)).T  # central differences
+            H_gn = J.T @ J + c * eye
+            if ng == 1:  # the usual single gain: scalars, no LAPACK call to compile
+                d = -g / jnp.where(A[0, 0] > 0, A[0, 0], H_gn[0, 0])
+            else:
+                pd = jnp.all(jnp.linalg.eigvalsh(0.5 * (A + A.T)) > 0)
+                d = -jnp.linalg.solve(jnp.where(pd, A, H_gn), g)
             d = jnp.clip(d, -PRE_WINDOW_MAX_STEP, PRE_WINDOW_MAX_STEP)
             return k + 1, eta + d, jnp.max(jnp.abs(d))
 
         k, eta, last = jax.lax.while_loop(
             lambda s: (s[0] < iters) & (s[2] > PRE_WINDOW_TOL), newton,
-            (0, jnp.zeros(gi.size, q.dtype), jnp.asarray(jnp.inf, q.dtype)))
-        A, B_th, B_q = jax.jacfwd(lambda e, t_, q_: F(e, t_, q_)[0], argnums=(0, 1, 2))(
-            eta, theta, q)
-        return eta, -jnp.linalg.solve(A, B_th), -jnp.linalg.solve(A, B_q), last, k
+            (0, jnp.zeros(ng, q.dtype), jnp.asarray(jnp.inf, q.dtype)))
+        return eta, last, k
 
     return jax.jit(one)  # one shift: a validation set of any size reuses the program
+
+
+@functools.lru_cache(maxsize=16)
+def pre_window_derivative_program(model: InputGainModel, substeps: int, meas_idx: tuple):
+    """jit (θ, q0, u, y, h, sw, c, log g) -> (∂ log g/∂θ (n_g, p), ∂ log g/∂q0 (n_g, n)) at
+    a calibrated log g: the implicit function theorem, ∂η/∂x = −(∂F/∂η)⁻¹ ∂F/∂x with F
+    the window cost's gradient in η (x = θ, q0): the minimizer's exact derivative (to
+    the calibration's convergence).  Compiled only where training follows the gains."""
+    F = _window_gradient(model, substeps, meas_idx)
+
+    def der(theta, q, u, y, h, sw, c, eta):
+        A, B_th, B_q = jax.jacfwd(lambda e, t_, q_: F(e, t_, q_, u, y, h, sw, c)[0],
+                                  argnums=(0, 1, 2))(eta, theta, q)
+        return -jnp.linalg.solve(A, B_th), -jnp.linalg.solve(A, B_q)
+
+    return jax.jit(der)
 
 
 def pre_window_gains(model: InputGainModel, theta, q0, t, u, y, Qdiag, *,
                      t_end: float = 0.0, weight: float = 1e-3, sigma: float = NUISANCE_SIGMA,
                      n_train: int = 1, substeps: int = 1, meas_idx=None, iters: int = 40,
-                     failed: str = "one"):
+                     failed: str = "one", derivatives: bool = True):
     """Gains of shifts calibrated on their samples with t < ``t_end`` only: (g (E, n_g),
     ∂g/∂θ (E, n_g, p), ∂g/∂q0 (E, n_g, n), info per shift).
 
     q0 (E, n): start states (gain entries ignored); t (K,); u (E, K, n_in); y (E, K, m)
     measured outputs; ``Qdiag`` (m,) the training problem's channel weights.  Minimizes
     ½ Σ_{t_k < t_end} h·(ŷ − y)ᵀQ(ŷ − y) + the training prior ½·w/n_train·(log g/σ)² over
-    log g with θ fixed (:func:`pre_window_program`).  A window of fewer than 3 samples
-    gives g = 1 (zero derivative); a calibration that does not converge or whose window
-    simulates non-finite gives g = 1 (``failed = "one"``, validation) or NaN (``"nan"``,
-    training: the trial point is then rejected); ``info`` says which.
+    log g with θ fixed (:func:`pre_window_program`; the derivatives by
+    :func:`pre_window_derivative_program`, zeros with ``derivatives=False``).  A window
+    of fewer than 3 samples gives g = 1 (zero derivative); a calibration that does not
+    converge or whose window simulates non-finite gives g = 1 (``failed = "one"``,
+    validation) or NaN (``"nan"``, training: the trial point is then rejected); ``info``
+    says which.
     """
     q0 = np.asarray(q0, float)
     E, n = q0.shape
     ng, p = len(model.gain_state_idx), len(model.param_names)
     K = int(np.sum(np.asarray(t) < t_end))
+    g, dth, dq = np.ones((E, ng)), np.zeros((E, ng, p)), np.zeros((E, ng, n))
     if K < 3:
-        note = {"samples": K, "note": "pre-window too short; gain = 1"}
-        return (np.ones((E, ng)), np.zeros((E, ng, p)), np.zeros((E, ng, n)),
-                [dict(note) for _ in range(E)])
+        return g, dth, dq, [{"samples": K, "note": "pre-window too short; gain = 1"}
+                            for _ in range(E)]
     h = np.diff(np.asarray(t, float)[:K])
     sw = np.sqrt(np.asarray(Qdiag, float) * float(np.median(np.diff(t))))
-    c = weight / max(n_train, 1) / sigma ** 2
-    prog = pre_window_program(model, int(substeps), tuple(int(i) for i in meas_idx))
+    c = float(weight / max(n_train, 1) / sigma ** 2)
+    key = (model, int(substeps), tuple(int(i) for i in meas_idx))
+    prog = pre_window_program(*key)
     theta, h, sw, u, y = jit_arg(theta), jit_arg(h), jit_arg(sw), np.asarray(u), np.asarray(y)
-    g, dth, dq = np.ones((E, ng)), np.zeros((E, ng, p)), np.zeros((E, ng, n))
     infos = []
     for e in range(E):
-        eta, a, b, last, k = (np.asarray(o) for o in prog(
-            theta, jit_arg(q0[e]), jit_arg(u[e, :K]), jit_arg(y[e, :K]), h, sw, float(c),
-            int(iters)))
-        ok = bool(float(last) <= PRE_WINDOW_CONVERGED and np.isfinite(eta).all()
-                  and np.isfinite(a).all() and np.isfinite(b).all())
+        args = (theta, jit_arg(q0[e]), jit_arg(u[e, :K]), jit_arg(y[e, :K]), h, sw, c)
+        eta, last, k = (np.asarray(o) for o in prog(*args, int(iters)))
+        ok = bool(float(last) <= PRE_WINDOW_CONVERGED and np.isfinite(eta).all())
+        if ok and derivatives:
+            a, b = (np.asarray(o) for o in pre_window_derivative_program(*key)(
+                *args, jit_arg(eta)))
+            ok = bool(np.isfinite(a).all() and np.isfinite(b).all())
         info = {"samples": K, "iterations": int(k), "last_step": float(last)}
         if ok:
             g[e] = np.exp(eta)
-            dth[e], dq[e] = g[e][:, None] * a, g[e][:, None] * b
+            if derivatives:
+                dth[e], dq[e] = g[e][:, None] * a, g[e][:, None] * b
         else:
             g[e] = np.nan if failed == "nan" else 1.0
             info["note"] = ("calibration did not converge or the window simulates "
@@ -231,5 +267,6 @@ def calibrate_pre_window(model: InputGainModel, theta, q0, t, u, y, Qdiag, *,
     validation protocol's calibration of held-out shifts."""
     g, _, _, info = pre_window_gains(model, theta, q0, t, u, y, Qdiag, t_end=t_end,
                                      weight=weight, sigma=sigma, n_train=n_train,
-                                     substeps=substeps, meas_idx=meas_idx, iters=iters)
+                                     substeps=substeps, meas_idx=meas_idx, iters=iters,
+                                     derivatives=False)
     return g, info
