@@ -144,9 +144,13 @@ def _window_gradient(model, substeps, meas_idx):
         yh = forward_states(step, theta, qq[None], u[None], h)[0][:, meas]
         return ((yh - y) * sw).ravel()
 
-    def F(eta, theta, q, u, y, h, sw, c):
-        J = jax.jacfwd(resid)(eta, theta, q, u, y, h, sw)
-        return J.T @ resid(eta, theta, q, u, y, h, sw) + c * eta, J
+    def with_value(eta, *args):
+        r = resid(eta, *args)
+        return r, r
+
+    def F(eta, theta, q, u, y, h, sw, c):  # one simulation for r and J
+        J, r = jax.jacfwd(with_value, has_aux=True)(eta, theta, q, u, y, h, sw)
+        return J.T @ r + c * eta, J
 
     return F
 
