@@ -60,32 +60,25 @@ class Variables:
         self.follows = bool(self.follow_idx)
         self._followed_at = None  # (θ, values, ∂/∂θ) of the last θ
 
-    def prior(self, q0):
-        """(½·c·Σ (log g)², d/d zq) of the gain prior (zeros without nuisance)."""
-        gz = np.zeros(self.nq)
-        if not self._gpos.size:
-            return 0.0, gz
-        g = np.asarray(q0, float)[self.gmask]
-        if np.any(g <= 0):
-            return np.inf, gz
-        lg = np.log(g)
-        gz[self._gpos] = self._gc * lg / g * Q0_SCALE
-        return 0.5 * self._gc * float(lg @ lg), gz
-
-    def followed_gain_prior(self, theta, q0):
-        """The same prior on gains that follow θ (nuisance_fit="pre_window"): (residual
-        rows √c·log g (E·n_g,), their Jacobian wrt θ (E·n_g, p)); empty without them.
-        It anchors the gains' geometric mean at 1, as in the joint fit (the pre-window
-        calibration alone leaves the engine-torque scale of θ nearly free to trade
-        against every gain at once)."""
-        p = self.problem
-        if not p.gains_follow:
-            return np.zeros(0), np.zeros((0, p.model.n_params))
-        ng = len(p.gain_idx)
-        g = np.asarray(q0, float)[:, p.gain_idx].reshape(-1)
-        dg = self.followed(theta)[1][:, -ng:, :].reshape(g.size, -1)
+    def gain_prior_rows(self, theta, q0):
+        """The gain prior ½·c·Σ (log g)² as residual rows √c·log g over every gain the
+        fit sets - estimated (joint) or following θ (nuisance_fit="pre_window") - and
+        their Jacobian wrt z (E·n_g or 0 rows).  It anchors the gains' geometric mean at
+        1 (θ's engine-torque scale trades against every gain at once)."""
+        p, q0 = self.problem, np.asarray(q0, float)
         sc = np.sqrt(self._gc)
-        return sc * np.log(np.maximum(g, 1e-300)), (sc / g)[:, None] * dg
+        if p.gains_follow:  # g(θ): through the calibration's derivative
+            g = q0[:, p.gain_idx].reshape(-1)
+            dg = self.followed(theta)[1][:, -len(p.gain_idx):, :].reshape(g.size, -1)
+            Jz = np.zeros((g.size, self.size))
+            Jz[:, : self.fi.size] = (sc / g)[:, None] * dg[:, self.fi] * self.s_theta[self.fi]
+        elif self._gpos.size:  # estimated: their own z entries
+            g = q0[self.gmask]
+            Jz = np.zeros((g.size, self.size))
+            Jz[np.arange(g.size), self.fi.size + self._gpos] = sc / g * Q0_SCALE
+        else:
+            return np.zeros(0), np.zeros((0, self.size))
+        return sc * np.log(np.maximum(g, 1e-300)), Jz
 
     @property
     def size(self) -> int:
@@ -131,8 +124,10 @@ class Variables:
             return last[1]
         th, q0 = self.unpack(z)
         s = self.stability.value(th) if self.stability is not None else 0.0
-        rg = self.followed_gain_prior(th, q0)[0]
-        f = self.cost.value(th, q0) + self.prior(q0)[0] + s + 0.5 * float(rg @ rg)
+        if self._gpos.size and np.any(q0[self.gmask] <= 0):
+            return np.inf
+        rg = self.gain_prior_rows(th, q0)[0]
+        f = self.cost.value(th, q0) + s + 0.5 * float(rg @ rg)
         self._last_fun = (z.copy(), f)
         return f
 
@@ -142,15 +137,13 @@ class Variables:
         if self.follows:  # q0 entries set from θ: the chain rule through them
             gt = np.asarray(gt) + np.einsum(
                 "er,erp->p", np.asarray(gq)[:, self.follow_idx], self.followed(th)[1])
-        Jp, gp = self.prior(q0)
-        rg, Jg = self.followed_gain_prior(th, q0)
-        if rg.size:
-            Jp, gt = Jp + 0.5 * float(rg @ rg), np.asarray(gt) + Jg.T @ rg
         if self.stability is not None:
             Js, gs = self.stability.value_and_grad(th)
             J, gt = J + Js, np.asarray(gt) + gs
-        return J + Jp, np.concatenate([gt[self.fi] * self.s_theta[self.fi],
-                                       (gq * Q0_SCALE)[self.qmask] + gp])
+        rg, Jg = self.gain_prior_rows(th, q0)
+        grad = np.concatenate([gt[self.fi] * self.s_theta[self.fi],
+                               (gq * Q0_SCALE)[self.qmask]]) + Jg.T @ rg
+        return J + 0.5 * float(rg @ rg), grad
 
     def residual_fun(self, z):
         """J(z) = ½‖r(z)‖² (inf when a shift leaves the model's valid region or a gain is
@@ -219,20 +212,8 @@ class Variables:
             Jq[e * K * m:(e + 1) * K * m, e * n:(e + 1) * n] = jqs[e].reshape(K * m, n)
         Jr = np.hstack([Jt, Jq[:, self.qmask.reshape(-1)]])
         rows_r, rows_J = [r], [Jr]
-        if self._gpos.size:
-            g = q0[self.gmask]
-            lg = np.log(np.maximum(g, 1e-300))
-            sc = np.sqrt(self._gc)
-            rows_r.append(sc * lg)
-            Jg = np.zeros((g.size, Jr.shape[1]))
-            Jg[np.arange(g.size), self.fi.size + self._gpos] = sc / g * Q0_SCALE
-            rows_J.append(Jg)
-        rg, Jgt = self.followed_gain_prior(th, q0)
-        if rg.size:
-            rows_r.append(rg)
-            Jg = np.zeros((rg.size, Jr.shape[1]))
-            Jg[:, : self.fi.size] = Jgt[:, self.fi] * self.s_theta[self.fi]
-            rows_J.append(Jg)
+        rg, Jg = self.gain_prior_rows(th, q0)
+        rows_r.append(rg), rows_J.append(Jg)
         if self.stability is not None:
             rs, Js = self.stability.residuals(th)
             rows_r.append(rs)
@@ -610,7 +591,10 @@ def validation(problem: IdentificationProblem, theta, experiments,
     """
     from shiftlab.identify.nuisance import calibrate_pre_window
 
-    vp = problem.with_experiments(experiments)
+    exps = list(experiments)
+    same = len(exps) == len(problem.experiments) and all(  # the training shifts: their
+        a is b for a, b in zip(exps, problem.experiments, strict=True))  # data as it is
+    vp = problem if same else problem.with_experiments(exps)
     q0 = vp.initial_states(theta)
 
     def score(q):
