@@ -584,13 +584,11 @@ def validation(problem: IdentificationProblem, theta, experiments,
 
     Protocol: q0 by the first-sample rule; with nuisance gains, each shift's gain is
     calibrated on its pre-command window only (t < 0,
-    :func:`shiftlab.identify.nuisance.calibrate_pre_window`, the calibration
+    :meth:`IdentificationProblem.pre_window_gains`, the calibration
     ``nuisance_fit = "pre_window"`` trains with), then the whole shift is
     simulated.  Returns {"metrics", "states", "q0", "gains"} and, with nuisance,
     "metrics_plain" / "states_plain" (gain = 1: the plain first-sample validation).
     """
-    from shiftlab.identify.nuisance import calibrate_pre_window
-
     exps = list(experiments)
     same = len(exps) == len(problem.experiments) and all(  # the training shifts: their
         a is b for a, b in zip(exps, problem.experiments, strict=True))  # data as it is
@@ -606,10 +604,8 @@ def validation(problem: IdentificationProblem, theta, experiments,
     st, met = score(q0)
     out = {"metrics": met, "states": st, "q0": q0, "problem": vp}
     if vp.gain_idx and calibrate:
-        gains, info = calibrate_pre_window(  # what nuisance_fit="pre_window" trains with
-            vp.model, theta, q0, vp.t, vp.u, vp.y, np.diag(problem.Q),
-            weight=problem.nuisance_weight, sigma=problem.nuisance_sigma,
-            n_train=problem.n_experiments, substeps=vp.substeps, meas_idx=vp.meas_idx)
+        gains, _, _, info = problem.pre_window_gains(  # nuisance_fit="pre_window" trains
+            theta, q0, vp, derivatives=False, failed="one")  # with the same calibration
         q1 = q0.copy()
         q1[:, vp.gain_idx] = gains
         st1, met1 = score(q1)

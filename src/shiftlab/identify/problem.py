@@ -450,7 +450,7 @@ class IdentificationProblem:
         E, p = len(self.experiments), self.model.n_params
         q = np.array(q0, float)
         vals, ders = [], []
-        ri = self.rule_idx if self.estimate_q0 == "rule" else []
+        ri = [i for i in self.follow_idx if i not in self.gain_idx]
         dqu = np.zeros((E, 0, p))
         if ri:
             qu, dqu = self.rule_states(theta)
@@ -477,25 +477,27 @@ class IdentificationProblem:
                 "with a pre-command window of at least 3 samples, or use nuisance_fit = "
                 "\"joint\"")
 
-    def pre_window_gains(self, theta, q0):
-        """(g, ∂g/∂θ, ∂g/∂q0, info) of every training shift calibrated on its
-        pre-command window from start ``q0`` at θ: validation's calibration
-        (:func:`shiftlab.identify.nuisance.pre_window_gains`, this problem's channel
-        weights and gain prior); a failed calibration gives NaN (the point is invalid)."""
+    def pre_window_gains(self, theta, q0, data: IdentificationProblem | None = None, *,
+                         derivatives: bool = True, failed: str = "nan"):
+        """(g, ∂g/∂θ, ∂g/∂q0, info) of the shifts of ``data`` (default: this problem's
+        training shifts) calibrated on their pre-command windows from start ``q0`` at θ
+        (:func:`shiftlab.identify.nuisance.pre_window_gains`) with this problem's channel
+        weights and gain prior: the one calibration training follows and validation
+        uses.  ``failed``: "nan" (training: the point is invalid) or "one" (validation)."""
         from shiftlab.identify.nuisance import pre_window_gains
 
+        d = self if data is None else data
         return pre_window_gains(
-            self.model, theta, q0, self.t, self.u, self.y, np.diag(self.Q),
+            d.model, theta, q0, d.t, d.u, d.y, np.diag(self.Q),
             weight=self.nuisance_weight, sigma=self.nuisance_sigma,
-            n_train=self.n_experiments, substeps=self.substeps, meas_idx=self.meas_idx,
-            failed="nan")
+            n_train=self.n_experiments, substeps=d.substeps, meas_idx=d.meas_idx,
+            failed=failed, derivatives=derivatives)
 
-    def chain_q0(self, jt, jq, dq, idx=None):
-        """∂ŷ/∂θ with q0 entries ``idx`` (default :attr:`follow_idx`) set from θ:
-        jt + ∂ŷ/∂q_idx · ∂q_idx/∂θ, from :func:`sensitivities`' jt (E,K,m,p), jq (E,K,m,n)
-        and :meth:`followed_states`' derivative dq (E, r, p)."""
-        idx = self.follow_idx if idx is None else idx
-        return jt + np.einsum("ekmr,erp->ekmp", jq[..., idx], dq)
+    def chain_q0(self, jt, jq, dq):
+        """∂ŷ/∂θ with the :attr:`follow_idx` q0 entries set from θ: jt + ∂ŷ/∂q_f ·
+        ∂q_f/∂θ, from :func:`sensitivities`' jt (E,K,m,p), jq (E,K,m,n) and
+        :meth:`followed_states`' derivative dq (E, r, p)."""
+        return jt + np.einsum("ekmr,erp->ekmp", jq[..., self.follow_idx], dq)
 
     def without_nuisance(self) -> IdentificationProblem:
         """The same problem (data, weights, delays) on the base model, no gains."""
