@@ -680,3 +680,40 @@ def test_training_shifts_are_validated_as_held_out_ones():
     warn = []
     _warn_train_validated(m, prob, warn)
     assert warn == []
+
+
+def test_cli_geodesic_switch(tmp_path):
+    """``--no-geodesic`` runs plain Levenberg-Marquardt (the same fit as
+    ``GaussNewton(geodesic=False)`` in Python) and result.json records the choice; a
+    non-boolean TOML value is a clear error; the default keeps old checkpoints' fingerprint."""
+    import dataclasses
+
+    from shiftlab import plant
+    from shiftlab.config import load_section
+    from shiftlab.data import load_shift_file, write_experiment
+    from shiftlab.errors import ConfigError
+    from shiftlab.identify.api import LATER_OPTIONS
+    from shiftlab.identify.options import IdentifyOptions
+    from test_cli_e2e import run
+
+    files = [write_experiment(e, tmp_path / f"{e.name}.csv")
+             for e in plant.ensemble(2, seed=4)]
+    costs = {}
+    for flag in ("--geodesic", "--no-geodesic"):
+        out = tmp_path / flag
+        run("identify", "--train", *files, "--out", out, "--max-iter", 4, flag, "--json")
+        res = json.loads((out / "result.json").read_text())
+        assert res["options"]["geodesic"] is (flag == "--geodesic")
+        costs[flag] = res["cost"]
+    assert costs["--geodesic"] != costs["--no-geodesic"]
+    prob = IdentificationProblem(TorqueConverter(), [load_shift_file(f) for f in files])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plain = fit(prob, optimizer=GaussNewton(max_iter=4, geodesic=False),
+                    covariance=False)
+    assert plain.cost == pytest.approx(costs["--no-geodesic"], rel=1e-9)
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text('[identify]\ngeodesic = "yes"\n')
+    with pytest.raises(ConfigError, match="geodesic"):
+        load_section(cfg, "identify", IdentifyOptions)
+    assert dataclasses.asdict(IdentifyOptions())["geodesic"] is LATER_OPTIONS["geodesic"]

@@ -21,6 +21,9 @@ def identify(
     optimizer: str = typer.Option(None, "--optimizer",
                                   help="lbfgsb, cg, steepest or gauss-newton"),
     max_iter: int = typer.Option(None, "--max-iter", help="iteration limit"),
+    geodesic: bool = typer.Option(None, "--geodesic/--no-geodesic",
+                                  help="gauss-newton: steps with geodesic acceleration "
+                                       "(default) or plain Levenberg-Marquardt"),
     offgoing: str = typer.Option(None, "--offgoing",
                                  help="combined: the off-going clutch input, capacity "
                                       "(pressure x gain, the paper's) or load_share (the "
@@ -59,6 +62,8 @@ def identify(
         over["optimizer"] = optimizer
     if max_iter is not None:
         over["max_iter"] = max_iter
+    if geodesic is not None:
+        over["geodesic"] = geodesic
     if offgoing is not None:
         over["offgoing"] = offgoing
     if nuisance_fit is not None:

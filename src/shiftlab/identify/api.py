@@ -30,7 +30,7 @@ def build_model(name: str, model_options: dict | None = None):
 
 #: options added after identify checkpoints existed, with their defaults: left out of the
 #: fingerprint at their default, so a checkpoint written before them still resumes
-LATER_OPTIONS = {"offgoing": "capacity", "nuisance_fit": "joint"}
+LATER_OPTIONS = {"offgoing": "capacity", "nuisance_fit": "joint", "geodesic": True}
 
 
 def identify_experiments(train, validate=(), options: IdentifyOptions | None = None,
@@ -66,7 +66,8 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
         from shiftlab.identify.profile import profile_names
 
         profile_names(prob, o.profile_ci)
-    opt = make_optimizer(o.optimizer, max_iter=o.max_iter, gtol=o.gtol, ftol=o.ftol)
+    opt = make_optimizer(o.optimizer, geodesic=o.geodesic, max_iter=o.max_iter, gtol=o.gtol,
+                         ftol=o.ftol)
     opt.checkpoint, opt.resume = checkpoint, resume
     res = fit(prob, theta0=theta0, optimizer=opt, init=o.init, validate=list(validate),
               callback=callback, covariance=o.covariance,

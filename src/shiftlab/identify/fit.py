@@ -147,13 +147,13 @@ class Variables:
 
     def residual_fun(self, z):
         """J(z) = ½‖r(z)‖² (inf when a shift leaves the model's valid region or a gain is
-        ≤ 0): :meth:`fun` from the residual program that Gauss-Newton evaluates anyway,
-        so a fit by Gauss-Newton compiles one program for the cost, its Jacobian and
-        the trajectories.  The residuals of the last z are kept: an accepted trial
-        point's Jacobian is the next step's.  A rejected trial point costs a Jacobian
-        (≈ 3× a cost evaluation; measured: 0.45 s less compile, ~10 % more run time
-        over 200 iterations of the Fig. 2 fit), and it runs on the client, also when
-        the problem has a cluster backend."""
+        ≤ 0): :meth:`fun` from the residual program that Gauss-Newton evaluates anyway.
+        The residuals of the last z are kept: an accepted trial point's Jacobian is the
+        next step's.  A rejected trial point costs a Jacobian (≈ 3× a forward
+        simulation); evaluating trial points by :meth:`residual_vector` instead, and the
+        Jacobian only once accepted, was measured as a wash (accepted points then cost
+        both: 0.99 against 0.92 s of evaluations over the Fig. 2 fit without gains).  It
+        runs on the client, also when the problem has a cluster backend."""
         if self._gpos.size and np.any(np.asarray(self.unpack(z)[1])[self.gmask] <= 0):
             return np.inf
         r, _ = self.residuals(z)
@@ -192,16 +192,29 @@ class Variables:
         last = getattr(self, "_last_residuals", None)
         return last if last is not None and np.array_equal(last[0], z) else None
 
+    def residual_vector(self, z) -> np.ndarray:
+        """r(z) alone, from a forward simulation (no sensitivities: about a third of
+        :meth:`residuals`' cost); non-finite where a shift leaves the valid region.
+        Gauss-Newton's geodesic probe."""
+        th, q0 = self.unpack(z)
+        r = self._data_rows(self.problem.predict(th, q0))
+        return np.concatenate([r, *self._prior_rows(th, q0)[0]])
+
+    def _data_rows(self, states):
+        """The data residual rows √w_k Lqᵀ(ŷ_k − y_k) (Q = Lq Lqᵀ) of simulated states."""
+        p = self.problem
+        sw = np.sqrt(np.asarray(self.cost.data.w))[None, :, None]  # (1, K, 1)
+        return (sw * _weigh(states[..., p.meas_idx] - p.y, self._Lq)).reshape(-1)
+
     def _residuals(self, z):
         p = self.problem
         th, q0 = self.unpack(z)
         states, valid, jt, jq = sensitivities(p, th, q0)
         if self.follows:
             jt = p.chain_q0(jt, jq, self.followed(th)[1])
-        yhat = states[..., p.meas_idx]
+        r = self._data_rows(states)
         sw = np.sqrt(np.asarray(self.cost.data.w))[None, :, None]  # (1, K, 1)
-        Lq = self._Lq  # Q = Lq Lqᵀ: rows √w_k Lqᵀ(ŷ_k − y_k)
-        r = (sw * _weigh(yhat - p.y, Lq)).reshape(-1)
+        Lq = self._Lq
         E, K, m = p.y.shape
         n = p.model.n_states
         jtL = _weigh(jt[..., self.fi], Lq, axis=-2)
@@ -211,33 +224,48 @@ class Variables:
         for e in range(E):
             Jq[e * K * m:(e + 1) * K * m, e * n:(e + 1) * n] = jqs[e].reshape(K * m, n)
         Jr = np.hstack([Jt, Jq[:, self.qmask.reshape(-1)]])
-        rows_r, rows_J = [r], [Jr]
+        rows_r, rows_J = self._prior_rows(th, q0, Jr.shape[1])
+        return (np.concatenate([r, *rows_r]), np.vstack([Jr, *rows_J]), bool(np.all(valid)),
+                states)
+
+    def _prior_rows(self, theta, q0, ncols=None):
+        """The residual rows after the data's - gain prior, stability penalty, θ̄ prior
+        (R̄), initial-state prior (R0) - and their Jacobians wrt z (``ncols`` columns;
+        None: the rows alone, and an empty Jacobian list)."""
+        p, th = self.problem, theta
+        jac = ncols is not None
         rg, Jg = self.gain_prior_rows(th, q0)
-        rows_r.append(rg), rows_J.append(Jg)
+        rows_r, rows_J = [rg], [Jg]
         if self.stability is not None:
-            rs, Js = self.stability.residuals(th)
+            if jac:
+                rs, Js = self.stability.residuals(th)
+                Jsz = np.zeros((rs.size, ncols))
+                Jsz[:, : self.fi.size] = Js[:, self.fi] * self.s_theta[self.fi]
+                rows_J.append(Jsz)
+            else:  # the value program: a quarter of the Jacobian's cost
+                rs = self.stability.residual_rows(th)
             rows_r.append(rs)
-            Jsz = np.zeros((rs.size, Jr.shape[1]))
-            Jsz[:, : self.fi.size] = Js[:, self.fi] * self.s_theta[self.fi]
-            rows_J.append(Jsz)
         L = self._Lbar
         if L is not None:
             ref = np.asarray(self.cost.data.theta_ref)
             rows_r.append(L.T @ (th - ref))
-            Jp = np.zeros((L.shape[1], Jr.shape[1]))
-            Jp[:, : self.fi.size] = (L.T)[:, self.fi] * self.s_theta[self.fi]
-            rows_J.append(Jp)
+            if jac:
+                Jp = np.zeros((L.shape[1], ncols))
+                Jp[:, : self.fi.size] = (L.T)[:, self.fi] * self.s_theta[self.fi]
+                rows_J.append(Jp)
         L0 = self._L0
         if L0 is not None:
-            idx = p.meas_idx
+            E, n, idx = p.n_experiments, p.model.n_states, p.meas_idx
             y0 = np.asarray(self.cost.data.y0)
             for e in range(E):
                 rows_r.append(L0.T @ (q0[e, idx] - y0[e]))
-                Je = np.zeros((len(idx), E, n))
-                Je[:, e, idx] = L0.T * Q0_SCALE
-                rows_J.append(np.hstack([np.zeros((len(idx), self.fi.size)),
-                                         Je.reshape(len(idx), -1)[:, self.qmask.reshape(-1)]]))
-        return np.concatenate(rows_r), np.vstack(rows_J), bool(np.all(valid)), states
+                if jac:
+                    Je = np.zeros((len(idx), E, n))
+                    Je[:, e, idx] = L0.T * Q0_SCALE
+                    rows_J.append(np.hstack([
+                        np.zeros((len(idx), self.fi.size)),
+                        Je.reshape(len(idx), -1)[:, self.qmask.reshape(-1)]]))
+        return rows_r, (rows_J if jac else [])
 
 
 def _check_unique_names(train, validate):
@@ -346,7 +374,8 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
         from shiftlab.identify.options import IdentifyOptions
 
         d = IdentifyOptions()
-        optimizer = make_optimizer(d.optimizer, max_iter=d.max_iter, gtol=d.gtol, ftol=d.ftol)
+        optimizer = make_optimizer(d.optimizer, geodesic=d.geodesic, max_iter=d.max_iter,
+                                   gtol=d.gtol, ftol=d.ftol)
     t0 = time.perf_counter()
     gn = isinstance(optimizer, GaussNewton)
     if theta0 is None:
@@ -384,12 +413,13 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
     timings["jit_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     res: OptimizeResult = optimizer.minimize(fun, fun_grad, z0, bounds=v.bounds(),
-                                             callback=callback, residuals=v.residuals)
+                                             callback=callback, residuals=v.residuals,
+                                             residual_vector=v.residual_vector)
     hist_c, hist_g = list(res.cost_history), list(res.grad_norm_history)
     if polish and res.status != Status.INVALID_START and not gn:
         r2 = GaussNewton(max_iter=30, gtol=getattr(optimizer, "gtol", 1e-9)).minimize(
             v.residual_fun, v.residual_fun_grad, res.x, bounds=v.bounds(),
-            residuals=v.residuals)
+            residuals=v.residuals, residual_vector=v.residual_vector)
         if np.isfinite(r2.fun) and r2.fun <= res.fun:
             hist_c += r2.cost_history[1:]
             hist_g += r2.grad_norm_history[1:]

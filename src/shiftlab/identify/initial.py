@@ -288,8 +288,10 @@ def _refine_torque_path(problem: IdentificationProblem, theta, sel):
     try:
         with warnings.catch_warnings():  # the outer fit reports on the final θ
             warnings.simplefilter("ignore")
-            r = fit(sub, theta0=th_t, optimizer=GaussNewton(max_iter=40), covariance=False,
-                    train_validated=False)
+            # plain LM: the start it gives was measured; with the geodesic steps the
+            # Fig. 3 fit went from it to a worse minimum (J 0.082 against 0.045)
+            r = fit(sub, theta0=th_t, optimizer=GaussNewton(max_iter=40, geodesic=False),
+                    covariance=False, train_validated=False)
     except Exception as e:  # noqa: BLE001 - the start stays usable without refinement
         return None, f"failed ({type(e).__name__}: {e})"
     if not np.isfinite(r.cost) or r.cost > r.cost_start:

@@ -5,8 +5,9 @@
   (``scipy.optimize.minimize_scalar(method="bounded")`` on a bracket found by expansion).
 * :class:`LBFGSB`: SciPy's L-BFGS-B with bounds, driven by the adjoint gradient.
 * :class:`GaussNewton`: Levenberg-Marquardt on the residuals with their forward-mode
-  Jacobian (needs a ``residuals`` callable; used for final polishing / covariance-grade
-  convergence).
+  Jacobian and geodesic acceleration (needs a ``residuals`` callable; the default of
+  :func:`shiftlab.identify.fit`, chosen by ``benchmarks/bench_optimizers.py``, where it
+  beat every other method and ``scipy.optimize.least_squares`` on the same Jacobian).
 
 A point where the simulation leaves the valid region has f = inf.  Line searches treat it
 as "too far" and backtrack; such a point is never accepted or returned.  Every optimizer
@@ -409,20 +410,35 @@ class GaussNewton(_Checkpointing):
     """Levenberg-Marquardt on the weighted residuals with their exact Jacobian.
 
     Needs ``residuals(z) -> (r, Jr)`` (see :meth:`IdentificationProblem` fitting); each
-    step solves (JᵀJ + μ diag(JᵀJ)) δ = -Jᵀr, accepted only if the cost is finite and
-    decreases.  Bounds are enforced by projection.
+    step solves (JᵀJ + μ D) v = -Jᵀr with D = diag(JᵀJ), accepted only if the cost is
+    finite and decreases.  Bounds are enforced by projection.
+
+    geodesic: add the geodesic acceleration of Transtrum & Sethna (2012, "Improvements to
+    the Levenberg-Marquardt algorithm for nonlinear least-squares minimization"): the
+    second directional derivative r''·v·v ≈ (2/h)((r(z + h v) − r)/h − J v) from one more
+    residual evaluation gives a = −(JᵀJ + μ D)⁻¹ Jᵀ r''vv, and the step is v + a/2 where
+    its scaled size ‖a‖ ≤ ``geodesic_alpha``·‖v‖/2 (else the plain step).  It follows
+    the curved valleys of the shift models' costs: measured in
+    ``benchmarks/bench_optimizers.py``.
     """
 
     max_iter: int = 100
     gtol: float = 1e-9
     ftol: float = 1e-13
+    geodesic: bool = True
+    geodesic_h: float = 0.1
+    geodesic_alpha: float = 0.75
     checkpoint: object = field(default=None, repr=False, compare=False)
     resume: dict | None = field(default=None, repr=False, compare=False)
     name = "gauss-newton"
 
-    def minimize(self, fun, fun_grad, x0, bounds=None, callback=None, residuals=None, **_):
+    def minimize(self, fun, fun_grad, x0, bounds=None, callback=None, residuals=None,
+                 residual_vector=None, **_):
+        """``residual_vector(z) -> r`` (optional): r alone, cheaper than ``residuals``,
+        for the geodesic probe."""
         if residuals is None:
             raise ValueError("GaussNewton needs `residuals`")
+        probe = residual_vector or (lambda z: residuals(z)[0])
         t0 = time.perf_counter()
         tr, lb, ub, x, res, f, g = self._start(fun, fun_grad, x0, bounds, callback)
         if res is not None:
@@ -449,11 +465,15 @@ class GaussNewton(_Checkpointing):
             dH = np.maximum(np.diag(H), 1e-12 * np.max(np.diag(H)))
             accepted = False
             for _ in range(20):
+                A = H + mu * np.diag(dH)
                 try:
-                    step = -np.linalg.solve(H + mu * np.diag(dH), gr)
+                    step = -np.linalg.solve(A, gr)
                 except np.linalg.LinAlgError:
                     mu *= 10
                     continue
+                if self.geodesic:
+                    tr.nfev += 1
+                    step = step + 0.5 * self._acceleration(probe, x, r, Jr, A, dH, step)
                 xn = _project(x + step, lb, ub)
                 fn = tr.f(xn)
                 if np.isfinite(fn) and fn < f:
@@ -476,15 +496,33 @@ class GaussNewton(_Checkpointing):
                               status.message + tr.note(), tr.costs, tr.gnorms,
                               time.perf_counter() - t0)
 
+    def _acceleration(self, probe, x, r, Jr, A, dH, v):
+        """Geodesic acceleration a for the step v from ``probe(z) -> r`` (zeros where
+        r(x + h v) is not finite or a is too large to trust)."""
+        h = self.geodesic_h
+        with np.errstate(over="ignore", invalid="ignore"):
+            rh = np.asarray(probe(x + h * v))
+            if not np.all(np.isfinite(rh)):
+                return np.zeros_like(v)
+            rvv = (2.0 / h) * ((rh - r) / h - Jr @ v)
+        a = -np.linalg.solve(A, Jr.T @ rvv)
+        d = np.sqrt(dH)
+        if 2.0 * np.linalg.norm(d * a) > self.geodesic_alpha * np.linalg.norm(d * v):
+            return np.zeros_like(v)
+        return a
+
 
 OPTIMIZER_CLASSES = {"steepest": SteepestDescent, "cg": NonlinearCG, "lbfgsb": LBFGSB,
                      "gauss-newton": GaussNewton}
 
 
-def make_optimizer(name: str, **kw):
+def make_optimizer(name: str, geodesic: bool = True, **kw):
+    """The optimizer ``name`` with options ``kw``; ``geodesic`` applies to Gauss-Newton."""
     from shiftlab.errors import ConfigError
 
     if name not in OPTIMIZER_CLASSES:
         raise ConfigError(f"unknown optimizer `{name}`; choose one of "
                           f"{', '.join(OPTIMIZER_CLASSES)}")
+    if name == "gauss-newton":
+        kw["geodesic"] = geodesic
     return OPTIMIZER_CLASSES[name](**kw)

@@ -18,8 +18,10 @@ class IdentifyOptions:
     every state that is a data channel).  weights: Q per measured channel (name -> weight,
     multiplied onto the automatic 1/variance weighting; ``weighting = "none"`` uses them
     raw).  R0: initial-condition weight, Rbar: prior weight on (θ - θ̄)/|θ0| (θ̄ = θ0).
-    optimizer: gauss-newton (default, chosen by measurement), lbfgsb, cg (Polak-Ribière
-    + Brent), steepest.
+    optimizer: gauss-newton (default, chosen by measurement:
+    ``benchmarks/bench_optimizers.py``), lbfgsb, cg (Polak-Ribière + Brent), steepest.
+    geodesic: Gauss-Newton's steps with geodesic acceleration (default true; false: plain
+    Levenberg-Marquardt; :class:`shiftlab.identify.GaussNewton`).
     init: ``equation-error`` (default) or ``nominal``.  fixed: parameter names held at their
     start value.  bounds: name -> [lo, hi].  estimate_q0: auto (default: rule for two or
     more training shifts, unmeasured for one), unmeasured, all, rule or none: which states
@@ -59,6 +61,7 @@ class IdentifyOptions:
     R0: float = 0.0
     Rbar: float = 0.0
     optimizer: str = "gauss-newton"
+    geodesic: bool = True
     max_iter: int = 200
     gtol: float = 1e-9
     ftol: float = 1e-13

@@ -188,9 +188,12 @@ class StabilityPenalty:
         r, Jr = self._res_and_jac(th, self.states, self.inputs, self._sw)
         return np.asarray(r), np.asarray(Jr)
 
+    def residual_rows(self, theta) -> np.ndarray:
+        """The residual rows r alone (½‖r‖² is the penalty)."""
+        return np.asarray(self._res(jit_arg(theta), self.states, self.inputs, self._sw))
+
     def value(self, theta) -> float:
-        th = jit_arg(theta)
-        r = np.asarray(self._res(th, self.states, self.inputs, self._sw))
+        r = self.residual_rows(theta)
         return 0.5 * float(r @ r)
 
     def value_and_grad(self, theta):
