@@ -30,6 +30,7 @@ def test_acceleration_is_the_second_order_geodesic_correction():
     v = -np.linalg.solve(A, J.T @ r) * 1e-2  # a short step: the correction is trusted
     a = GaussNewton(geodesic_alpha=1e9)._acceleration(lambda z: res(z)[0], x, r, J, A,
                                                       dH, v)
+    assert a is not None
     rvv = np.einsum("i,kij,j->k", v, B, v)
     np.testing.assert_allclose(a, -np.linalg.solve(A, J.T @ rvv), rtol=1e-6, atol=1e-14)
 
@@ -42,12 +43,12 @@ def test_untrusted_or_invalid_acceleration_falls_back_to_the_plain_step():
     dH = np.diag(H)
     A = H + 1e-3 * np.diag(dH)
     v = -np.linalg.solve(A, J.T @ r) * 100  # a long step: ‖a‖ ≫ ‖v‖
-    assert not np.any(GaussNewton()._acceleration(lambda z: res(z)[0], x, r, J, A, dH, v))
+    assert GaussNewton()._acceleration(lambda z: res(z)[0], x, r, J, A, dH, v) is None
 
     def invalid(z):
         return np.full(r.size, np.nan)
 
-    assert not np.any(GaussNewton()._acceleration(invalid, x, r, J, A, dH, v * 1e-4))
+    assert GaussNewton()._acceleration(invalid, x, r, J, A, dH, v * 1e-4) is None
 
 
 @pytest.mark.parametrize("geodesic", [True, False])
@@ -81,10 +82,12 @@ def test_rosenbrock_converges_and_counts_the_extra_evaluations(geodesic):
     assert extra > 0 or not geodesic
 
 
-@pytest.mark.parametrize("case", ["converter_gains", "combined_priors"])
+@pytest.mark.parametrize("case", ["converter_gains", "converter_pre_window",
+                                  "combined_priors"])
 def test_residual_vector_equals_the_residuals_rows(case):
     """The geodesic probe's forward-only residuals are the Jacobian program's rows: data,
-    gain prior, stability penalty, θ̄ and q0 priors, in the same order."""
+    gain prior (estimated or following θ), stability penalty, θ̄ and q0 priors, in the
+    same order; a non-positive gain is invalid there as in the cost."""
     import warnings
 
     from shiftlab import plant
@@ -95,15 +98,97 @@ def test_residual_vector_equals_the_residuals_rows(case):
     ex = plant.ensemble(2, seed=3)
     if case == "converter_gains":
         prob = IdentificationProblem(TorqueConverter(), ex)
+    elif case == "converter_pre_window":
+        prob = IdentificationProblem(TorqueConverter(), ex, nuisance_fit="pre_window")
     else:
         prob = IdentificationProblem(Combined(), ex[:1], R0=1e-2, Rbar=1e-3)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        th, _ = start_point(prob, "nominal")
+        th, _ = start_point(prob)  # equation-error: the combined model's is unstable
     q0 = prob.initial_states(th)
     v = Variables(prob, th, q0, prob.cost(theta_ref=th * 1.01, Rbar=prob.Rbar * np.eye(th.size)
                                           if np.ndim(prob.Rbar) == 0 else prob.Rbar))
-    z = v.pack(th, q0) + 0.01 * np.random.default_rng(0).standard_normal(v.size)
+    rng = np.random.default_rng(0)
+    z = v.pack(th, q0) + 0.01 * rng.standard_normal(v.size)
+    if v.stability is not None:  # a θ where the penalty is active (the start is stable)
+        for _ in range(50):
+            zs = v.pack(th * (1 + 0.5 * rng.standard_normal(th.size)), q0)
+            if v.stability.value(v.unpack(zs)[0]) > 0:
+                z = zs
+                break
     r_full = v.residuals(z)[0]
     np.testing.assert_allclose(v.residual_vector(z), r_full, rtol=1e-10, atol=1e-12)
-    assert r_full.size > prob.y.size  # the prior rows are there
+    extra = r_full[prob.y.size:]
+    assert extra.size and np.any(extra != 0)  # prior rows (gains; stability, θ̄, q0)
+    if case == "combined_priors":
+        assert np.any(v.stability.residual_rows(v.unpack(z)[0]) != 0)
+    if case == "converter_gains":  # a gain pushed to ≤ 0: invalid, as residual_fun says
+        bad = z.copy()
+        bad[v.fi.size + v._gpos[0]] = -1e3
+        assert not np.isfinite(v.residual_fun(bad))
+        assert np.all(np.isnan(v.residual_vector(bad)))
+
+
+def _rosenbrock():
+    def res(x):
+        return (np.array([10 * (x[1] - x[0] ** 2), 1 - x[0]]),
+                np.array([[-20 * x[0], 10.0], [-1.0, 0.0]]))
+
+    def f(x):
+        r = res(x)[0]
+        return 0.5 * float(r @ r)
+
+    def fg(x):
+        r, J = res(x)
+        return 0.5 * float(r @ r), J.T @ r
+
+    return res, f, fg
+
+
+class _Keep:
+    """A checkpoint that keeps its saves in memory."""
+
+    def __init__(self):
+        self.saves = []
+
+    def save(self, it, x, state):
+        self.saves.append({"iteration": it, "x": np.array(x), "state": dict(state)})
+
+
+@pytest.mark.parametrize("geodesic", [True, False])
+def test_resume_takes_the_same_steps_and_refuses_the_other_kind(geodesic):
+    from shiftlab.errors import ConfigError
+
+    res, f, fg = _rosenbrock()
+    x0 = np.array([-1.2, 1.0])
+    whole = GaussNewton(max_iter=12, geodesic=geodesic).minimize(f, fg, x0, residuals=res)
+    keep = _Keep()
+    GaussNewton(max_iter=4, geodesic=geodesic, checkpoint=keep).minimize(
+        f, fg, x0, residuals=res)
+    assert keep.saves[-1]["state"]["geodesic"] is geodesic
+    resumed = GaussNewton(max_iter=12, geodesic=geodesic, resume=keep.saves[-1]).minimize(
+        f, fg, x0, residuals=res)
+    np.testing.assert_array_equal(resumed.x, whole.x)
+    with pytest.raises(ConfigError, match="geodesic"):
+        GaussNewton(max_iter=12, geodesic=not geodesic, resume=keep.saves[-1]).minimize(
+            f, fg, x0, residuals=res)
+
+
+def test_trust_test_is_twice_as_strict_as_the_papers():
+    """2‖a‖ ≤ α‖v‖ (D-scaled): for a quadratic residual ‖a‖ grows as ‖v‖², so the step
+    scale where it flips is known; just below it the correction is used, just above not."""
+    res, _ = quadratic_residuals(seed=2)
+    x = np.array([0.1, 0.2, -0.3])
+    r, J = res(x)
+    H = J.T @ J
+    dH = np.diag(H)
+    A = H + 1e-2 * np.diag(dH)
+    v0 = -np.linalg.solve(A, J.T @ r) * 1e-3
+    probe = lambda z: res(z)[0]  # noqa: E731
+    gn = GaussNewton(geodesic_alpha=0.75)
+    d = np.sqrt(dH)
+    a0 = GaussNewton(geodesic_alpha=1e9)._acceleration(probe, x, r, J, A, dH, v0)
+    ratio0 = 2 * np.linalg.norm(d * a0) / np.linalg.norm(d * v0)  # ∝ step scale
+    s_flip = 0.75 / ratio0
+    assert gn._acceleration(probe, x, r, J, A, dH, 0.99 * s_flip * v0) is not None
+    assert gn._acceleration(probe, x, r, J, A, dH, 1.01 * s_flip * v0) is None

@@ -685,8 +685,8 @@ def test_training_shifts_are_validated_as_held_out_ones():
 def test_cli_geodesic_switch(tmp_path):
     """``--no-geodesic`` runs plain Levenberg-Marquardt (the same fit as
     ``GaussNewton(geodesic=False)`` in Python) and result.json records the choice; a
-    non-boolean TOML value is a clear error; the default keeps old checkpoints' fingerprint."""
-    import dataclasses
+    non-boolean TOML value is a clear error; checkpoints of the plain steps (all before the
+    option) keep their fingerprint under --no-geodesic only."""
 
     from shiftlab import plant
     from shiftlab.config import load_section
@@ -716,4 +716,5 @@ def test_cli_geodesic_switch(tmp_path):
     cfg.write_text('[identify]\ngeodesic = "yes"\n')
     with pytest.raises(ConfigError, match="geodesic"):
         load_section(cfg, "identify", IdentifyOptions)
-    assert dataclasses.asdict(IdentifyOptions())["geodesic"] is LATER_OPTIONS["geodesic"]
+    # the default differs from the steps before the option: older checkpoints are refused
+    assert IdentifyOptions().geodesic is True and LATER_OPTIONS["geodesic"] is False

@@ -30,7 +30,10 @@ def build_model(name: str, model_options: dict | None = None):
 
 #: options added after identify checkpoints existed, with their defaults: left out of the
 #: fingerprint at their default, so a checkpoint written before them still resumes
-LATER_OPTIONS = {"offgoing": "capacity", "nuisance_fit": "joint", "geodesic": True}
+#: options added later, at the value that gives the behaviour from before they existed:
+#: left out of a checkpoint's fingerprint there, so an older checkpoint resumes (and one
+#: of the old behaviour is refused under another value: plain LM steps were geodesic=False)
+LATER_OPTIONS = {"offgoing": "capacity", "nuisance_fit": "joint", "geodesic": False}
 
 
 def identify_experiments(train, validate=(), options: IdentifyOptions | None = None,

@@ -197,8 +197,11 @@ class Variables:
         :meth:`residuals`' cost); non-finite where a shift leaves the valid region.
         Gauss-Newton's geodesic probe."""
         th, q0 = self.unpack(z)
-        r = self._data_rows(self.problem.predict(th, q0))
-        return np.concatenate([r, *self._prior_rows(th, q0)[0]])
+        r = np.concatenate([self._data_rows(self.problem.predict(th, q0)),
+                            *self._prior_rows(th, q0)[0]])
+        if self._gpos.size and np.any(q0[self.gmask] <= 0):  # as residual_fun: invalid
+            r[:] = np.nan
+        return r
 
     def _data_rows(self, states):
         """The data residual rows √w_k Lqᵀ(ŷ_k − y_k) (Q = Lq Lqᵀ) of simulated states."""
@@ -214,7 +217,7 @@ class Variables:
             jt = p.chain_q0(jt, jq, self.followed(th)[1])
         r = self._data_rows(states)
         sw = np.sqrt(np.asarray(self.cost.data.w))[None, :, None]  # (1, K, 1)
-        Lq = self._Lq
+        Lq = self._Lq  # Q = Lq Lqᵀ
         E, K, m = p.y.shape
         n = p.model.n_states
         jtL = _weigh(jt[..., self.fi], Lq, axis=-2)

@@ -416,9 +416,13 @@ class GaussNewton(_Checkpointing):
     geodesic: add the geodesic acceleration of Transtrum & Sethna (2012, "Improvements to
     the Levenberg-Marquardt algorithm for nonlinear least-squares minimization"): the
     second directional derivative r''·v·v ≈ (2/h)((r(z + h v) − r)/h − J v) from one more
-    residual evaluation gives a = −(JᵀJ + μ D)⁻¹ Jᵀ r''vv, and the step is v + a/2 where
-    its scaled size ‖a‖ ≤ ``geodesic_alpha``·‖v‖/2 (else the plain step).  It follows
-    the curved valleys of the shift models' costs: measured in
+    residual evaluation (``residual_vector``, a forward simulation) gives a = −(JᵀJ +
+    μ D)⁻¹ Jᵀ r''vv, and the step is v + a/2 where the correction's scaled size is small,
+    ‖a‖ ≤ ``geodesic_alpha``·‖v‖/2, else the plain step v.  That test is twice as strict
+    as the paper's (‖a‖ ≤ α‖v‖), and the paper rejects the trial instead of falling back:
+    on the Fig. 3 / experiment 4 fits the paper's rule ended at J 0.078 / 0.44, the strict
+    test with rejection at 0.12 / 0.082, this one at 0.045 / 0.076 (plain LM: 0.078 /
+    0.12).  It follows the curved valleys of the shift models' costs:
     ``benchmarks/bench_optimizers.py``.
     """
 
@@ -448,8 +452,14 @@ class GaussNewton(_Checkpointing):
         if res is None:
             it0, mu = 0, 1e-3
             tr.iterate(f, g)
-            self._save(0, x, tr, mu=mu)
+            self._save(0, x, tr, mu=mu, geodesic=self.geodesic)
         else:  # the damping too: the resumed run takes the same steps
+            if bool(st.get("geodesic", False)) != self.geodesic:
+                from shiftlab.errors import ConfigError
+
+                was = "geodesic" if st.get("geodesic", False) else "plain (geodesic=False)"
+                raise ConfigError(f"the checkpoint was written by Gauss-Newton with {was} "
+                                  "steps; resume with the same `geodesic` setting")
             tr.restore(st)
             mu = float(st["mu"])
         status = Status.MAX_ITER
@@ -472,8 +482,12 @@ class GaussNewton(_Checkpointing):
                     mu *= 10
                     continue
                 if self.geodesic:
+                    if lb is not None:  # the acceleration of the step as bounded
+                        step = _project(x + step, lb, ub) - x
                     tr.nfev += 1
-                    step = step + 0.5 * self._acceleration(probe, x, r, Jr, A, dH, step)
+                    a = self._acceleration(probe, x, r, Jr, A, dH, step)
+                    if a is not None:  # else the plain step (measured: better than
+                        step = step + 0.5 * a  # rejecting it, see the class docstring)
                 xn = _project(x + step, lb, ub)
                 fn = tr.f(xn)
                 if np.isfinite(fn) and fn < f:
@@ -488,7 +502,7 @@ class GaussNewton(_Checkpointing):
             df = f - fn
             x, f, g = xn, fn, gn
             tr.iterate(f, g)
-            self._save(it, x, tr, mu=mu)
+            self._save(it, x, tr, mu=mu, geodesic=self.geodesic)
             if df <= self.ftol * max(abs(f), 1e-300):
                 status = Status.CONVERGED
                 break
@@ -497,18 +511,18 @@ class GaussNewton(_Checkpointing):
                               time.perf_counter() - t0)
 
     def _acceleration(self, probe, x, r, Jr, A, dH, v):
-        """Geodesic acceleration a for the step v from ``probe(z) -> r`` (zeros where
-        r(x + h v) is not finite or a is too large to trust)."""
+        """Geodesic acceleration a for the step v from ``probe(z) -> r``, or None where
+        r(x + h v) is not finite or a is too large to trust (2‖a‖ > α‖v‖, scaled by D)."""
         h = self.geodesic_h
         with np.errstate(over="ignore", invalid="ignore"):
             rh = np.asarray(probe(x + h * v))
             if not np.all(np.isfinite(rh)):
-                return np.zeros_like(v)
+                return None
             rvv = (2.0 / h) * ((rh - r) / h - Jr @ v)
-        a = -np.linalg.solve(A, Jr.T @ rvv)
-        d = np.sqrt(dH)
-        if 2.0 * np.linalg.norm(d * a) > self.geodesic_alpha * np.linalg.norm(d * v):
-            return np.zeros_like(v)
+            a = -np.linalg.solve(A, Jr.T @ rvv)
+            d = np.sqrt(dH)
+            if not 2.0 * np.linalg.norm(d * a) <= self.geodesic_alpha * np.linalg.norm(d * v):
+                return None
         return a
 
 

@@ -21,8 +21,9 @@ import numpy as np
 from shiftlab.errors import ConfigError
 
 
-def _constrained_fit(problem, theta, q0, k_index, max_iter):
-    """Cost of ``problem`` refitted with θ_k held at theta[k_index]; (J, θ, q0)."""
+def _constrained_fit(problem, theta, q0, k_index, max_iter, geodesic=True):
+    """Cost of ``problem`` refitted with θ_k held at theta[k_index]; (J, θ, q0).
+    geodesic: the Gauss-Newton steps of the fit being profiled."""
     from shiftlab.identify.fit import fit
     from shiftlab.identify.optimizers import GaussNewton
 
@@ -32,12 +33,12 @@ def _constrained_fit(problem, theta, q0, k_index, max_iter):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         r = fit(p, theta0=theta, q0=q0, covariance=False, train_validated=False,
-                optimizer=GaussNewton(max_iter=max_iter))
+                optimizer=GaussNewton(max_iter=max_iter, geodesic=geodesic))
     return r.cost, r.theta_vector(), r.q0_array
 
 
 def _bound(problem, th_hat, q_hat, j, sign, sd, J_hat, s2, target, max_steps, rtol,
-           max_iter, limit):
+           max_iter, limit, geodesic=True):
     """θ_k where |τ| = target on one side.
 
     Returns (bound, [(distance, τ), ...], why): why None (found), "unbounded" (τ stays
@@ -53,7 +54,7 @@ def _bound(problem, th_hat, q_hat, j, sign, sd, J_hat, s2, target, max_steps, rt
     for _ in range(max_steps):
         trial = th.copy()
         trial[j] = th_hat[j] + sign * d
-        J, th_new, q_new = _constrained_fit(problem, trial, q0, j, max_iter)
+        J, th_new, q_new = _constrained_fit(problem, trial, q0, j, max_iter, geodesic)
         if not np.isfinite(J):  # simulation left its valid region: come back halfway
             d = 0.5 * (d + pts[-1][0])
             continue
@@ -151,6 +152,7 @@ def profile_ci(problem, result, names=None, level: float = 0.95, *, max_steps: i
     base = problem.with_free(free, torque_path="free")
     dof = problem.residual_dof(free)
     J_hat = float(result.cost)
+    geodesic = bool((result.options or {}).get("geodesic", True))  # as the fit stepped
     s2 = 2.0 * J_hat / dof
     target = float(stats.t.ppf(0.5 + level / 2, dof))
     out = {}
@@ -162,7 +164,7 @@ def profile_ci(problem, result, names=None, level: float = 0.95, *, max_steps: i
         sides, pts, whys = [], [], []
         for sign in (-1.0, 1.0):
             b, p, why = _bound(base, th_hat, q_hat, j, sign, sd, J_hat, s2, target,
-                               max_steps, rtol, max_iter, limit)
+                               max_steps, rtol, max_iter, limit, geodesic)
             sides.append(float(b))
             whys.append(why)
             pts += [[float(th_hat[j] + sign * d), float(sign * t)] for d, t in p[1:]]
