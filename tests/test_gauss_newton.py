@@ -20,6 +20,22 @@ def quadratic_residuals(seed=0, m=7, n=3):
     return res, B
 
 
+def _rosenbrock():
+    def res(x):
+        return (np.array([10 * (x[1] - x[0] ** 2), 1 - x[0]]),
+                np.array([[-20 * x[0], 10.0], [-1.0, 0.0]]))
+
+    def f(x):
+        r = res(x)[0]
+        return 0.5 * float(r @ r)
+
+    def fg(x):
+        r, J = res(x)
+        return 0.5 * float(r @ r), J.T @ r
+
+    return res, f, fg
+
+
 def test_acceleration_is_the_second_order_geodesic_correction():
     res, B = quadratic_residuals()
     x = np.array([0.3, -0.2, 0.5])
@@ -53,18 +69,7 @@ def test_untrusted_or_invalid_acceleration_falls_back_to_the_plain_step():
 
 @pytest.mark.parametrize("geodesic", [True, False])
 def test_rosenbrock_converges_and_counts_the_extra_evaluations(geodesic):
-    def res(x):
-        return (np.array([10 * (x[1] - x[0] ** 2), 1 - x[0]]),
-                np.array([[-20 * x[0], 10.0], [-1.0, 0.0]]))
-
-    def f(x):
-        r = res(x)[0]
-        return 0.5 * float(r @ r)
-
-    def fg(x):
-        r, J = res(x)
-        return 0.5 * float(r @ r), J.T @ r
-
+    res, f, fg = _rosenbrock()
     calls = []
 
     def counted(x):
@@ -127,22 +132,6 @@ def test_residual_vector_equals_the_residuals_rows(case):
         bad[v.fi.size + v._gpos[0]] = -1e3
         assert not np.isfinite(v.residual_fun(bad))
         assert np.all(np.isnan(v.residual_vector(bad)))
-
-
-def _rosenbrock():
-    def res(x):
-        return (np.array([10 * (x[1] - x[0] ** 2), 1 - x[0]]),
-                np.array([[-20 * x[0], 10.0], [-1.0, 0.0]]))
-
-    def f(x):
-        r = res(x)[0]
-        return 0.5 * float(r @ r)
-
-    def fg(x):
-        r, J = res(x)
-        return 0.5 * float(r @ r), J.T @ r
-
-    return res, f, fg
 
 
 class _Keep:
