@@ -28,8 +28,6 @@ def build_model(name: str, model_options: dict | None = None):
     return Combined(**(model_options or {})) if name == "combined" else models[name]()
 
 
-#: options added after identify checkpoints existed, with their defaults: left out of the
-#: fingerprint at their default, so a checkpoint written before them still resumes
 #: options added later, at the value that gives the behaviour from before they existed:
 #: left out of a checkpoint's fingerprint there, so an older checkpoint resumes (and one
 #: of the old behaviour is refused under another value: plain LM steps were geodesic=False)

@@ -51,6 +51,7 @@ class Variables:
         # factors L Lᵀ of the cost's weights, once (the residuals use them every step)
         d = cost.data
         self._Lq = psd_factor(d.Q)
+        self._sw = np.sqrt(np.asarray(d.w))[None, :, None]  # √ quadrature weights (1, K, 1)
         self._Lbar = psd_factor(d.Rbar) if np.any(np.asarray(d.Rbar)) else None
         self._L0 = psd_factor(d.R0) if np.any(np.asarray(d.R0)) else None
         #: q0 entries set from θ (estimate_q0="rule": the unmeasured ones by the
@@ -60,25 +61,30 @@ class Variables:
         self.follows = bool(self.follow_idx)
         self._followed_at = None  # (θ, values, ∂/∂θ) of the last θ
 
-    def gain_prior_rows(self, theta, q0):
+    def gain_prior_rows(self, theta, q0, jacobian: bool = True):
         """The gain prior ½·c·Σ (log g)² as residual rows √c·log g over every gain the
         fit sets - estimated (joint) or following θ (nuisance_fit="pre_window") - and
-        their Jacobian wrt z (E·n_g or 0 rows).  It anchors the gains' geometric mean at
-        1 (θ's engine-torque scale trades against every gain at once)."""
+        their Jacobian wrt z (E·n_g or 0 rows; None with ``jacobian=False``).  It anchors
+        the gains' geometric mean at 1 (θ's engine-torque scale trades against every gain
+        at once)."""
         p, q0 = self.problem, np.asarray(q0, float)
         sc = np.sqrt(self._gc)
-        if p.gains_follow:  # g(θ): through the calibration's derivative
+        if p.gains_follow:
             g = q0[:, p.gain_idx].reshape(-1)
-            dg = self.followed(theta)[1][:, -len(p.gain_idx):, :].reshape(g.size, -1)
-            Jz = np.zeros((g.size, self.size))
-            Jz[:, : self.fi.size] = (sc / g)[:, None] * dg[:, self.fi] * self.s_theta[self.fi]
-        elif self._gpos.size:  # estimated: their own z entries
+        elif self._gpos.size:
             g = q0[self.gmask]
-            Jz = np.zeros((g.size, self.size))
-            Jz[np.arange(g.size), self.fi.size + self._gpos] = sc / g * Q0_SCALE
         else:
-            return np.zeros(0), np.zeros((0, self.size))
-        return sc * np.log(np.maximum(g, 1e-300)), Jz
+            return np.zeros(0), (np.zeros((0, self.size)) if jacobian else None)
+        rows = sc * np.log(np.maximum(g, 1e-300))
+        if not jacobian:
+            return rows, None
+        Jz = np.zeros((g.size, self.size))
+        if p.gains_follow:  # g(θ): through the calibration's derivative
+            dg = self.followed(theta)[1][:, -len(p.gain_idx):, :].reshape(g.size, -1)
+            Jz[:, : self.fi.size] = (sc / g)[:, None] * dg[:, self.fi] * self.s_theta[self.fi]
+        else:  # estimated: their own z entries
+            Jz[np.arange(g.size), self.fi.size + self._gpos] = sc / g * Q0_SCALE
+        return rows, Jz
 
     @property
     def size(self) -> int:
@@ -89,14 +95,21 @@ class Variables:
         zq = ((np.asarray(q0, float) - self.q0s) / Q0_SCALE)[self.qmask]
         return np.concatenate([zt, zq])
 
-    def unpack(self, z):
+    def unpack(self, z, derivatives: bool = True):
+        """(θ, q0) of z; ``derivatives=False``: the followed entries' values without
+        their derivative (a point whose Jacobian is not needed)."""
         z = np.asarray(z, float)
         th = self.theta0.copy()
         th[self.fi] = z[: self.fi.size] * self.s_theta[self.fi]
         q0 = self.q0s.copy()
         q0[self.qmask] += Q0_SCALE * z[self.fi.size:]
         if self.follows:
-            q0[:, self.follow_idx] = self.followed(th)[0]
+            last = self._followed_at
+            if derivatives or (last is not None and np.array_equal(last[0], th)):
+                q0[:, self.follow_idx] = self.followed(th)[0]
+            else:
+                q0[:, self.follow_idx] = self.problem.followed_states(
+                    th, self.q0s, derivatives=False)[0]
         return th, q0
 
     def followed(self, theta):
@@ -122,11 +135,11 @@ class Variables:
         last = getattr(self, "_last_fun", None)
         if last is not None and np.array_equal(last[0], z):
             return last[1]
-        th, q0 = self.unpack(z)
-        s = self.stability.value(th) if self.stability is not None else 0.0
-        if self._gpos.size and np.any(q0[self.gmask] <= 0):
+        th, q0 = self.unpack(z, derivatives=False)
+        if self._bad_gains(q0):
             return np.inf
-        rg = self.gain_prior_rows(th, q0)[0]
+        s = self.stability.value(th) if self.stability is not None else 0.0
+        rg = self.gain_prior_rows(th, q0, jacobian=False)[0]
         f = self.cost.value(th, q0) + s + 0.5 * float(rg @ rg)
         self._last_fun = (z.copy(), f)
         return f
@@ -154,8 +167,8 @@ class Variables:
         Jacobian only once accepted, was measured as a wash (accepted points then cost
         both: 0.99 against 0.92 s of evaluations over the Fig. 2 fit without gains).  It
         runs on the client, also when the problem has a cluster backend."""
-        if self._gpos.size and np.any(np.asarray(self.unpack(z)[1])[self.gmask] <= 0):
-            return np.inf
+        if self._gpos.size and self._bad_gains(self.unpack(z)[1]):  # (unpack: cached,
+            return np.inf  # the residuals need its derivatives next)
         r, _ = self.residuals(z)
         with np.errstate(over="ignore", invalid="ignore"):  # a diverged trial point
             f = 0.5 * float(r @ r)
@@ -196,18 +209,21 @@ class Variables:
         """r(z) alone, from a forward simulation (no sensitivities: about a third of
         :meth:`residuals`' cost); non-finite where a shift leaves the valid region.
         Gauss-Newton's geodesic probe."""
-        th, q0 = self.unpack(z)
+        th, q0 = self.unpack(z, derivatives=False)
         r = np.concatenate([self._data_rows(self.problem.predict(th, q0)),
                             *self._prior_rows(th, q0)[0]])
-        if self._gpos.size and np.any(q0[self.gmask] <= 0):  # as residual_fun: invalid
+        if self._bad_gains(q0):  # as residual_fun: invalid
             r[:] = np.nan
         return r
+
+    def _bad_gains(self, q0) -> bool:
+        """An estimated gain ≤ 0: the point is invalid (the gain prior is log g)."""
+        return bool(self._gpos.size) and bool(np.any(np.asarray(q0)[self.gmask] <= 0))
 
     def _data_rows(self, states):
         """The data residual rows √w_k Lqᵀ(ŷ_k − y_k) (Q = Lq Lqᵀ) of simulated states."""
         p = self.problem
-        sw = np.sqrt(np.asarray(self.cost.data.w))[None, :, None]  # (1, K, 1)
-        return (sw * _weigh(states[..., p.meas_idx] - p.y, self._Lq)).reshape(-1)
+        return (self._sw * _weigh(states[..., p.meas_idx] - p.y, self._Lq)).reshape(-1)
 
     def _residuals(self, z):
         p = self.problem
@@ -216,8 +232,7 @@ class Variables:
         if self.follows:
             jt = p.chain_q0(jt, jq, self.followed(th)[1])
         r = self._data_rows(states)
-        sw = np.sqrt(np.asarray(self.cost.data.w))[None, :, None]  # (1, K, 1)
-        Lq = self._Lq  # Q = Lq Lqᵀ
+        sw, Lq = self._sw, self._Lq
         E, K, m = p.y.shape
         n = p.model.n_states
         jtL = _weigh(jt[..., self.fi], Lq, axis=-2)
@@ -237,7 +252,7 @@ class Variables:
         None: the rows alone, and an empty Jacobian list)."""
         p, th = self.problem, theta
         jac = ncols is not None
-        rg, Jg = self.gain_prior_rows(th, q0)
+        rg, Jg = self.gain_prior_rows(th, q0, jacobian=jac)
         rows_r, rows_J = [rg], [Jg]
         if self.stability is not None:
             if jac:

@@ -442,11 +442,13 @@ class IdentificationProblem:
         idx = self.rule_idx if self.estimate_q0 == "rule" else []
         return idx + (self.gain_idx if self.gains_follow else [])
 
-    def followed_states(self, theta, q0):
+    def followed_states(self, theta, q0, derivatives: bool = True):
         """(values (E, r), ∂/∂θ (E, r, p)) of the :attr:`follow_idx` entries at θ: the
         first-sample rule's (:meth:`rule_states`) and then the gains calibrated on each
         shift's pre-command window from that start (:meth:`pre_window_gains`), their
-        derivative chained through the rule.  ``q0``: the other entries (held)."""
+        derivative chained through the rule.  ``q0``: the other entries (held).
+        ``derivatives=False``: the gains' derivative is left out (zeros; it is most of
+        the calibration's cost)."""
         E, p = len(self.experiments), self.model.n_params
         q = np.array(q0, float)
         vals, ders = [], []
@@ -457,7 +459,7 @@ class IdentificationProblem:
             q[:, ri] = qu
             vals.append(qu), ders.append(dqu)
         if self.gains_follow:
-            g, dth, dq = self.pre_window_gains(theta, q)[:3]
+            g, dth, dq = self.pre_window_gains(theta, q, derivatives=derivatives)[:3]
             if ri:
                 dth = dth + np.einsum("egr,erp->egp", dq[..., ri], dqu)
             vals.append(g), ders.append(dth)
