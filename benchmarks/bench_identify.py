@@ -35,6 +35,7 @@ from scipy.optimize import least_squares  # noqa: E402
 import shiftlab  # noqa: E402
 from shiftlab.adjoint.terms import trapezoid_weights  # noqa: E402
 from shiftlab.identify import GaussNewton, IdentificationProblem, fit  # noqa: E402
+from shiftlab.identify.optimizers import resolve_geodesic  # noqa: E402
 from shiftlab.models import Combined, TorqueConverter  # noqa: E402
 
 
@@ -325,21 +326,24 @@ def experiments(out=None, max_iter=200, offgoing="capacity", only=(2, 3, 4),
     og = "" if offgoing == "capacity" else f"_{offgoing}"
     nf = "" if nuisance_fit == "joint" else f"_{nuisance_fit}"  # 1 shift: no gains
     kw = dict(nuisance_fit=nuisance_fit)
+
+    def gn(n_shifts):  # the package default's steps (geodesic = "auto") for n shifts
+        return GaussNewton(max_iter=max_iter, geodesic=resolve_geodesic("auto", n_shifts))
     if 2 in only:  # Fig. 2
         prob = IdentificationProblem(TorqueConverter(), tr, **kw)
-        r2 = fit(prob, validate=[va], optimizer=GaussNewton(max_iter=max_iter),
+        r2 = fit(prob, validate=[va], optimizer=gn(len(tr)),
                  covariance=False)
         show("2. Fig. 2 TC 10/1", r2, prob)
         plots.fig2(r2, tr[0], va).savefig(f"{out}/fig2_torque_converter{nf}.png", dpi=110)
     if 3 in only:  # Fig. 3
         p3 = IdentificationProblem(Combined(**combined_options(offgoing)), tr[:1])
-        r3 = fit(p3, validate=[va], optimizer=GaussNewton(max_iter=max_iter),
+        r3 = fit(p3, validate=[va], optimizer=gn(1),
                  covariance=False)
         show(f"3. Fig. 3 Combined 1 shift (offgoing {offgoing})", r3, p3)
         plots.fig3(r3, tr[0]).savefig(f"{out}/fig3_combined_single{og}.png", dpi=110)
     if 4 in only:  # Combined 10/1
         p4 = IdentificationProblem(Combined(**combined_options(offgoing)), tr, **kw)
-        r4 = fit(p4, validate=[va], optimizer=GaussNewton(max_iter=max_iter),
+        r4 = fit(p4, validate=[va], optimizer=gn(len(tr)),
                  covariance=False)
         show(f"4. Combined 10/1 (offgoing {offgoing})", r4, p4)
         plots.fig3(r4, va, split="validate").savefig(

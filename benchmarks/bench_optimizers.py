@@ -3,15 +3,15 @@
     python benchmarks/bench_optimizers.py [--max-iter N] [--ensemble]
 
 Every optimizer :func:`shiftlab.identify.fit` accepts, from the same equation-error start on
-the same problem, with the same iteration limit, in one process: Gauss-Newton/LM (the
-default, with geodesic acceleration, and without), L-BFGS-B, Polak-Ribière CG and steepest
-descent (the paper's), and, as peers, ``scipy.optimize.least_squares`` (``trf`` and
-``dogbox``, ``x_scale="jac"``) on the same weighted residuals with the same exact Jacobian,
-so the comparison is of the methods, not of the derivatives.  Cases: the paper's Fig. 2 fit
-(TorqueConverter, 10 plant shifts, the default per-shift gains; validated on shift_010) and
-Fig. 3 fit (Combined, one plant shift); ``--ensemble`` adds experiment 4 (Combined, 10
-shifts, validated on shift_010).  Times are of the optimization only, every program
-compiled beforehand.
+the same problem, with the same iteration limit, in one process: Gauss-Newton/LM (with
+geodesic acceleration, the default on one shift, and without, the default on an
+ensemble), L-BFGS-B, Polak-Ribière CG and steepest descent (the paper's), and, as peers,
+``scipy.optimize.least_squares`` (``trf`` and ``dogbox``, ``x_scale="jac"``) on the same
+weighted residuals with the same exact Jacobian, so the comparison is of the methods, not
+of the derivatives.  Cases: the paper's Fig. 2 fit (TorqueConverter, 10 plant shifts, the
+default per-shift gains; validated on shift_010) and Fig. 3 fit (Combined, one plant
+shift); ``--ensemble`` adds experiment 4 (Combined, 10 shifts, validated on shift_010).
+Times are of the optimization only, every program compiled beforehand.
 """
 
 from __future__ import annotations
@@ -75,9 +75,10 @@ class SciPyLeastSquares(GaussNewton):
 
 
 def optimizers(max_iter):
-    return [("gauss-newton (default: geodesic)", lambda: GaussNewton(max_iter=max_iter)),
-            ("gauss-newton, geodesic=False", lambda: GaussNewton(max_iter=max_iter,
-                                                                 geodesic=False)),
+    return [("gauss-newton, geodesic (default on 1 shift)",
+             lambda: GaussNewton(max_iter=max_iter)),
+            ("gauss-newton, geodesic=False (default on 2+ shifts)",
+             lambda: GaussNewton(max_iter=max_iter, geodesic=False)),
             ("lbfgsb", lambda: LBFGSB(max_iter=max_iter)),
             ("cg (paper)", lambda: NonlinearCG(max_iter=max_iter)),
             ("steepest (paper)", lambda: SteepestDescent(max_iter=max_iter)),
@@ -125,7 +126,8 @@ def run(max_iter=200, ensemble=False) -> list[tuple[str, list[dict]]]:
 def table(results, max_iter) -> str:
     lines = [f"every optimizer from the equation-error start, at most {max_iter} iterations "
              "(least_squares: 2× as many evaluations); J: the fit's final objective (data "
-             "cost + priors + stability penalty); × GN: J or time over Gauss-Newton's; s: "
+             "cost + priors + stability penalty); × GN: J or time over the geodesic "
+             "Gauss-Newton's; s: "
              "optimization only (compiled); fit: NRMSE %, median over the training shifts, "
              "and on held-out shift_010 (gain calibrated on its pre-command window)"]
     for title, rows in results:

@@ -699,13 +699,17 @@ def test_cli_geodesic_switch(tmp_path):
     files = [write_experiment(e, tmp_path / f"{e.name}.csv")
              for e in plant.ensemble(2, seed=4)]
     costs = {}
-    for flag in ("--geodesic", "--no-geodesic"):
-        out = tmp_path / flag
-        run("identify", "--train", *files, "--out", out, "--max-iter", 4, flag, "--json")
+    for flag in ("--geodesic", "--no-geodesic", None):
+        out = tmp_path / str(flag)
+        run("identify", "--train", *files, "--out", out, "--max-iter", 4,
+            *([flag] if flag else []), "--json")
         res = json.loads((out / "result.json").read_text())
-        assert res["options"]["geodesic"] is (flag == "--geodesic")
+        assert res["options"]["geodesic"] is (flag == "--geodesic")  # auto: plain for 2
         costs[flag] = res["cost"]
-    assert costs["--geodesic"] != costs["--no-geodesic"]
+    assert costs["--geodesic"] != costs["--no-geodesic"] == costs[None]
+    out = tmp_path / "one"  # auto on one training file: the geodesic steps
+    run("identify", "--train", files[0], "--out", out, "--max-iter", 2, "--json")
+    assert json.loads((out / "result.json").read_text())["options"]["geodesic"] is True
     prob = IdentificationProblem(TorqueConverter(), [load_shift_file(f) for f in files])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -716,5 +720,23 @@ def test_cli_geodesic_switch(tmp_path):
     cfg.write_text('[identify]\ngeodesic = "yes"\n')
     with pytest.raises(ConfigError, match="geodesic"):
         load_section(cfg, "identify", IdentifyOptions)
-    # the default differs from the steps before the option: older checkpoints are refused
-    assert IdentifyOptions().geodesic is True and LATER_OPTIONS["geodesic"] is False
+    # "auto" resolves to the steps taken before the option existed (plain) for an
+    # ensemble: its older checkpoints resume under the default; a one-shift one needs
+    # --no-geodesic
+    assert IdentifyOptions().geodesic == "auto" and LATER_OPTIONS["geodesic"] is False
+
+
+def test_geodesic_auto_resolves_by_the_number_of_shifts():
+    """``geodesic = "auto"``: geodesic steps on one shift, plain LM on an ensemble; fit()'s
+    default optimizer follows the same rule; anything else is a clear error."""
+    from shiftlab.errors import ConfigError
+    from shiftlab.identify.optimizers import resolve_geodesic
+    from shiftlab.identify.options import IdentifyOptions
+
+    assert resolve_geodesic("auto", 1) is True
+    assert resolve_geodesic("auto", 10) is False
+    assert resolve_geodesic(True, 10) is True and resolve_geodesic(False, 1) is False
+    with pytest.raises(ConfigError, match="geodesic"):
+        resolve_geodesic("yes", 3)
+    with pytest.raises(ConfigError, match="geodesic"):
+        IdentifyOptions(geodesic=1)

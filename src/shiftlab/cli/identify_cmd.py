@@ -23,7 +23,8 @@ def identify(
     max_iter: int = typer.Option(None, "--max-iter", help="iteration limit"),
     geodesic: bool = typer.Option(None, "--geodesic/--no-geodesic",
                                   help="gauss-newton: steps with geodesic acceleration "
-                                       "(default) or plain Levenberg-Marquardt"),
+                                       "or plain Levenberg-Marquardt (default: geodesic "
+                                       "for one training file, plain for several)"),
     offgoing: str = typer.Option(None, "--offgoing",
                                  help="combined: the off-going clutch input, capacity "
                                       "(pressure x gain, the paper's) or load_share (the "

@@ -9,7 +9,7 @@ import numpy as np
 
 from shiftlab.errors import ConfigError
 from shiftlab.identify.fit import fit
-from shiftlab.identify.optimizers import make_optimizer
+from shiftlab.identify.optimizers import make_optimizer, resolve_geodesic
 from shiftlab.identify.options import IdentifyOptions
 from shiftlab.identify.problem import IdentificationProblem
 from shiftlab.identify.result import FitResult
@@ -43,6 +43,8 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
     resume: a state from ``Checkpoint.load()`` to continue from (same inputs/options).
     """
     o = options or IdentifyOptions()
+    # "auto" resolved by the number of shifts: result.json records the steps taken
+    o = dataclasses.replace(o, geodesic=resolve_geodesic(o.geodesic, len(train)))
     model = build_model(o.model, o.model_options())
     bounds = {k: tuple(v) for k, v in o.bounds.items()}
     prob = IdentificationProblem(
@@ -132,6 +134,7 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
         from shiftlab.checkpoint import Checkpoint, fingerprint
 
         o = dataclasses.asdict(options or IdentifyOptions())
+        o["geodesic"] = resolve_geodesic(o["geodesic"], len(train))  # the steps taken
         for k, default in LATER_OPTIONS.items():  # at their default: as before the option
             if o[k] == default:  # existed (a checkpoint from then resumes)
                 del o[k]

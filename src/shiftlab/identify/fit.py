@@ -388,12 +388,13 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
     timings = {}
     t_all = time.perf_counter()
     if optimizer is None:
-        from shiftlab.identify.optimizers import make_optimizer
+        from shiftlab.identify.optimizers import make_optimizer, resolve_geodesic
         from shiftlab.identify.options import IdentifyOptions
 
         d = IdentifyOptions()
-        optimizer = make_optimizer(d.optimizer, geodesic=d.geodesic, max_iter=d.max_iter,
-                                   gtol=d.gtol, ftol=d.ftol)
+        optimizer = make_optimizer(
+            d.optimizer, geodesic=resolve_geodesic(d.geodesic, problem.n_experiments),
+            max_iter=d.max_iter, gtol=d.gtol, ftol=d.ftol)
     t0 = time.perf_counter()
     gn = isinstance(optimizer, GaussNewton)
     if theta0 is None:
@@ -435,7 +436,10 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
                                              residual_vector=v.residual_vector)
     hist_c, hist_g = list(res.cost_history), list(res.grad_norm_history)
     if polish and res.status != Status.INVALID_START and not gn:
-        r2 = GaussNewton(max_iter=30, gtol=getattr(optimizer, "gtol", 1e-9)).minimize(
+        from shiftlab.identify.optimizers import resolve_geodesic
+
+        r2 = GaussNewton(max_iter=30, gtol=getattr(optimizer, "gtol", 1e-9),
+                         geodesic=resolve_geodesic("auto", problem.n_experiments)).minimize(
             v.residual_fun, v.residual_fun_grad, res.x, bounds=v.bounds(),
             residuals=v.residuals, residual_vector=v.residual_vector)
         if np.isfinite(r2.fun) and r2.fun <= res.fun:

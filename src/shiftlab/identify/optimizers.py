@@ -423,7 +423,10 @@ class GaussNewton(_Checkpointing):
     on the Fig. 3 / experiment 4 fits the paper's rule ended at J 0.078 / 0.44, the strict
     test with rejection at 0.12 / 0.082, this one at 0.045 / 0.076 (plain LM: 0.078 /
     0.12).  It follows the curved valleys of the shift models' costs:
-    ``benchmarks/bench_optimizers.py``.
+    ``benchmarks/bench_optimizers.py``.  Lower costs are not better models everywhere:
+    fitted on an ensemble they validated worse on held-out shifts, so the identification
+    default (``geodesic = "auto"``, :func:`resolve_geodesic`) takes plain steps there;
+    this class's own default is the geodesic step.
     """
 
     max_iter: int = 100
@@ -528,6 +531,24 @@ class GaussNewton(_Checkpointing):
 
 OPTIMIZER_CLASSES = {"steepest": SteepestDescent, "cg": NonlinearCG, "lbfgsb": LBFGSB,
                      "gauss-newton": GaussNewton}
+
+
+#: what ``geodesic = "auto"`` (the identification default) resolves to: geodesic steps for
+#: a fit on one shift, plain Levenberg-Marquardt for an ensemble.  Measured on four plant
+#: ensembles (docs/identification_results.md): on one shift the geodesic steps reach
+#: much lower costs (Fig. 3's propshaft torque 71 % against 61 %); on ten shifts their
+#: lower training costs validated worse on held-out shifts' speeds (the engine- and
+#: turbine-speed medians 7-55 points worse in 5 of 8 comparisons, at most 2 better in
+#: the other 3; the propshaft torque's 4-11 better with the capacity input).
+def resolve_geodesic(geodesic, n_shifts: int) -> bool:
+    """``geodesic`` (True, False or "auto") for a fit on ``n_shifts`` training shifts."""
+    from shiftlab.errors import ConfigError
+
+    if geodesic == "auto":
+        return n_shifts < 2
+    if isinstance(geodesic, bool):
+        return geodesic
+    raise ConfigError(f"`geodesic` must be true, false or \"auto\", got {geodesic!r}")
 
 
 def make_optimizer(name: str, geodesic: bool = True, **kw):

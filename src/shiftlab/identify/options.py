@@ -20,8 +20,10 @@ class IdentifyOptions:
     raw).  R0: initial-condition weight, Rbar: prior weight on (θ - θ̄)/|θ0| (θ̄ = θ0).
     optimizer: gauss-newton (default, chosen by measurement:
     ``benchmarks/bench_optimizers.py``), lbfgsb, cg (Polak-Ribière + Brent), steepest.
-    geodesic: Gauss-Newton's steps with geodesic acceleration (default true; false: plain
-    Levenberg-Marquardt; :class:`shiftlab.identify.GaussNewton`).
+    geodesic: Gauss-Newton's steps with geodesic acceleration (true) or plain
+    Levenberg-Marquardt (false); auto (default): true for one training shift, false for
+    two or more (chosen by held-out validation, :func:`shiftlab.identify.optimizers.
+    resolve_geodesic`; result.json records the resolved value).
     init: ``equation-error`` (default) or ``nominal``.  fixed: parameter names held at their
     start value.  bounds: name -> [lo, hi].  estimate_q0: auto (default: rule for two or
     more training shifts, unmeasured for one), unmeasured, all, rule or none: which states
@@ -61,7 +63,7 @@ class IdentifyOptions:
     R0: float = 0.0
     Rbar: float = 0.0
     optimizer: str = "gauss-newton"
-    geodesic: bool = True
+    geodesic: bool | str = "auto"
     max_iter: int = 200
     gtol: float = 1e-9
     ftol: float = 1e-13
@@ -112,6 +114,9 @@ class IdentifyOptions:
         if self.optimizer not in OPTIMIZERS:
             raise ConfigError(f"`optimizer` must be one of {', '.join(OPTIMIZERS)}, "
                               f"got `{self.optimizer}`")
+        if not (isinstance(self.geodesic, bool) or self.geodesic == "auto"):
+            raise ConfigError(f"`geodesic` must be true, false or \"auto\", got "
+                              f"{self.geodesic!r}")
         if self.init not in ("equation-error", "nominal"):
             raise ConfigError(f"`init` must be `equation-error` or `nominal`, got `{self.init}`")
         if self.weighting not in ("variance", "none"):

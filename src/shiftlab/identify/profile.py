@@ -152,7 +152,10 @@ def profile_ci(problem, result, names=None, level: float = 0.95, *, max_steps: i
     base = problem.with_free(free, torque_path="free")
     dof = problem.residual_dof(free)
     J_hat = float(result.cost)
-    geodesic = bool((result.options or {}).get("geodesic", True))  # as the fit stepped
+    from shiftlab.identify.optimizers import resolve_geodesic
+
+    geodesic = resolve_geodesic((result.options or {}).get("geodesic", "auto"),  # as the
+                                problem.n_experiments)  # fit stepped (fit()'s default)
     s2 = 2.0 * J_hat / dof
     target = float(stats.t.ppf(0.5 + level / 2, dof))
     out = {}
