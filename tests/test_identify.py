@@ -520,7 +520,7 @@ def test_pre_window_gains_train_as_validation_calibrates_and_are_differentiated(
     with pytest.raises(ConfigError, match="`nuisance_fit` must be one of joint, pre_window"):
         IdentificationProblem(m, shifts, nuisance_fit="window")
     late = [Experiment(e.time + 1.0, e.channels, e.metadata, e.name) for e in shifts]
-    with pytest.raises(ConfigError, match=r"these shifts have 0 \(their time starts at 0\.7 s\)"):
+    with pytest.raises(ConfigError, match=r"these shifts have 0 \(they start 0\.7 s from the"):
         fit(IdentificationProblem(m, late, nuisance_fit="pre_window"), covariance=False,
             optimizer=GaussNewton(max_iter=1))
     vl = validation(prob, th_hat, late[:1])  # a held-out shift without a window: g = 1

@@ -130,11 +130,25 @@ class DataOptions:
             raise ConfigError(str(e).replace("channel map: ", "`channel_map`: ", 1)) from None
 
     def channel_map_object(self):
+        """The ChannelMap of ``channel_map`` and ``units`` (None when both are empty): a
+        unit given for a channel shiftlab recognizes by name (not in channel_map) maps
+        that channel explicitly, so the unit is applied, never dropped."""
         from shiftlab.data import ChannelMap
+        from shiftlab.errors import DataError
 
-        if not self.channel_map:
+        if not self.channel_map and not self.units:
             return None
         mapping = {k: (v, self.units.get(k)) for k, v in self.channel_map.items()}
+        names = ChannelMap({})
+        for k, unit in self.units.items():
+            if k in mapping:
+                continue
+            hit = names.resolve(k)
+            if hit is None:
+                raise DataError(f"`units` names `{k}`, which is neither in `channel_map` nor "
+                                "a channel name shiftlab recognizes; map it: "
+                                f"channel_map = {{ {k} = \"<canonical channel>\" }}")
+            mapping[k] = (hit[0], unit)
         return ChannelMap(mapping, reference_torque_Nm=self.reference_torque_Nm)
 
 

@@ -28,8 +28,12 @@ def read_fit_json(path) -> dict:
         raise DataError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
     if not isinstance(d, dict) or "theta" not in d:
         raise DataError(f"{path}: no `theta` key; expected an identification result.json")
-    if d.get("model", "combined") != "combined":
-        raise DataError(f"{path}: model is `{d.get('model')}`, control needs a `combined` fit")
+    if "model" not in d:  # e.g. a control.json, which has a theta too
+        what = " (it is a control result)" if "profiles" in d else ""
+        raise DataError(f"{path}: not an identification result: no `model` key{what}; pass "
+                        "the result.json that `shiftlab identify --model combined` wrote")
+    if d["model"] != "combined":
+        raise DataError(f"{path}: model is `{d['model']}`, control needs a `combined` fit")
     return d
 
 

@@ -51,11 +51,12 @@ def identify(
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from shiftlab.cli.common import prepare_out
-    from shiftlab.config import load_section
+    from shiftlab.config import DataOptions, load_section
     from shiftlab.identify.api import identify_files
     from shiftlab.identify.options import IdentifyOptions
 
     opts = load_section(config, "identify", IdentifyOptions)
+    cmap = load_section(config, "data", DataOptions).channel_map_object()  # names, units
     over = {"model": model}
     if config is not None and model == "torque-converter":
         over = {}  # the flag's default does not override the file
@@ -94,7 +95,7 @@ def identify(
             ctx = make_backend(scheduler) if scheduler else contextlib.nullcontext()
             with ctx as backend:
                 res = identify_files(train, validate, out, opts, callback=cb, force=True,
-                                     resume=resume, backend=backend)
+                                     resume=resume, backend=backend, channel_map=cmap)
     payload = res.to_dict()
     emit(payload, json_out, lambda: _print_summary(res, out))
 

@@ -248,7 +248,14 @@ class ControlResult:
             raise DataError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
         if not isinstance(d, dict):
             raise DataError(f"{path}: expected a JSON object")
-        return cls.from_dict(d)
+        if "model" in d and "fit" in d and "profiles" not in d:
+            raise DataError(f"{path}: this is an identification result (result.json); pass "
+                            "the control.json that `shiftlab optimize` wrote")
+        try:
+            return cls.from_dict(d)
+        except DataError as e:
+            raise DataError(f"{path}: {e}; expected the control.json that `shiftlab "
+                            "optimize` wrote") from None
 
     def to_frame(self):
         """pandas DataFrame: time, every profile, outputs and setpoints on the grid."""

@@ -142,6 +142,25 @@ class Experiment:
         return {k: CANONICAL_COLUMNS.get(k, "") for k in ["time_s", *self.channels]}
 
     @property
+    def command_time(self) -> float:
+        """The shift command's time [s] on ``time``'s axis: metadata ``command_time_s``
+        (``shiftlab import``'s segments keep their log's time) or
+        ``shift_command_time_s`` (the plant's), else 0."""
+        for key in ("command_time_s", "shift_command_time_s"):
+            if key in self.metadata:
+                try:
+                    return float(self.metadata[key])
+                except (TypeError, ValueError):
+                    raise DataError(f"{self.name}: metadata `{key}` must be a time in "
+                                    f"seconds, got {self.metadata[key]!r}") from None
+        return 0.0
+
+    @property
+    def time_from_command(self) -> np.ndarray:
+        """Time since the shift command [s]: ``time - command_time`` (negative before)."""
+        return self.time - self.command_time
+
+    @property
     def dt(self) -> float:
         """Median sample interval [s]."""
         return float(np.median(np.diff(self.time)))

@@ -150,7 +150,9 @@ def read_table(path) -> tuple[pd.DataFrame, bool]:
                 "(time_s, engine_speed_rpm, ...) and one line per sample"
             ) from None
         except (pd.errors.ParserError, UnicodeDecodeError) as e:
-            raise DataError(f"{path}: not a readable CSV file ({e})") from None
+            why = " ".join(str(e).split())  # pandas' message spans lines
+            raise DataError(f"{path}: not a readable CSV file ({why}); expected comma-"
+                            "separated columns with one header line") from None
         return df, True
     import pyarrow as pa
 

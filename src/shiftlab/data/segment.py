@@ -47,8 +47,14 @@ def _runs(labels: np.ndarray) -> list[tuple[int, int, int]]:
     return runs
 
 
-#: on-coming pressure [bar] whose upward crossing marks the fill start (= the command)
+#: on-coming pressure command [bar] whose upward crossing marks the fill start (= the
+#: command)
 FILL_START_BAR = 1.0
+#: measured on-coming pressure [bar] (10 Hz-smoothed) whose upward crossing finds the
+#: fill's pressure rise; the rise start is traced back from it (:func:`refine_by_pressure`)
+FILL_RISE_BAR = 0.3
+#: how far above its pre-rise level the smoothed measured pressure counts as risen [bar]
+FILL_RISE_MARGIN_BAR = 0.05
 #: how far before a located event the fill start is searched [s]
 FILL_LOOKBACK_S = 1.5
 
@@ -59,32 +65,48 @@ def refine_by_pressure(log: Experiment, times, threshold_bar: float = FILL_START
 
     A logged ``gear`` is often the *actual* gear, which changes at synchronisation, not at
     the command; the ratio rule estimates the command from typical phase times.  The
-    last upward crossing of ``threshold_bar`` by the on-coming pressure command (else the
-    measured pressure, 10 Hz-smoothed) in ``[t - lookback_s, t]`` is the command.  An
-    event already within ``keep_within_s`` of that crossing is kept as it is (a gear
-    channel that reports the commanded gear is exact; smoothing would only blur it).
+    last upward crossing of ``threshold_bar`` by the on-coming pressure command in
+    ``[t - lookback_s, t]`` is the command (the fast fill steps it up there).  Without a
+    command channel the measured pressure (10 Hz-smoothed) is used: it lags the command
+    through the fill (it crosses 1 bar only at the fill's end, ~0.16 s late on the
+    plant), so the command is where its rise started: from its last crossing of
+    ``FILL_RISE_BAR`` back to the last sample within ``FILL_RISE_MARGIN_BAR`` of its level
+    0.15-0.4 s before that crossing (on plant shifts 18-22 ms after the command, σ 2-7
+    ms, at 100 and 1000 Hz).  An event already within ``keep_within_s`` of the found time
+    is kept as it is (a gear channel that reports the commanded gear is exact;
+    smoothing would only blur it).
     """
     col = next((c for c in ("oncoming_pressure_cmd_bar", "oncoming_pressure_bar") if c in log),
                None)
     if col is None:
         return np.asarray(times, dtype=float), False
     t, p = log.time, np.asarray(log[col], dtype=float)
-    if col == "oncoming_pressure_bar" and t.size > 12:
-        from scipy.signal import butter, sosfiltfilt
+    measured = col == "oncoming_pressure_bar"
+    if measured:
+        threshold_bar = min(threshold_bar, FILL_RISE_BAR)
+        if t.size > 12:
+            from scipy.signal import butter, sosfiltfilt
 
-        fs = 1.0 / np.median(np.diff(t))
-        if fs > 25.0:
-            p = sosfiltfilt(butter(2, 10.0, fs=fs, output="sos"), p)
+            fs = 1.0 / np.median(np.diff(t))
+            if fs > 25.0:
+                p = sosfiltfilt(butter(2, 10.0, fs=fs, output="sos"), p)
     up = np.flatnonzero((p[:-1] < threshold_bar) & (p[1:] >= threshold_bar)) + 1
     out, moved = [], False
     for te in np.asarray(times, dtype=float):
         cand = up[(t[up] <= te + 1e-9) & (t[up] >= te - lookback_s)]
         if cand.size:
             k = cand[-1]
-            # interpolate the crossing between samples k-1 and k
-            a, b = p[k - 1], p[k]
-            frac = (threshold_bar - a) / (b - a) if b != a else 0.0
-            tc = t[k - 1] + frac * (t[k] - t[k - 1])
+            if measured:  # back to where the rise started
+                pre = (t >= t[k] - 0.4) & (t <= t[k] - 0.15)
+                base = float(np.median(p[pre])) if pre.any() else float(p[max(k - 1, 0)])
+                j = k
+                while j > 0 and p[j] > base + FILL_RISE_MARGIN_BAR and t[k] - t[j] < 0.3:
+                    j -= 1
+                tc = float(t[j])
+            else:  # interpolate the crossing between samples k-1 and k
+                a, b = p[k - 1], p[k]
+                frac = (threshold_bar - a) / (b - a) if b != a else 0.0
+                tc = t[k - 1] + frac * (t[k] - t[k - 1])
             if te - tc > keep_within_s:
                 out.append(tc)
                 moved = True

@@ -100,7 +100,7 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
 
 def identify_files(train, validate=(), out=None, options: IdentifyOptions | None = None,
                    callback=None, force: bool = False, checkpoint: bool = True,
-                   resume=None, backend=None) -> FitResult:
+                   resume=None, backend=None, channel_map=None) -> FitResult:
     """Load shift files, fit, validate; write ``out/result.json`` (+ .npz) if ``out``.
 
     With ``out`` and ``checkpoint``, ``out/checkpoint.{npz,json}`` is written atomically
@@ -108,6 +108,8 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
     training files and options (except ``max_iter``) must be the same.
 
     ``fit`` in the result is keyed by file name: {"train": {file: {channel: NRMSE %}}}.
+    ``channel_map``: how files that are not in shiftlab's own format name their channels
+    and units (a :class:`shiftlab.data.ChannelMap`; the CLI's ``[data]`` section).
     """
     from shiftlab.data import load_shift_file
 
@@ -118,8 +120,10 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
     for p in train + validate:
         if not p.exists():
             raise ConfigError(f"{p}: no such file; check the path")
-    tr = [load_shift_file(p) for p in train]
-    va = [load_shift_file(p) for p in validate]
+        if p.is_dir():
+            raise ConfigError(f"{p}: is a folder; pass its shift files, e.g. {p}/*.csv")
+    tr = [load_shift_file(p, channel_map) for p in train]
+    va = [load_shift_file(p, channel_map) for p in validate]
     for e, p in zip(tr + va, train + validate, strict=True):
         e.name = p.name
     for files in (train, validate):
@@ -142,6 +146,8 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
             del o["return_spring_bar"]
         o.pop("max_iter")  # resuming with a higher limit is fine
         o.pop("profile_ci")  # computed after the fit: does not change it
+        if channel_map is not None:  # it changes what the files' bytes mean
+            o["channel_map"] = channel_map.to_dict()
         fp = fingerprint("identify", train, o)
         if resume is not None:
             state = Checkpoint(resume, fp).load()

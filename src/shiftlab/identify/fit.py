@@ -452,7 +452,7 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
     theta, q0 = v.unpack(res.x)
     model = problem.model
     names = list(model.param_names)
-    warn = []
+    warn = list(getattr(problem, "notes", []))  # the data's (e.g. shifts cut short)
     # --- training metrics
     t0 = time.perf_counter()
     states = v.states(res.x)
@@ -471,6 +471,14 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
             metrics["validate_plain"] = vres["metrics_plain"]
         vstates, vq0 = vres["states"], vres["q0"]
         vnames = [e.name for e in validate]
+        for e, st in zip(validate, vstates, strict=True):  # say why a fit is -inf
+            bad = np.flatnonzero(np.isnan(st[: e.time.size]).any(axis=-1))
+            if bad.size:
+                warn.append(f"validation shift {e.name}: the model's simulation left its "
+                            f"valid region at t = {e.time_from_command[bad[0]]:.3g} s "
+                            "(diverged), so its fit is -inf; the identified model does not "
+                            "carry over to this shift (see fit.train_validated and the "
+                            "stability warning)")
         for name, info in zip(vnames, vres.get("calibration", ()), strict=False):
             if "note" in info:
                 warn.append(f"validation shift {name}: engine-torque gain calibration: "
@@ -644,7 +652,58 @@ def validation(problem: IdentificationProblem, theta, experiments,
     exps = list(experiments)
     same = len(exps) == len(problem.experiments) and all(  # the training shifts: their
         a is b for a, b in zip(exps, problem.experiments, strict=True))  # data as it is
-    vp = problem if same else problem.with_experiments(exps)
+    if same:
+        return _validation(problem, problem, theta, calibrate)
+    groups: dict = {}  # shifts of one time grid are simulated together, each on its own
+    for i, e in enumerate(exps):
+        groups.setdefault(_grid_key(e.time_from_command), []).append(i)
+    if len(groups) == 1:
+        return _validation(problem, problem.with_experiments(exps), theta, calibrate)
+    parts = [(idx, _validation(problem, problem.with_experiments([exps[i] for i in idx]),
+                               theta, calibrate)) for idx in groups.values()]
+    return _merge_validations(parts, len(exps))
+
+
+def _grid_key(t) -> tuple:
+    """A shift's time grid: (first sample, step, samples), to 1 µs."""
+    t = np.asarray(t, float)
+    return (round(float(t[0]), 6), round(float(np.median(np.diff(t))), 6), int(t.size))
+
+
+def _merge_validations(parts, n) -> dict:
+    """One validation result from groups [(indices, result)]: per-shift entries in the
+    shifts' order, states NaN-padded to the longest grid."""
+    K = max(r["states"].shape[1] for _, r in parts)
+    out = {"problem": parts[0][1]["problem"], "problems": [r["problem"] for _, r in parts]}
+    for key in ("metrics", "metrics_plain"):
+        if key in parts[0][1]:
+            order = sorted((i, name, m) for idx, r in parts
+                           for i, (name, m) in zip(idx, r[key].items(), strict=True))
+            out[key] = {name: m for _, name, m in order}
+    for key in ("states", "states_plain", "q0", "gains"):
+        if key not in parts[0][1]:
+            continue
+        first = np.asarray(parts[0][1][key])
+        shape = (n, K, *first.shape[2:]) if key.startswith("states") else (n, *first.shape[1:])
+        a = np.full(shape, np.nan)
+        for idx, r in parts:
+            v = np.asarray(r[key])
+            if key.startswith("states"):
+                a[idx, : v.shape[1]] = v
+            else:
+                a[idx] = v
+        out[key] = a
+    if "calibration" in parts[0][1]:
+        cal = [None] * n
+        for idx, r in parts:
+            for i, c in zip(idx, r["calibration"], strict=True):
+                cal[i] = c
+        out["calibration"] = cal
+    return out
+
+
+def _validation(problem, vp, theta, calibrate) -> dict:
+    """:func:`validation` of the shifts of ``vp`` (one grid), under ``problem``."""
     q0 = vp.initial_states(theta)
 
     def score(q):

@@ -27,24 +27,24 @@ def fig2(result, train_exp: Experiment, val_exp: Experiment, scales=None, train_
     inputs = ["engine_torque", "propshaft_torque", "propshaft_speed"]
     fig, ax = plt.subplots(5, 1, figsize=(7.5, 10), sharex=True, constrained_layout=True)
     for i, n in enumerate(inputs):
-        ax[i].plot(train_exp.time, _phys(n, train_exp.signal(n, sc), sc), ":", color="C7",
-                   label=f"training input ({train_exp.name})")
-        ax[i].plot(val_exp.time, _phys(n, val_exp.signal(n, sc), sc), "-", color="C0",
-                   label=f"validation input ({val_exp.name})")
+        ax[i].plot(train_exp.time_from_command, _phys(n, train_exp.signal(n, sc), sc), ":",
+                   color="C7", label=f"training input ({train_exp.name})")
+        ax[i].plot(val_exp.time_from_command, _phys(n, val_exp.signal(n, sc), sc), "-",
+                   color="C0", label=f"validation input ({val_exp.name})")
         unit = "N·m" if "torque" in n else "rpm"
         ax[i].set_ylabel(f"{_LABEL[n]} [{unit}]")
     ax[0].legend(fontsize=7, loc="best")
-    t = result.t
     for k, (exp, states, title, split) in enumerate([
             (train_exp, result.train_states[train_index], "identification", "train"),
             (val_exp, result.validate_states[0], "validation", "validate")]):
         a = ax[3 + k]
         for c, n in enumerate(["engine_speed", "turbine_speed"]):
             si = result.state_names.index(n)
-            a.plot(exp.time, _phys(n, exp.signal(n, sc), sc), ".", ms=2.5, color=f"C{c}",
-                   label=f"{_LABEL[n]} measured")
+            a.plot(exp.time_from_command, _phys(n, exp.signal(n, sc), sc), ".", ms=2.5,
+                   color=f"C{c}", label=f"{_LABEL[n]} measured")
             f = result.fit[split][exp.name][n]
-            a.plot(exp.time[: t.size], _phys(n, states[:, si], sc), "-", color=f"C{c}",
+            m = min(exp.time_from_command.size, states.shape[0])  # the shift's own grid
+            a.plot(exp.time_from_command[:m], _phys(n, states[:m, si], sc), "-", color=f"C{c}",
                    label=f"model ({f:.1f} %)")
         a.set_ylabel("speed [rpm]")
         a.set_title(f"{title}: {exp.name}", fontsize=9)
@@ -68,14 +68,14 @@ def fig3(result, exp: Experiment, scales=None, index=0, split="train", states=No
     fig, ax = plt.subplots(len(meas), 1, figsize=(7.5, 2.2 * len(meas)), sharex=True,
                            constrained_layout=True)
     ax = np.atleast_1d(ax)
-    t = result.t
     for a, n in zip(ax, meas, strict=True):
         si = result.state_names.index(n)
-        a.plot(exp.time, _phys(n, exp.signal(n, sc), sc), ".", ms=2.5, color="C7",
+        a.plot(exp.time_from_command, _phys(n, exp.signal(n, sc), sc), ".", ms=2.5, color="C7",
                label="measured")
         f = result.fit.get(split, {}).get(exp.name, {}).get(n)
         lab = "model" + (f" ({f:.1f} %)" if f is not None else "")
-        a.plot(exp.time[: t.size], _phys(n, st[:, si], sc), "-", color="C3", label=lab)
+        k = min(exp.time_from_command.size, st.shape[0])  # the shift's own grid
+        a.plot(exp.time_from_command[:k], _phys(n, st[:k, si], sc), "-", color="C3", label=lab)
         unit = "N·m" if "torque" in n else "rpm"
         a.set_ylabel(f"{_LABEL[n]} [{unit}]")
         a.legend(fontsize=7, loc="best")

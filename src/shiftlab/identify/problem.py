@@ -216,6 +216,8 @@ class IdentificationProblem:
             controls=[i for i in model.input_names if i not in DISTURBANCES],
             disturbances=[i for i in model.input_names if i in DISTURBANCES],
             measured=measured, unmeasured=[states[i] for i in self.unmeas_idx])
+        #: what the fit should report about this problem's data (a FitResult warning)
+        self.notes: list[str] = []
         self.t = self._common_grid()
         K = self.t.size
         self.u = np.stack([e.signals(model.input_names, self.scales)[:K]
@@ -363,17 +365,38 @@ class IdentificationProblem:
 
     # --- data -----------------------------------------------------------------------
     def _common_grid(self) -> np.ndarray:
+        """The shifts' one time grid [s] (t = 0 at each shift's command): the same start
+        and step for all; shifts longer than the shortest are fitted on its length (a
+        warning names them)."""
         exps = self.experiments
-        K = min(e.time.size for e in exps)
-        t = exps[0].time[:K] - 0.0
+        short = min(exps, key=lambda e: e.time.size)
+        K = short.time.size
+        if K < 8:
+            raise DataError(f"{short.name}: only {K} samples; a shift needs at least 8")
+        t = exps[0].time_from_command[:K]
+        dt = float(np.median(np.diff(t)))
         for e in exps[1:]:
-            d0, d1 = np.diff(t), np.diff(e.time[:K])
+            te = e.time_from_command
+            if abs(te[0] - t[0]) > 0.25 * dt:
+                raise DataError(
+                    f"{e.name}: starts {te[0]:.4g} s from its shift command, "
+                    f"{exps[0].name} {t[0]:.4g} s; the shifts are fitted on one time axis "
+                    "(time since the command: `time_s` minus the sidecar's command_time_s, "
+                    "else `time_s`), so give them the same window around their command "
+                    "(`shiftlab import --before`), or trim the files")
+            d0, d1 = np.diff(t), np.diff(te[:K])
             if not np.allclose(d0, d1, rtol=1e-6, atol=1e-9):
                 raise DataError(
                     f"{e.name}: its sample times differ from {exps[0].name}'s; all shifts "
                     "must share one grid - resample them to one rate (e.g. `rate=100`)")
-        if K < 8:
-            raise DataError(f"shifts have only {K} samples in common; need at least 8")
+        longer = [e.name for e in exps if e.time.size > K]
+        if longer:
+            msg = (f"{short.name} ends at t = {t[-1]:.4g} s ({K} samples), so "
+                   f"{', '.join(longer[:4])}{' ...' if len(longer) > 4 else ''} "
+                   f"({len(longer)} shift(s)) are used up to there only; give every shift "
+                   "the same window to use all their samples")
+            self.notes.append(msg)
+            warnings.warn(msg, stacklevel=4)
         return np.asarray(t, float)
 
     def residual_dof(self, free=None) -> int:
@@ -475,9 +498,9 @@ class IdentificationProblem:
             raise ConfigError(
                 f"`nuisance_fit = \"pre_window\"` calibrates each training shift's gain on its "
                 f"samples before the shift command (t < 0); these shifts have {k_pre} "
-                f"(their time starts at {self.t[0]:g} s): put t = 0 at the shift command "
-                "with a pre-command window of at least 3 samples, or use nuisance_fit = "
-                "\"joint\"")
+                f"(they start {self.t[0]:g} s from the command): give them a window of at "
+                "least 3 samples before the shift command (time since the command: `time_s` "
+                "minus the sidecar's command_time_s), or use nuisance_fit = \"joint\"")
 
     def pre_window_gains(self, theta, q0, data: IdentificationProblem | None = None, *,
                          derivatives: bool = True, failed: str = "nan"):
