@@ -740,3 +740,12 @@ def test_geodesic_auto_resolves_by_the_number_of_shifts():
         resolve_geodesic("yes", 3)
     with pytest.raises(ConfigError, match="geodesic"):
         IdentifyOptions(geodesic=1)
+    from shiftlab import plant
+
+    two = plant.ensemble(2, seed=4)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for shifts, geo in ((two, False), (two[:1], True)):  # fit()'s default optimizer
+            r = fit(IdentificationProblem(TorqueConverter(), shifts), covariance=False,
+                    train_validated=False)
+            assert r.options["geodesic"] is geo

@@ -4,7 +4,6 @@ kept on their own clock, and the command found from a measured clutch pressure."
 from __future__ import annotations
 
 import json
-import warnings
 
 import numpy as np
 import pytest
@@ -36,20 +35,39 @@ def _on_log_clock(e: Experiment, t_cmd: float) -> Experiment:
 
 def test_a_shift_starting_elsewhere_around_its_command_is_refused(shifts):
     late = _cut(shifts[1], shifts[1].time >= -0.1, "late")
-    with pytest.raises(DataError, match=r"late: starts -0\.1 s from its shift command"):
+    with pytest.raises(DataError, match=r"starts -0\.3 s from its shift command, late -0\.1"):
         IdentificationProblem(TorqueConverter(), [shifts[0], late])
 
 
 def test_a_short_shift_is_named_in_a_warning_and_in_the_result(shifts):
     short = _cut(shifts[2], slice(0, 80), "short")
+    prob = IdentificationProblem(TorqueConverter(), [shifts[0], short])
+    assert prob.t.size == 80 and "short ends at" in prob.notes[0]
     with pytest.warns(UserWarning, match="short ends at"):
-        prob = IdentificationProblem(TorqueConverter(), [shifts[0], short])
-    assert prob.t.size == 80
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
         r = fit(prob, optimizer=GaussNewton(max_iter=1), covariance=False,
                 train_validated=False)
     assert any("short ends at" in w and shifts[0].name in w for w in r.warnings)
+
+
+def test_commands_between_samples_align_to_the_nearest_sample(shifts):
+    """Segments of one log start up to a sample apart from their (interpolated) commands:
+    the earlier one gives up its first sample, nothing is refused."""
+    a = _on_log_clock(shifts[0], 5.0)
+    b = _on_log_clock(shifts[1], 9.0)
+    b.metadata["command_time_s"] = 9.0 - 0.007  # b's window starts 0.7 samples later
+    prob = IdentificationProblem(TorqueConverter(), [a, b], nuisance=())
+    assert prob.first == [1, 0] and prob.t.size == shifts[0].time.size - 1
+    alone = IdentificationProblem(TorqueConverter(), [shifts[0]], nuisance=())
+    np.testing.assert_array_equal(prob.y[0], alone.y[0][1:])
+    np.testing.assert_allclose(prob.t, alone.t[1:], atol=1e-9)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), True, "soon", None])
+def test_a_bad_command_time_is_refused_by_name(shifts, bad):
+    e = _on_log_clock(shifts[0], 5.0)
+    e.metadata["command_time_s"] = bad
+    with pytest.raises(DataError, match=f"{e.name}: metadata `command_time_s` must be a"):
+        IdentificationProblem(TorqueConverter(), [e, shifts[1]])
 
 
 def test_a_log_clock_and_its_command_time_fit_as_time_since_the_command(shifts):

@@ -17,7 +17,10 @@ def identify(
     validate: list[Path] = typer.Option([], "--validate", help="held-out shift files"),
     out: Path = typer.Option(None, "--out", help="output folder (result.json, result.npz, "
                              "checkpoint.*); default: the --resume folder"),
-    config: Path = typer.Option(None, "--config", help="TOML file with an \\[identify] section"),
+    config: Path = typer.Option(None, "--config",
+                                help="TOML file: its \\[identify] section, and \\[data] "
+                                     "(channel names, units) for files not in shiftlab's "
+                                     "format"),
     optimizer: str = typer.Option(None, "--optimizer",
                                   help="lbfgsb, cg, steepest or gauss-newton"),
     max_iter: int = typer.Option(None, "--max-iter", help="iteration limit"),

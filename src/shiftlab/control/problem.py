@@ -358,8 +358,8 @@ def _tau(exp: Experiment) -> np.ndarray:
     """Time since the shift command [s] (metadata, else 0 in range, else detected)."""
     from shiftlab.metrics import resolve_command_time
 
-    if "shift_command_time_s" in exp.metadata:
-        return exp.time - float(exp.metadata["shift_command_time_s"])
+    if "command_time_s" in exp.metadata or "shift_command_time_s" in exp.metadata:
+        return exp.time_from_command  # as identification reads it
     return exp.time - resolve_command_time(exp, None)
 
 

@@ -148,11 +148,15 @@ class Experiment:
         ``shift_command_time_s`` (the plant's), else 0."""
         for key in ("command_time_s", "shift_command_time_s"):
             if key in self.metadata:
+                v = self.metadata[key]
                 try:
-                    return float(self.metadata[key])
+                    tc = float(v) if not isinstance(v, bool) else np.nan
                 except (TypeError, ValueError):
-                    raise DataError(f"{self.name}: metadata `{key}` must be a time in "
-                                    f"seconds, got {self.metadata[key]!r}") from None
+                    tc = np.nan
+                if not np.isfinite(tc):
+                    raise DataError(f"{self.name}: metadata `{key}` must be a finite time in "
+                                    f"seconds, got {v!r}; fix or remove it in the sidecar")
+                return tc
         return 0.0
 
     @property

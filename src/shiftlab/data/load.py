@@ -96,7 +96,7 @@ def load_shift_file(path, channel_map=None, rate: float | None = None,
             f"{path}: unsupported file type `{path.suffix}`; supported: "
             + ", ".join(SUFFIXES)
         )
-    if cmap is None and _is_canonical(path):
+    if _is_canonical(path):  # shiftlab's own columns (and sidecar): no map applies
         exp = read_experiment(path, check_plausibility)
     else:
         exp = read_mapped_table(path, cmap, check_plausibility)

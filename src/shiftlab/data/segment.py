@@ -200,6 +200,8 @@ def segment_upshifts(log: Experiment, before: float = 0.5, after: float = 1.5,
         if m.sum() < 2 or not (log.time[0] <= tc <= log.time[-1]):
             continue
         seg = log.slice(t0, t1)
+        for stale in ("shift_command_time_s", "commands", "phases"):  # the log's, not
+            seg.metadata.pop(stale, None)  # this segment's (command_time_s is)
         seg.name = f"{log.name}_{from_gear}{to_gear}_{k:03d}"
         seg.metadata.update({
             "event_index": k,

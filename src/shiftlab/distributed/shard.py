@@ -60,7 +60,7 @@ def experiment_arrays(exps, input_names, measured, scales):
     names, times, us, ys = [], [], [], []
     for e in exps:
         names.append(e.name)
-        times.append(np.asarray(e.time, float))
+        times.append(np.asarray(e.time_from_command, float))
         us.append(e.signals(list(input_names), scales))
         ys.append(e.signals(list(measured), scales))
     return names, times, us, ys

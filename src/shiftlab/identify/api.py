@@ -112,7 +112,9 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
     and units (a :class:`shiftlab.data.ChannelMap`; the CLI's ``[data]`` section).
     """
     from shiftlab.data import load_shift_file
+    from shiftlab.data.load import _as_map
 
+    channel_map = _as_map(channel_map)  # a ChannelMap, a plain dict, or None
     train = [Path(p) for p in train]
     validate = [Path(p) for p in validate]
     if not train:

@@ -438,8 +438,9 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
     if polish and res.status != Status.INVALID_START and not gn:
         from shiftlab.identify.optimizers import resolve_geodesic
 
+        geo = resolve_geodesic((options or {}).get("geodesic", "auto"), problem.n_experiments)
         r2 = GaussNewton(max_iter=30, gtol=getattr(optimizer, "gtol", 1e-9),
-                         geodesic=resolve_geodesic("auto", problem.n_experiments)).minimize(
+                         geodesic=geo).minimize(
             v.residual_fun, v.residual_fun_grad, res.x, bounds=v.bounds(),
             residuals=v.residuals, residual_vector=v.residual_vector)
         if np.isfinite(r2.fun) and r2.fun <= res.fun:
@@ -526,10 +527,20 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
         scales=problem.scales.to_dict(), fit=fitpct, metrics=metrics, ci=ci, std=std,
         poorly_identifiable=poor, noise_std=noise, warnings=warn, timings=timings,
         init=_jsonable_info(init_info), roles=problem.roles.to_dict(), train=problem.names,
-        validate=vnames, options=dict(options or {}), theta_array=theta, q0_array=q0,
+        validate=vnames, options=_recorded_options(options, optimizer), theta_array=theta,
+        q0_array=q0,
         cost_history=np.array(hist_c), grad_norm_history=np.array(hist_g),
         covariance=cov, correlation=corr, train_states=states, validate_states=vstates,
         t=problem.t)
+
+
+def _recorded_options(options, optimizer) -> dict:
+    """result.json's ``options``: the run's, with the Gauss-Newton steps actually taken
+    (profile refits and resumes take the same)."""
+    out = dict(options or {})
+    if isinstance(optimizer, GaussNewton):
+        out["geodesic"] = bool(optimizer.geodesic)
+    return out
 
 
 def _canonical_start(problem, th0, q0, info):
@@ -648,6 +659,9 @@ def validation(problem: IdentificationProblem, theta, experiments,
     ``nuisance_fit = "pre_window"`` trains with), then the whole shift is
     simulated.  Returns {"metrics", "states", "q0", "gains"} and, with nuisance,
     "metrics_plain" / "states_plain" (gain = 1: the plain first-sample validation).
+    Shifts on different time grids (window, length) are simulated group by group, each on
+    its own grid: "states" is then NaN-padded to the longest, "problem" is None and
+    "problems" holds one problem per grid.
     """
     exps = list(experiments)
     same = len(exps) == len(problem.experiments) and all(  # the training shifts: their
@@ -674,7 +688,7 @@ def _merge_validations(parts, n) -> dict:
     """One validation result from groups [(indices, result)]: per-shift entries in the
     shifts' order, states NaN-padded to the longest grid."""
     K = max(r["states"].shape[1] for _, r in parts)
-    out = {"problem": parts[0][1]["problem"], "problems": [r["problem"] for _, r in parts]}
+    out = {"problem": None, "problems": [r["problem"] for _, r in parts]}  # one per grid
     for key in ("metrics", "metrics_plain"):
         if key in parts[0][1]:
             order = sorted((i, name, m) for idx, r in parts

@@ -220,8 +220,8 @@ class IdentificationProblem:
         self.notes: list[str] = []
         self.t = self._common_grid()
         K = self.t.size
-        self.u = np.stack([e.signals(model.input_names, self.scales)[:K]
-                           for e in self.experiments])
+        self.u = np.stack([e.signals(model.input_names, self.scales)[n: n + K]
+                           for e, n in zip(self.experiments, self.first, strict=True)])
         if input_delay_s is not None and not isinstance(input_delay_s, dict):
             input_delay_s = {"engine_torque": float(input_delay_s)}
         self.input_delay_s = {k: float(v) for k, v in (input_delay_s or {}).items()}
@@ -230,7 +230,8 @@ class IdentificationProblem:
             if d:
                 for e in range(len(self.experiments)):
                     self.u[e, :, j] = np.interp(self.t + d, self.t, self.u[e, :, j])
-        self.y = np.stack([e.signals(measured, self.scales)[:K] for e in self.experiments])
+        self.y = np.stack([e.signals(measured, self.scales)[n: n + K]
+                           for e, n in zip(self.experiments, self.first, strict=True)])
         for name, a in (("inputs", self.u), ("measurements", self.y)):
             if not np.all(np.isfinite(a)):
                 e, k, _ = np.argwhere(~np.isfinite(a))[0]
@@ -365,38 +366,46 @@ class IdentificationProblem:
 
     # --- data -----------------------------------------------------------------------
     def _common_grid(self) -> np.ndarray:
-        """The shifts' one time grid [s] (t = 0 at each shift's command): the same start
-        and step for all; shifts longer than the shortest are fitted on its length (a
-        warning names them)."""
+        """The shifts' one time grid [s], t = 0 at each shift's command.
+
+        Shifts must start at the same time since their command to within one sample (a
+        command between samples puts segments of one log up to a sample apart): a
+        shift starting more than half a sample before the latest start loses that
+        leading sample (``self.first``: samples dropped per shift).  Shifts longer than
+        the shortest are fitted on its length (a note in ``self.notes``, which
+        :func:`fit` reports)."""
         exps = self.experiments
-        short = min(exps, key=lambda e: e.time.size)
-        K = short.time.size
-        if K < 8:
-            raise DataError(f"{short.name}: only {K} samples; a shift needs at least 8")
-        t = exps[0].time_from_command[:K]
-        dt = float(np.median(np.diff(t)))
-        for e in exps[1:]:
-            te = e.time_from_command
-            if abs(te[0] - t[0]) > 0.25 * dt:
+        taus = [e.time_from_command for e in exps]
+        dt = float(np.median(np.diff(taus[0])))
+        start = max(te[0] for te in taus)
+        self.first = [int(np.sum(te < start - 0.5 * dt)) for te in taus]
+        for e, te, n in zip(exps, taus, self.first, strict=True):
+            if n > 1:
                 raise DataError(
                     f"{e.name}: starts {te[0]:.4g} s from its shift command, "
-                    f"{exps[0].name} {t[0]:.4g} s; the shifts are fitted on one time axis "
-                    "(time since the command: `time_s` minus the sidecar's command_time_s, "
-                    "else `time_s`), so give them the same window around their command "
-                    "(`shiftlab import --before`), or trim the files")
-            d0, d1 = np.diff(t), np.diff(te[:K])
-            if not np.allclose(d0, d1, rtol=1e-6, atol=1e-9):
+                    f"{exps[int(np.argmax([a[0] for a in taus]))].name} {start:.4g} s; "
+                    "the shifts are fitted on one time axis (time since the command: "
+                    "`time_s` minus the sidecar's command_time_s, else `time_s`), so give "
+                    "them the same window around their command (`shiftlab import "
+                    "--before`), or trim the files")
+        sizes = [te.size - n for te, n in zip(taus, self.first, strict=True)]
+        K = min(sizes)
+        short = exps[sizes.index(K)]
+        if K < 8:
+            raise DataError(f"{short.name}: only {K} samples; a shift needs at least 8")
+        t = taus[0][self.first[0]: self.first[0] + K]
+        for e, te, n in zip(exps[1:], taus[1:], self.first[1:], strict=True):
+            if not np.allclose(np.diff(t), np.diff(te[n: n + K]), rtol=1e-6, atol=1e-9):
                 raise DataError(
                     f"{e.name}: its sample times differ from {exps[0].name}'s; all shifts "
                     "must share one grid - resample them to one rate (e.g. `rate=100`)")
-        longer = [e.name for e in exps if e.time.size > K]
+        longer = [e.name for e, k in zip(exps, sizes, strict=True) if k > K]
         if longer:
-            msg = (f"{short.name} ends at t = {t[-1]:.4g} s ({K} samples), so "
-                   f"{', '.join(longer[:4])}{' ...' if len(longer) > 4 else ''} "
-                   f"({len(longer)} shift(s)) are used up to there only; give every shift "
-                   "the same window to use all their samples")
-            self.notes.append(msg)
-            warnings.warn(msg, stacklevel=4)
+            self.notes.append(
+                f"{short.name} ends at t = {t[-1]:.4g} s ({K} samples), so "
+                f"{', '.join(longer[:4])}{' ...' if len(longer) > 4 else ''} "
+                f"({len(longer)} shift(s)) are used up to there only; give every shift "
+                "the same window to use all their samples")
         return np.asarray(t, float)
 
     def residual_dof(self, free=None) -> int:

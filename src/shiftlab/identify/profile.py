@@ -154,8 +154,9 @@ def profile_ci(problem, result, names=None, level: float = 0.95, *, max_steps: i
     J_hat = float(result.cost)
     from shiftlab.identify.optimizers import resolve_geodesic
 
-    geodesic = resolve_geodesic((result.options or {}).get("geodesic", "auto"),  # as the
-                                problem.n_experiments)  # fit stepped (fit()'s default)
+    # as the fit stepped (fit() records it; a result from before the option: plain steps)
+    geodesic = resolve_geodesic((result.options or {}).get("geodesic", False),
+                                problem.n_experiments)
     s2 = 2.0 * J_hat / dof
     target = float(stats.t.ppf(0.5 + level / 2, dof))
     out = {}

@@ -224,8 +224,8 @@ def resolve_command_time(exp: Experiment, command_time: float | None = None) -> 
     """command_time, else metadata['command_time_s'], else 0 if in range, else detected."""
     if command_time is not None:
         tc = float(command_time)
-    elif "command_time_s" in exp.metadata:
-        tc = float(exp.metadata["command_time_s"])
+    elif "command_time_s" in exp.metadata or "shift_command_time_s" in exp.metadata:
+        tc = exp.command_time  # as identification and control read it
     elif exp.time[0] <= 0.0 <= exp.time[-1]:
         tc = 0.0
     else:

@@ -215,9 +215,8 @@ class Commands:
         for c in need:
             if c not in exp:
                 raise DataError(f"{exp.name}: no `{c}` channel and no metadata['commands']")
-        t0 = float(exp.metadata.get("shift_command_time_s", 0.0))
         req = exp["engine_torque_request_Nm"] if "engine_torque_request_Nm" in exp else None
-        return cls(exp.time - t0, exp[need[0]], exp[need[1]], req, None)
+        return cls(exp.time_from_command, exp[need[0]], exp[need[1]], req, None)
 
     def __repr__(self) -> str:
         req = "map" if self.engine_torque_request_Nm is None else "given"

@@ -87,7 +87,7 @@ def plot_experiment(exp_or_list, channels=None, ax=None, labels=None, styles=Non
                 kw = {"color": colors[c], "linewidth": 1.2 if per_exp or len(exps) == 1
                       else 0.8, **sty}
                 label = f"{c} ({lab})" if per_exp else (c if first else "_nolegend_")
-                a.plot(e.time, e[c], label=label, **kw)
+                a.plot(e.time_from_command, e[c], label=label, **kw)
                 first = False
         a.set_ylabel(PANELS[p][1] if p < len(PANELS) else "value")
         a.grid(True, alpha=0.3)
