@@ -468,6 +468,8 @@ def test_cli_optimize_several_fits_is_the_robust_mean(tmp_path, shift):
         costs.append(d["cost_initial"])
     assert costs[2] == pytest.approx(0.5 * (costs[0] + costs[1]), rel=1e-12)
     assert d["fit_source"] == fits
+    assert [f["source"] for f in d["fits"]] == fits  # every model, not only the first
+    assert d["fits"][1]["theta"]["theta1"] == pytest.approx(1.03 * d["fits"][0]["theta"]["theta1"])
     # a checkpoint of --fit A B is not a checkpoint of --fit B (both are result.json)
     from shiftlab.checkpoint import fingerprint
 

@@ -134,3 +134,11 @@ def test_a_control_result_is_not_taken_for_a_fit_nor_the_reverse(tmp_path):
     res.write_text(json.dumps({"model": "combined", "theta": {}, "fit": {}}))
     with pytest.raises(DataError, match="result.json.*identification result"):
         ControlResult.load(res)
+
+
+def test_validating_on_a_training_shift_says_it_is_not_held_out(shifts):
+    prob = IdentificationProblem(TorqueConverter(), shifts[:2])
+    with pytest.warns(UserWarning, match="same data as training shift"):
+        r = fit(prob, optimizer=GaussNewton(max_iter=1), covariance=False,
+                validate=[shifts[1], shifts[2]], train_validated=False)
+    assert sum("is not a held-out score" in w for w in r.warnings) == 1

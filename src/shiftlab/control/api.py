@@ -48,6 +48,9 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
     problem = problems[0] if len(problems) == 1 else RobustControlProblem(problems)
     res = optimize_control(problem, checkpoint=ck, resume=state)
     res.fit_source = str(paths[0]) if len(paths) == 1 else [str(p) for p in paths]
+    res.fits = [{"source": str(p), "theta": dict(f["theta"]),
+                 "model_options": dict(f.get("model_options") or {})}
+                for p, f in zip(paths, fits, strict=True)]
     res.shift_source = str(shift_path)
     out = Path(out)
     files = [*res.save(out), *export_calibration(res, out)]

@@ -180,6 +180,10 @@ class ControlResult:
     plant_tune: dict = field(default_factory=dict)
     state_names: tuple = ()
     model_options: dict = field(default_factory=dict)
+    #: every model the profile was optimized on (a robust --fit A B ...): per fit its
+    #: ``source``, ``theta`` (name -> value) and ``model_options``; ``theta`` and
+    #: ``model_options`` above are the first one's
+    fits: list = field(default_factory=list)
 
     def to_dict(self) -> dict:
         d = {
@@ -197,6 +201,7 @@ class ControlResult:
             "shift_source": self.shift_source,
             "feedforward": dict(self.feedforward), "plant_tune": dict(self.plant_tune),
             "state_names": list(self.state_names), "model_options": dict(self.model_options),
+            "fits": list(self.fits),
         }
         return d
 
@@ -225,7 +230,8 @@ class ControlResult:
                    feedforward=dict(d.get("feedforward") or {}),
                    plant_tune=dict(d.get("plant_tune") or {}),
                    state_names=tuple(d.get("state_names") or ()),
-                   model_options=dict(d.get("model_options") or {}))
+                   model_options=dict(d.get("model_options") or {}),
+                   fits=list(d.get("fits") or []))
 
     def save(self, folder) -> tuple[Path, Path]:
         """Write ``control.json`` and ``control.csv`` into ``folder``."""

@@ -472,6 +472,11 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
             metrics["validate_plain"] = vres["metrics_plain"]
         vstates, vq0 = vres["states"], vres["q0"]
         vnames = [e.name for e in validate]
+        seen = {e.digest(): e.name for e in problem.experiments}
+        for e in validate:  # a "held-out" shift that was trained on scores what it learnt
+            if e.digest() in seen:
+                warn.append(f"validation shift {e.name} has the same data as training shift "
+                            f"{seen[e.digest()]}: its fit is not a held-out score")
         for e, st in zip(validate, vstates, strict=True):  # say why a fit is -inf
             bad = np.flatnonzero(np.isnan(st[: e.time.size]).any(axis=-1))
             if bad.size:
