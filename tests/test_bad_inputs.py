@@ -173,8 +173,25 @@ def _control_json(text):
     return build
 
 
+def _duplicate_column(df):
+    d = df.assign(_copy=df["engine_speed_rpm"])
+    return d.to_csv(index=False).replace("_copy", "engine_speed_rpm", 1)
+
+
+def _drive_log(df):
+    """Three shifts one after the other: a log, not a shift."""
+    dt = float(df["time_s"].diff().median())
+    span = float(df["time_s"].iloc[-1] - df["time_s"].iloc[0]) + dt
+    parts = [df.assign(time_s=df["time_s"] + k * span) for k in range(3)]
+    return pd.concat(parts, ignore_index=True)
+
+
 CASES = [
     csv_case("empty file", lambda df: "", ("bad.csv", "empty")),
+    csv_case("a column named twice", _duplicate_column,
+             ("bad.csv", "engine_speed_rpm", "twice")),
+    csv_case("a drive log, not a shift", _drive_log,
+             ("bad.csv", "3 1-2 upshifts", "shiftlab import")),
     csv_case("header only", lambda df: ",".join(df.columns) + "\n", ("bad.csv", "no data rows")),
     csv_case("one sample", lambda df: df.iloc[:1], ("bad.csv", "only 1 sample")),
     csv_case("missing required channel", _drop("turbine_speed_rpm"),

@@ -64,9 +64,12 @@ def test_whole_pipeline_through_the_cli(tmp_path):
         assert key in c
 
     ev = tmp_path / "eval"
-    run("evaluate", "--control", ctrl / "control.json", "--shifts", 2, "--seed", 1, "--out", ev,
-        "--json")
+    r = run("evaluate", "--control", ctrl / "control.json", "--shifts", 2, "--seed", 1,
+            "--out", ev, "--json")
     e = json.loads((ev / "evaluation.json").read_text())
+    s = json.loads(r.stdout)  # every metric more than 5 % worse is named
+    assert s["worse"] == [k for k, v in s["metrics"].items()
+                          if v["change_pct"] is not None and v["change_pct"] > 5.0]
     assert len(e["baseline"]["per_shift"]) == 2
     for m in ("torque_dip_Nm", "peak_jerk_m_s3", "rms_jerk_m_s3", "vdv_m_s175",
               "shift_time_s", "clutch_energy_J"):

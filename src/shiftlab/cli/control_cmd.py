@@ -97,15 +97,24 @@ def evaluate(
     summary = {k: {"baseline": ev["baseline"]["mean"][k], "optimized": ev["optimized"]["mean"][k],
                    "change_pct": ev["change_pct"][k]} for k in EVAL_METRICS}
 
+    # every metric is better lower: one more than 5 % up is named, not left to be spotted
+    worse = [k for k, v in summary.items()
+             if v["change_pct"] is not None and v["change_pct"] > 5.0]
+
     def human():
         for k, v in summary.items():
             b, o, c = v["baseline"], v["optimized"], v["change_pct"]
             fmt = lambda x: "nan" if x is None else f"{x:.4g}"  # noqa: E731
             typer.echo(f"{k:18s} baseline {fmt(b):>9s}  optimized {fmt(o):>9s}  "
                        f"({fmt(c)} %)")
+        if worse:
+            typer.echo(f"warning: the optimized profile is worse than the baseline on the "
+                       f"plant in {', '.join(worse)} (mean over {shifts} variations); a "
+                       "model-based optimum need not transfer: see docs/control_results.md")
         typer.echo(f"wrote {out / 'evaluation.json'}")
 
-    emit({"metrics": summary, "file": str(out / "evaluation.json")}, json_out, human)
+    emit({"metrics": summary, "worse": worse, "file": str(out / "evaluation.json")}, json_out,
+         human)
 
 
 def register(app: typer.Typer) -> None:

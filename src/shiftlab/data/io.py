@@ -43,6 +43,21 @@ def sidecar_path(path) -> Path:
     return p.with_name(p.name + ".json")
 
 
+def _refuse_duplicate_columns(path: Path) -> None:
+    """A CSV header naming one column twice (pandas would rename the second ``name.1``
+    and the first would be used silently)."""
+    import csv
+
+    with open(path, newline="", encoding="utf-8", errors="replace") as f:
+        header = next(csv.reader(f), [])
+    seen = set()
+    for k, name in enumerate(c.strip() for c in header):
+        if name in seen:
+            raise DataError(f"{path}: the header names column `{name}` twice (column "
+                            f"{k + 1}); rename or drop one of them")
+        seen.add(name)
+
+
 def _format_of(path: Path, format: str | None) -> str:
     if format is not None:
         f = str(format).lower().lstrip(".")
@@ -153,6 +168,7 @@ def read_table(path) -> tuple[pd.DataFrame, bool]:
             why = " ".join(str(e).split())  # pandas' message spans lines
             raise DataError(f"{path}: not a readable CSV file ({why}); expected comma-"
                             "separated columns with one header line") from None
+        _refuse_duplicate_columns(path)
         return df, True
     import pyarrow as pa
 
