@@ -228,6 +228,8 @@ CASES = [
              fname="bad.txt"),
     _truncated("parquet"),
     _truncated("mdf4"),
+    toml_case("config sample rate too low", "[data]\nrate_hz = 7\n",
+              ("bad.toml", "rate_hz", "at least 20 Hz")),
     toml_case("config unknown key", "[identify]\nmax_iters = 5\n",
               ("bad.toml", "[identify]", "max_iters", "did you mean", "max_iter")),
     toml_case("config unknown section", "[identfy]\nmax_iter = 5\n",

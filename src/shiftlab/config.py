@@ -101,6 +101,10 @@ def load_section(path, section: str, cls, sections: dict | None = None):
 # --- the run configuration: one section per options dataclass ---------------------------
 
 
+#: the lowest sample rate a shift is resampled or simulated at [Hz]
+MIN_RATE_HZ = 20.0
+
+
 @dataclasses.dataclass
 class DataOptions:
     """How logs are read.  channel_map: your channel name -> canonical column (e.g.
@@ -118,8 +122,10 @@ class DataOptions:
     after_s: float = 0.9
 
     def __post_init__(self):
-        if self.rate_hz <= 0:
-            raise ConfigError(f"`rate_hz` must be > 0, got {self.rate_hz}")
+        if not self.rate_hz >= MIN_RATE_HZ:
+            raise ConfigError(f"`rate_hz` must be at least {MIN_RATE_HZ:g} Hz, got "
+                              f"{self.rate_hz}: a shift's ~0.3 s torque and inertia phases "
+                              "need several samples each (100 Hz is the usual CAN rate)")
         if self.before_s < 0 or self.after_s <= 0:
             raise ConfigError("`before_s` must be >= 0 and `after_s` > 0 [s]")
         from shiftlab.errors import DataError

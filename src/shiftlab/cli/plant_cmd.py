@@ -16,7 +16,8 @@ def plant(
     seed: int = typer.Option(0, "--seed", help="random seed (same seed -> identical files)"),
     out: Path = typer.Option(..., "--out", help="output folder"),
     format: str = typer.Option("csv", "--format", help="csv or parquet"),
-    rate: float = typer.Option(100.0, "--rate", help="sample rate [Hz] (100 or 1000)"),
+    rate: float = typer.Option(100.0, "--rate",
+                               help="sample rate [Hz] (e.g. 100, a CAN rate, or 1000; >= 20)"),
     excite: float = typer.Option(
         0.0, "--excite", help="vary the calibration from shift to shift for identification: "
         "0 = the baseline calibration for every shift, up to 1 = the whole range of each "
@@ -35,8 +36,11 @@ def plant(
         raise ConfigError(f"--shifts must be >= 1, got {shifts}")
     if format not in ("csv", "parquet"):
         raise ConfigError(f"--format must be `csv` or `parquet`, got `{format}`")
-    if rate <= 0:
-        raise ConfigError(f"--rate must be positive [Hz], got {rate}")
+    from shiftlab.config import MIN_RATE_HZ
+
+    if not rate >= MIN_RATE_HZ:
+        raise ConfigError(f"--rate must be at least {MIN_RATE_HZ:g} Hz, got {rate} (e.g. 100, "
+                          "a CAN rate, or 1000)")
     if not 0.0 <= excite <= 1.0:
         raise ConfigError(f"--excite must lie in [0, 1], got {excite}")
     out = prepare_out(out, force)
