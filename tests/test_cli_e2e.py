@@ -53,6 +53,8 @@ def test_whole_pipeline_through_the_cli(tmp_path):
     for key in ("model", "theta", "fit", "cost", "iterations", "status", "scales"):
         assert key in res
     assert len(res["theta"]) == 38 and set(res["fit"]) >= {"train", "validate"}
+    assert (fit / "fig3_identification.png").stat().st_size > 10_000  # figures to show
+    assert (fit / "convergence.png").is_file()
 
     cfg = tmp_path / "run.toml"
     cfg.write_text("[control]\nmax_iter = 3\n")
@@ -75,9 +77,11 @@ def test_whole_pipeline_through_the_cli(tmp_path):
               "shift_time_s", "clutch_energy_J"):
         assert m in e["baseline"]["mean"] and m in e["optimized"]["mean"]
 
+    assert (ctrl / "fig4_inputs.png").is_file() and (ctrl / "fig5_outputs.png").is_file()
     r = run("report", tmp_path, "--json")
     html = (tmp_path / "report.html").read_text()
     assert "Identification" in html and "Evaluation on the plant" in html
+    assert html.count("<img") >= 4  # the CLI steps' figures are in the report
 
     # outputs are not overwritten without --force
     r = run("plant", "--shifts", 1, "--out", data, ok=False)

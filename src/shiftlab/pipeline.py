@@ -141,18 +141,13 @@ def _figures_identify(res, train, val, folder: Path):
     """Paper Fig. 2 (ensemble) / Fig. 3 (one shift) equivalents and the convergence plot."""
     from shiftlab.identify import plots
 
-    if len(train) > 1:
-        _save_fig(plots.fig2(res, train[0], val[0]), folder / "fig2_identification.png")
-    else:
-        _save_fig(plots.fig3(res, train[0]), folder / "fig3_identification.png")
-    _save_fig(plots.convergence(res), folder / "convergence.png")
+    plots.save_figures(res, train, val, folder)
 
 
 def _figures_control(res, shift, folder: Path):
     from shiftlab.control import plots
 
-    _save_fig(plots.plot_inputs(res, shift), folder / "fig4_inputs.png")
-    _save_fig(plots.plot_outputs(res), folder / "fig5_outputs.png")
+    plots.save_figures(res, shift, folder)
 
 
 def _figures_evaluation(res, folder: Path):

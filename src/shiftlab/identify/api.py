@@ -165,6 +165,9 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
 
         prepare_out(Path(out), force, ("result.json",))
         res.save(out)
+        from shiftlab.identify.plots import save_figures
+
+        save_figures(res, tr, va, out)  # Fig. 2 / Fig. 3 and convergence, for the report
     return res
 
 

@@ -97,3 +97,37 @@ def convergence(result):
     for a in ax:
         a.set_xlabel("iteration")
     return fig
+
+
+def save_figures(result, train, validate, folder) -> list:
+    """Write the paper-style figures of a fit into ``folder`` and return their paths:
+    ``fig2_identification.png`` (several training shifts and a validation shift: Fig. 2)
+    or ``fig3_identification.png`` (model vs measurement on the first training shift:
+    Fig. 3), and ``convergence.png``.  A figure that cannot be drawn is skipped with a
+    warning: it never fails the run that computed the fit."""
+    import warnings
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    folder = Path(folder)
+    train, validate = list(train), list(validate)
+    todo = [("convergence.png", lambda: convergence(result))]
+    if len(train) > 1 and validate:
+        todo.insert(0, ("fig2_identification.png", lambda: fig2(result, train[0], validate[0])))
+    elif train:
+        todo.insert(0, ("fig3_identification.png", lambda: fig3(result, train[0])))
+    out = []
+    for name, draw in todo:
+        try:
+            fig = draw()
+        except Exception as e:  # noqa: BLE001 - a figure must not fail the fit; say so
+            warnings.warn(f"{name} not written: {e}", stacklevel=2)
+            continue
+        fig.savefig(folder / name, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        out.append(folder / name)
+    return out
