@@ -52,7 +52,9 @@ class AutoDiff:
 
 @partial(jax.jit, static_argnums=(0, 1, 5))
 def _value_and_grad(adjoint, spec, theta, q0, d, wrt=("theta", "u")):
-    return adjoint.kernel(spec, theta, q0, d, wrt)
+    J, g_th, g_q0, g_u = adjoint.kernel(spec, theta, q0, d, wrt)
+    # DJ/Du not asked for: not returned (its zeros, E×K×n_in, would be copied to the host)
+    return J, g_th, g_q0, (g_u if "u" in wrt else None)
 
 
 @partial(jax.jit, static_argnums=(0,))
@@ -195,13 +197,14 @@ class TrajectoryCost:
                 raise ModelError(f"{type(self.adjoint).__name__} gives DJ/Dθ and DJ/Dq0 "
                                  "only; use DiscreteAdjoint() for input gradients")
             J, g_th, g_q0 = self.adjoint.value_and_grad(self, theta, q0)
-            return J, g_th, g_q0, np.zeros(self.data.u.shape)
+            return J, g_th, g_q0, None
         parts = [_value_and_grad(self.adjoint, self.spec, *b, wrt)
                  for b in self._blocks(theta, q0, u)]
         J = float(sum(p[0] for p in parts))
         g_th = np.sum([np.asarray(p[1]) for p in parts], axis=0)
         g_q0 = np.concatenate([np.asarray(p[2]) for p in parts])
-        g_u = np.concatenate([np.asarray(p[3]) for p in parts])
+        g_u = (np.concatenate([np.asarray(p[3]) for p in parts]) if "u" in wrt
+               else None)  # value_and_grad drops it
         return J, g_th, g_q0, g_u
 
     def with_adjoint(self, adjoint) -> TrajectoryCost:
