@@ -18,11 +18,6 @@ from shiftlab.atomic import write_json_atomic
 from shiftlab.config import RunConfig, load_config
 
 
-def _save_fig(fig, path: Path) -> Path:
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    return path
-
-
 def run_demo(out, config: RunConfig | None = None,
              step: Callable[[str], None] = lambda s: None) -> dict:
     """Run the pipeline into folder ``out``; returns a summary dict (also summary.json).
@@ -34,13 +29,15 @@ def run_demo(out, config: RunConfig | None = None,
     import numpy as np
 
     from shiftlab import plant
+    from shiftlab.control import plots as control_plots
     from shiftlab.control.api import evaluate_file
     from shiftlab.control.export import export_calibration
     from shiftlab.control.optimize import ControlResult, optimize_control
     from shiftlab.control.problem import ShiftControlProblem
     from shiftlab.data import write_experiment
+    from shiftlab.identify import plots as identify_plots
     from shiftlab.identify.api import identify_experiments
-    from shiftlab.report.figures import plot_experiment
+    from shiftlab.report.figures import plot_experiment, save_figures
     from shiftlab.report.html import write_report
 
     cfg = config or load_config(None)
@@ -83,7 +80,7 @@ def run_demo(out, config: RunConfig | None = None,
                  "propshaft_torque_Nm_start": float(e["propshaft_torque_Nm"][0])}
                 for i, e in enumerate(shifts)]
         write_json_atomic(out / "data_summary.json", {"shifts": rows, "seed": demo.seed})
-        _save_fig(plot_experiment(shifts[:10]), out / "data_ensemble.png")
+        save_figures([("data_ensemble.png", lambda: plot_experiment(shifts[:10]))], out)
 
     # 2. identification: torque converter on the ensemble (paper Fig. 2) ----------------
     with timed("identify torque converter (18 parameters, ensemble)"):
@@ -91,14 +88,14 @@ def run_demo(out, config: RunConfig | None = None,
         tc = identify_experiments(train, val, opts18)
         d = tc.save(out / "identify_torque_converter").parent
         summary["torque_converter"] = {"fit": tc.fit, "status": tc.status}
-        _figures_identify(tc, train, val, d)
+        identify_plots.save_figures(tc, train, val, d)
 
     # 3. identification: combined model on one shift (paper Fig. 3) ---------------------
     with timed("identify combined model (38 parameters, one shift)"):
         cb = identify_experiments(train[:1], val, dataclasses.replace(ident, model="combined"))
         d38 = cb.save(out / "identify_combined").parent
         summary["combined"] = {"fit": cb.fit, "status": cb.status}
-        _figures_identify(cb, train[:1], val, d38)
+        identify_plots.save_figures(cb, train[:1], val, d38)
 
     # 4. feedforward optimization on the identified combined model (Figs. 4-5) ----------
     with timed("optimize feedforward"):
@@ -110,7 +107,7 @@ def run_demo(out, config: RunConfig | None = None,
         cres.shift_source = str(data_dir / f"{train[0].name}.csv")
         cres.save(cdir)
         export_calibration(cres, cdir)
-        _figures_control(cres, train[0], cdir)
+        control_plots.save_figures(cres, train[0], cdir)
         summary["control"] = {"cost_initial": cres.cost_initial,
                               "cost_final": cres.cost_final, "status": cres.status}
 
@@ -137,29 +134,14 @@ def run_demo(out, config: RunConfig | None = None,
     return summary
 
 
-def _figures_identify(res, train, val, folder: Path):
-    """Paper Fig. 2 (ensemble) / Fig. 3 (one shift) equivalents and the convergence plot."""
-    from shiftlab.identify import plots
-
-    plots.save_figures(res, train, val, folder)
-
-
-def _figures_control(res, shift, folder: Path):
-    from shiftlab.control import plots
-
-    plots.save_figures(res, shift, folder)
-
-
 def _figures_evaluation(res, folder: Path):
-    import warnings
-
     from shiftlab.control import plots
     from shiftlab.control.plant_eval import to_commands
     from shiftlab.plant import simulate_shift
+    from shiftlab.report.figures import save_figures
 
-    try:
-        base = [simulate_shift()]
-        opt = [simulate_shift(commands=to_commands(res))]
-        _save_fig(plots.plot_plant_comparison(base, opt), folder / "plant_before_after.png")
-    except Exception as e:  # noqa: BLE001 - a figure must not fail the run; say so
-        warnings.warn(f"plant before/after figure not written: {e}", stacklevel=2)
+    def before_after():
+        return plots.plot_plant_comparison([simulate_shift()],
+                                           [simulate_shift(commands=to_commands(res))])
+
+    save_figures([("plant_before_after.png", before_after)], folder)

@@ -54,10 +54,9 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
     res.shift_source = str(shift_path)
     out = Path(out)
     files = [*res.save(out), *export_calibration(res, out)]
-    if res.status != "invalid_model_trajectory":  # Figs. 4-5, for the report
-        from .plots import save_figures
+    from .plots import save_figures
 
-        files += save_figures(res, exp, out)
+    files += save_figures(res, exp, out)  # Figs. 4-5, for the report
     return res, files
 
 

@@ -98,22 +98,11 @@ def plot_plant_comparison(baseline, optimized, labels=("baseline", "optimized"))
 
 def save_figures(result, shift, folder) -> list:
     """Write ``fig4_inputs.png`` and ``fig5_outputs.png`` (the paper's Figs. 4-5) of a
-    control result into ``folder``; returns their paths (a figure that cannot be drawn is
-    skipped with a warning)."""
-    import warnings
-    from pathlib import Path
+    control result into ``folder``; returns their paths (none for a result whose model
+    trajectory was invalid; :func:`shiftlab.report.figures.save_figures`)."""
+    from shiftlab.report.figures import save_figures as save
 
-    import matplotlib.pyplot as plt
-
-    out = []
-    for name, draw in (("fig4_inputs.png", lambda: plot_inputs(result, shift)),
-                       ("fig5_outputs.png", lambda: plot_outputs(result))):
-        try:
-            fig = draw()
-        except Exception as e:  # noqa: BLE001 - a figure must not fail the run; say so
-            warnings.warn(f"{name} not written: {e}", stacklevel=2)
-            continue
-        fig.savefig(Path(folder) / name, dpi=110, bbox_inches="tight")
-        plt.close(fig)
-        out.append(Path(folder) / name)
-    return out
+    if result.status == "invalid_model_trajectory":
+        return []
+    return save([("fig4_inputs.png", lambda: plot_inputs(result, shift)),
+                 ("fig5_outputs.png", lambda: plot_outputs(result))], folder)

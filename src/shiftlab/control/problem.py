@@ -358,9 +358,7 @@ def _tau(exp: Experiment) -> np.ndarray:
     """Time since the shift command [s] (metadata, else 0 in range, else detected)."""
     from shiftlab.metrics import resolve_command_time
 
-    if "command_time_s" in exp.metadata or "shift_command_time_s" in exp.metadata:
-        return exp.time_from_command  # as identification reads it
-    return exp.time - resolve_command_time(exp, None)
+    return exp.time - resolve_command_time(exp, None)  # as identification reads it
 
 
 def measured_sync(exp: Experiment, ratio2: float = 1.450, tol: float = 0.02) -> float:

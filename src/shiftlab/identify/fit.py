@@ -9,7 +9,13 @@ import numpy as np
 
 from shiftlab.errors import ConfigError
 from shiftlab.identify.metrics import channel_metrics
-from shiftlab.identify.optimizers import GaussNewton, OptimizeResult, Status
+from shiftlab.identify.optimizers import (
+    GaussNewton,
+    OptimizeResult,
+    Status,
+    make_optimizer,
+    resolve_geodesic,
+)
 from shiftlab.identify.problem import IdentificationProblem, output_jacobian, sensitivities
 from shiftlab.identify.result import FitResult
 
@@ -210,11 +216,11 @@ class Variables:
         :meth:`residuals`' cost); non-finite where a shift leaves the valid region.
         Gauss-Newton's geodesic probe."""
         th, q0 = self.unpack(z, derivatives=False)
-        r = np.concatenate([self._data_rows(self.problem.predict(th, q0)),
-                            *self._prior_rows(th, q0)[0]])
-        if self._bad_gains(q0):  # as residual_fun: invalid
-            r[:] = np.nan
-        return r
+        if self._bad_gains(q0):  # as residual_fun: invalid (no simulation needed)
+            rows = self._prior_rows(th, q0)[0]
+            return np.full(self.problem.y.size + sum(a.size for a in rows), np.nan)
+        return np.concatenate([self._data_rows(self.problem.predict(th, q0)),
+                               *self._prior_rows(th, q0)[0]])
 
     def _bad_gains(self, q0) -> bool:
         """An estimated gain ≤ 0: the point is invalid (the gain prior is log g)."""
@@ -387,14 +393,14 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
     _check_unique_names(problem.experiments, validate)
     timings = {}
     t_all = time.perf_counter()
+    # the Gauss-Newton steps of this fit (the default optimizer's, the polish's)
+    geodesic = resolve_geodesic((options or {}).get("geodesic", "auto"), problem.n_experiments)
     if optimizer is None:
-        from shiftlab.identify.optimizers import make_optimizer, resolve_geodesic
         from shiftlab.identify.options import IdentifyOptions
 
         d = IdentifyOptions()
-        optimizer = make_optimizer(
-            d.optimizer, geodesic=resolve_geodesic(d.geodesic, problem.n_experiments),
-            max_iter=d.max_iter, gtol=d.gtol, ftol=d.ftol)
+        optimizer = make_optimizer(d.optimizer, geodesic=geodesic, max_iter=d.max_iter,
+                                   gtol=d.gtol, ftol=d.ftol)
     t0 = time.perf_counter()
     gn = isinstance(optimizer, GaussNewton)
     if theta0 is None:
@@ -436,11 +442,8 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
                                              residual_vector=v.residual_vector)
     hist_c, hist_g = list(res.cost_history), list(res.grad_norm_history)
     if polish and res.status != Status.INVALID_START and not gn:
-        from shiftlab.identify.optimizers import resolve_geodesic
-
-        geo = resolve_geodesic((options or {}).get("geodesic", "auto"), problem.n_experiments)
         r2 = GaussNewton(max_iter=30, gtol=getattr(optimizer, "gtol", 1e-9),
-                         geodesic=geo).minimize(
+                         geodesic=geodesic).minimize(
             v.residual_fun, v.residual_fun_grad, res.x, bounds=v.bounds(),
             residuals=v.residuals, residual_vector=v.residual_vector)
         if np.isfinite(r2.fun) and r2.fun <= res.fun:
@@ -474,9 +477,10 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
         vnames = [e.name for e in validate]
         seen = {e.digest(): e.name for e in problem.experiments}
         for e in validate:  # a "held-out" shift that was trained on scores what it learnt
-            if e.digest() in seen:
+            twin = seen.get(e.digest())
+            if twin is not None:
                 warn.append(f"validation shift {e.name} has the same data as training shift "
-                            f"{seen[e.digest()]}: its fit is not a held-out score")
+                            f"{twin}: its fit is not a held-out score")
         for e, st in zip(validate, vstates, strict=True):  # say why a fit is -inf
             bad = np.flatnonzero(np.isnan(st[: e.time.size]).any(axis=-1))
             if bad.size:
@@ -532,20 +536,19 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
         scales=problem.scales.to_dict(), fit=fitpct, metrics=metrics, ci=ci, std=std,
         poorly_identifiable=poor, noise_std=noise, warnings=warn, timings=timings,
         init=_jsonable_info(init_info), roles=problem.roles.to_dict(), train=problem.names,
-        validate=vnames, options=_recorded_options(options, optimizer), theta_array=theta,
+        validate=vnames, options=_recorded_options(options, optimizer, geodesic),
+        theta_array=theta,
         q0_array=q0,
         cost_history=np.array(hist_c), grad_norm_history=np.array(hist_g),
         covariance=cov, correlation=corr, train_states=states, validate_states=vstates,
         t=problem.t)
 
 
-def _recorded_options(options, optimizer) -> dict:
-    """result.json's ``options``: the run's, with the Gauss-Newton steps actually taken
-    (profile refits and resumes take the same)."""
-    out = dict(options or {})
-    if isinstance(optimizer, GaussNewton):
-        out["geodesic"] = bool(optimizer.geodesic)
-    return out
+def _recorded_options(options, optimizer, geodesic: bool) -> dict:
+    """result.json's ``options``: the run's, with the Gauss-Newton steps taken (the
+    optimizer's, else the polish's; profile refits and resumes take the same)."""
+    steps = optimizer.geodesic if isinstance(optimizer, GaussNewton) else geodesic
+    return {**(options or {}), "geodesic": bool(steps)}
 
 
 def _canonical_start(problem, th0, q0, info):

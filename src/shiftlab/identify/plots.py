@@ -38,13 +38,14 @@ def fig2(result, train_exp: Experiment, val_exp: Experiment, scales=None, train_
             (train_exp, result.train_states[train_index], "identification", "train"),
             (val_exp, result.validate_states[0], "validation", "validate")]):
         a = ax[3 + k]
+        tau = exp.time_from_command
+        m = min(tau.size, states.shape[0])  # the shift's own grid
         for c, n in enumerate(["engine_speed", "turbine_speed"]):
             si = result.state_names.index(n)
-            a.plot(exp.time_from_command, _phys(n, exp.signal(n, sc), sc), ".", ms=2.5,
+            a.plot(tau, _phys(n, exp.signal(n, sc), sc), ".", ms=2.5,
                    color=f"C{c}", label=f"{_LABEL[n]} measured")
             f = result.fit[split][exp.name][n]
-            m = min(exp.time_from_command.size, states.shape[0])  # the shift's own grid
-            a.plot(exp.time_from_command[:m], _phys(n, states[:m, si], sc), "-", color=f"C{c}",
+            a.plot(tau[:m], _phys(n, states[:m, si], sc), "-", color=f"C{c}",
                    label=f"model ({f:.1f} %)")
         a.set_ylabel("speed [rpm]")
         a.set_title(f"{title}: {exp.name}", fontsize=9)
@@ -68,14 +69,15 @@ def fig3(result, exp: Experiment, scales=None, index=0, split="train", states=No
     fig, ax = plt.subplots(len(meas), 1, figsize=(7.5, 2.2 * len(meas)), sharex=True,
                            constrained_layout=True)
     ax = np.atleast_1d(ax)
+    tau = exp.time_from_command
+    k = min(tau.size, st.shape[0])  # the shift's own grid
     for a, n in zip(ax, meas, strict=True):
         si = result.state_names.index(n)
-        a.plot(exp.time_from_command, _phys(n, exp.signal(n, sc), sc), ".", ms=2.5, color="C7",
+        a.plot(tau, _phys(n, exp.signal(n, sc), sc), ".", ms=2.5, color="C7",
                label="measured")
         f = result.fit.get(split, {}).get(exp.name, {}).get(n)
         lab = "model" + (f" ({f:.1f} %)" if f is not None else "")
-        k = min(exp.time_from_command.size, st.shape[0])  # the shift's own grid
-        a.plot(exp.time_from_command[:k], _phys(n, st[:k, si], sc), "-", color="C3", label=lab)
+        a.plot(tau[:k], _phys(n, st[:k, si], sc), "-", color="C3", label=lab)
         unit = "N·m" if "torque" in n else "rpm"
         a.set_ylabel(f"{_LABEL[n]} [{unit}]")
         a.legend(fontsize=7, loc="best")
@@ -103,31 +105,13 @@ def save_figures(result, train, validate, folder) -> list:
     """Write the paper-style figures of a fit into ``folder`` and return their paths:
     ``fig2_identification.png`` (several training shifts and a validation shift: Fig. 2)
     or ``fig3_identification.png`` (model vs measurement on the first training shift:
-    Fig. 3), and ``convergence.png``.  A figure that cannot be drawn is skipped with a
-    warning: it never fails the run that computed the fit."""
-    import warnings
-    from pathlib import Path
+    Fig. 3), and ``convergence.png`` (:func:`shiftlab.report.figures.save_figures`)."""
+    from shiftlab.report.figures import save_figures as save
 
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    folder = Path(folder)
     train, validate = list(train), list(validate)
     todo = [("convergence.png", lambda: convergence(result))]
     if len(train) > 1 and validate:
         todo.insert(0, ("fig2_identification.png", lambda: fig2(result, train[0], validate[0])))
     elif train:
         todo.insert(0, ("fig3_identification.png", lambda: fig3(result, train[0])))
-    out = []
-    for name, draw in todo:
-        try:
-            fig = draw()
-        except Exception as e:  # noqa: BLE001 - a figure must not fail the fit; say so
-            warnings.warn(f"{name} not written: {e}", stacklevel=2)
-            continue
-        fig.savefig(folder / name, dpi=110, bbox_inches="tight")
-        plt.close(fig)
-        out.append(folder / name)
-    return out
+    return save(todo, folder)

@@ -100,3 +100,28 @@ def plot_experiment(exp_or_list, channels=None, ax=None, labels=None, styles=Non
 
 
 __all__ = ["plot_experiment"]
+
+
+def save_figures(drawers, folder) -> list:
+    """Draw and write figures into ``folder``: ``drawers`` are (file name, function
+    returning a Figure) pairs.  A figure that cannot be drawn is skipped with a warning
+    (a figure never fails the run that computed its data); returns the written paths."""
+    import warnings
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    out = []
+    for name, draw in drawers:
+        try:
+            fig = draw()
+        except Exception as e:  # noqa: BLE001 - say so, do not fail the run
+            warnings.warn(f"{name} not written: {e}", stacklevel=3)
+            continue
+        fig.savefig(Path(folder) / name, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        out.append(Path(folder) / name)
+    return out
