@@ -157,6 +157,7 @@ def read_table(path) -> tuple[pd.DataFrame, bool]:
         raise DataError(f"{path}: no such file")
     fmt = _format_of(path, None)
     if fmt == "csv":
+        _refuse_duplicate_columns(path)  # the header alone, before the whole parse
         try:
             df = pd.read_csv(path, skipinitialspace=True, **_ROUND_TRIP)
         except pd.errors.EmptyDataError:
@@ -168,7 +169,6 @@ def read_table(path) -> tuple[pd.DataFrame, bool]:
             why = " ".join(str(e).split())  # pandas' message spans lines
             raise DataError(f"{path}: not a readable CSV file ({why}); expected comma-"
                             "separated columns with one header line") from None
-        _refuse_duplicate_columns(path)
         return df, True
     import pyarrow as pa
 
