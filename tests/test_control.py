@@ -244,6 +244,35 @@ def test_invalid_model_trajectory_is_reported(result):
         to_commands(bad)
 
 
+def test_cli_optimize_invalid_trajectory_writes_no_calibration(tmp_path, shift, result,
+                                                               monkeypatch):
+    """Profiles that drive the model out of its valid region: rc 1, one line naming
+    control.json (kept, with its status), and no calibration.csv/.dcm to flash."""
+    from typer.testing import CliRunner
+
+    import shiftlab.control.api as api
+    from shiftlab.data import write_experiment
+
+    bad = ControlResult.from_dict(result.to_dict())
+    bad.status, bad.feedforward = "invalid_model_trajectory", {}
+    bad.message = ("CONVERGENCE; the model trajectory of the optimized controls is not "
+                   "finite from t = 0.300 s")
+    monkeypatch.setattr(api, "optimize_control", lambda *a, **k: bad)
+    fit = tmp_path / "fit.json"
+    fit.write_text(json.dumps({"model": "combined", "theta": Combined().theta_to_dict(
+        Combined().nominal_theta())}))
+    sf = write_experiment(shift, tmp_path / "shift.csv")
+    out = tmp_path / "opt"
+    r = CliRunner().invoke(_app(), ["optimize", "--fit", str(fit), "--shift", str(sf),
+                                    "--out", str(out)])
+    assert r.exit_code == 1, r.output
+    assert "control.json" in r.output and "invalid_model_trajectory" in r.output
+    assert "not finite from t = 0.300 s" in r.output and "max_iter" in r.output
+    assert len(r.output.strip().splitlines()) == 1
+    assert json.loads((out / "control.json").read_text())["status"] == "invalid_model_trajectory"
+    assert not (out / "calibration.csv").exists() and not (out / "calibration.dcm").exists()
+
+
 def test_no_dip_setpoint(problem):
     """Default setpoints: propshaft torque at its pre-shift level through the torque phase."""
     s = problem.setpoints[:, 0]

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from shiftlab.config import load_section
-from shiftlab.errors import ConfigError
+from shiftlab.errors import ConfigError, SimulationError
 
 from .export import export_calibration
 from .optimize import ControlResult, optimize_control
@@ -53,7 +53,15 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
                 for p, f in zip(paths, fits, strict=True)]
     res.shift_source = str(shift_path)
     out = Path(out)
-    files = [*res.save(out), *export_calibration(res, out)]
+    files = list(res.save(out))
+    if res.status == "invalid_model_trajectory" and not res.feedforward:
+        # the profiles drive the model out of its valid region: no commands to export
+        raise SimulationError(
+            f"{out / 'control.json'}: optimization ended with status {res.status} "
+            f"({res.message.split('; ', 1)[-1]}); control.json is kept for diagnosis, no "
+            "calibration was written; try fewer iterations ([control] max_iter), a fit with "
+            "[identify] stability = \"all\", or [control] plant_robust = true")
+    files += export_calibration(res, out)
     from .plots import save_figures
 
     files += save_figures(res, exp, out)  # Figs. 4-5, for the report
