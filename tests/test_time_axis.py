@@ -142,3 +142,28 @@ def test_validating_on_a_training_shift_says_it_is_not_held_out(shifts):
         r = fit(prob, optimizer=GaussNewton(max_iter=1), covariance=False,
                 validate=[shifts[1], shifts[2]], train_validated=False)
     assert sum("is not a held-out score" in w for w in r.warnings) == 1
+
+
+def test_the_cluster_backend_aligns_starts_as_the_problem_does(shifts):
+    """Shards built from Experiments (or files) share the problem's time axis: the shift a
+    sample early drops that sample, one more than a sample away is refused by name."""
+    from shiftlab.distributed import LocalBackend
+
+    a = _on_log_clock(shifts[0], 5.0)
+    b = _on_log_clock(shifts[1], 9.0)
+    b.metadata["command_time_s"] = 9.0 - 0.007
+    prob = IdentificationProblem(TorqueConverter(), [a, b], nuisance=(), Rbar=1e-2)
+    th = prob.model.nominal_theta()
+    q0 = prob.initial_states(th)
+    ref = prob.cost(theta_ref=th)
+    c = LocalBackend().build(prob.model, [a, b], measured=prob.measured, Q=prob.Q,
+                             R0=np.asarray(ref.data.R0), Rbar=prob.Rbar, theta_ref=th)
+    np.testing.assert_allclose(c.t, prob.t, atol=1e-9)
+    np.testing.assert_allclose(c.data.y0, prob.y_smooth[:, 0, :], rtol=1e-13)
+    J, gt, gq = ref.value_and_grad(th * 1.01, q0)
+    J2, gt2, gq2 = c.value_and_grad(th * 1.01, q0)
+    assert J2 == pytest.approx(J, rel=1e-12)
+    np.testing.assert_allclose(gt2, gt, rtol=1e-10, atol=1e-12 * np.max(np.abs(gt)))
+    late = _cut(shifts[1], shifts[1].time >= -0.1, "late")
+    with pytest.raises(DataError, match=r"starts -0\.3 s from its shift command, late -0\.1"):
+        LocalBackend().build(prob.model, [shifts[0], late])

@@ -240,3 +240,27 @@ class Experiment:
             self.time[m], {k: v[m] for k, v in self.channels.items()},
             dict(self.metadata), self.name,
         )
+
+
+def common_start(names, starts, dt: float) -> tuple[float, list[int]]:
+    """The shared start [s] of shifts on the time-since-command axis, and per shift the
+    leading samples it drops to reach it.
+
+    names, starts [s]: each shift's name and first time since its command; dt [s]: the
+    common sample interval.  The latest start is the shared one; a shift that starts more
+    than half a sample earlier drops that one leading sample (a command between samples
+    puts segments of one log up to a sample apart).  More than one sample earlier: a
+    DataError naming both shifts and the fix.
+    """
+    starts = [float(s) for s in starts]
+    start = max(starts)
+    first = [max(int(np.ceil((start - s) / dt - 0.5 - 1e-9)), 0) for s in starts]
+    for name, s, n in zip(names, starts, first, strict=True):
+        if n > 1:
+            latest = list(names)[starts.index(start)]
+            raise DataError(
+                f"{name}: starts {s:.4g} s from its shift command, {latest} {start:.4g} s; "
+                "the shifts are fitted on one time axis (time since the command: `time_s` "
+                "minus the sidecar's command_time_s, else `time_s`), so give them the same "
+                "window around their command (`shiftlab import --before`), or trim the files")
+    return start, first

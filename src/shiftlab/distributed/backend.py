@@ -22,6 +22,7 @@ memoized on its data arguments, so calling it again with another prior (``theta_
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 import pickle
@@ -30,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from shiftlab.data.experiment import common_start
 from shiftlab.distributed import shard as _shard
 from shiftlab.distributed.cost import EnsembleCost, IncompleteReduction
 from shiftlab.errors import ConfigError, DataError, suggest
@@ -275,6 +277,14 @@ def build_cost(executor, model, sources, *, measured=None, scales=None, t=None, 
     # grid: one common grid (the caller's t, else the first shift's) for every shift
     infos = executor.raw_map(_shard.raw_info)
     names = [n for inf in infos for n in inf["names"]]
+    if t is None:  # files or Experiments: one axis of time since each shift's command
+        dt = float(np.median(np.diff(infos[0]["t0"])))
+        _, first = common_start(names, [s for inf in infos for s in inf["starts"]], dt)
+        if any(first):  # a shift a sample early: reload its shard without that sample
+            specs = [dataclasses.replace(s, skip=tuple(first[a:b]))
+                     for s, (a, b) in zip(specs, blocks, strict=True)]
+            executor.load(specs)
+            infos = executor.raw_map(_shard.raw_info)
     for inf in infos:
         if inf["bad_grid"]:
             raise DataError(f"{inf['bad_grid'][0]}: its sample times differ from "

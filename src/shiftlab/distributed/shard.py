@@ -40,6 +40,7 @@ class ShardSpec:
     rate: float | None = None
     check_plausibility: bool = True
     arrays: tuple | None = None  # (names, times, u list, y list) for in-memory sources
+    skip: tuple = ()  # leading samples each shift drops (the common start; empty: none)
 
     @property
     def size(self) -> int:
@@ -77,17 +78,22 @@ def load_raw(spec: ShardSpec) -> RawShard:
                 for p in spec.paths]
         names, times, us, ys = experiment_arrays(exps, spec.input_names, spec.measured,
                                                  spec.scales)
-    return RawShard(spec.index, list(names), list(times), list(us), list(ys))
+    raw = RawShard(spec.index, list(names), list(times), list(us), list(ys))
+    for i, n in enumerate(spec.skip):
+        raw.times[i], raw.u[i], raw.y[i] = raw.times[i][n:], raw.u[i][n:], raw.y[i][n:]
+    return raw
 
 
 def raw_info(raw: RawShard) -> dict:
-    """Names, sample counts and the grid check of the shard (against its first shift)."""
+    """Names, sample counts, first times since the command and the grid check of the
+    shard (against its first shift)."""
     Ks = [t.size for t in raw.times]
     K = min(Ks)
     t0 = raw.times[0]
     bad = [n for n, t in zip(raw.names, raw.times, strict=True)
            if not np.allclose(np.diff(t0[:K]), np.diff(t[:K]), rtol=1e-6, atol=1e-9)]
-    return {"index": raw.index, "names": raw.names, "K": Ks, "t0": t0, "bad_grid": bad}
+    return {"index": raw.index, "names": raw.names, "K": Ks, "t0": t0, "bad_grid": bad,
+            "starts": [float(t[0]) for t in raw.times]}
 
 
 def raw_stats(raw: RawShard, K: int, savgol_window: int) -> dict:

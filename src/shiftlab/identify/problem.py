@@ -32,7 +32,7 @@ import numpy as np
 
 from shiftlab.adjoint import OutputErrorCost
 from shiftlab.data import Experiment, Scales
-from shiftlab.data.experiment import SIGNAL_SOURCES
+from shiftlab.data.experiment import SIGNAL_SOURCES, common_start
 from shiftlab.device import jit_arg, jit_fast, to_device
 from shiftlab.errors import ConfigError, DataError, suggest
 from shiftlab.identify.nuisance import (
@@ -377,17 +377,7 @@ class IdentificationProblem:
         exps = self.experiments
         taus = [e.time_from_command for e in exps]
         dt = float(np.median(np.diff(taus[0])))
-        start = max(te[0] for te in taus)
-        self.first = [int(np.sum(te < start - 0.5 * dt)) for te in taus]
-        for e, te, n in zip(exps, taus, self.first, strict=True):
-            if n > 1:
-                raise DataError(
-                    f"{e.name}: starts {te[0]:.4g} s from its shift command, "
-                    f"{exps[int(np.argmax([a[0] for a in taus]))].name} {start:.4g} s; "
-                    "the shifts are fitted on one time axis (time since the command: "
-                    "`time_s` minus the sidecar's command_time_s, else `time_s`), so give "
-                    "them the same window around their command (`shiftlab import "
-                    "--before`), or trim the files")
+        _, self.first = common_start([e.name for e in exps], [te[0] for te in taus], dt)
         sizes = [te.size - n for te, n in zip(taus, self.first, strict=True)]
         K = min(sizes)
         short = exps[sizes.index(K)]
