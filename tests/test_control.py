@@ -273,6 +273,80 @@ def test_cli_optimize_invalid_trajectory_writes_no_calibration(tmp_path, shift, 
     assert not (out / "calibration.csv").exists() and not (out / "calibration.dcm").exists()
 
 
+def _vehicle_shift(shift, offgoing_factor=1.2):
+    """``shift`` as a vehicle log: no plant metadata, its off-going pressure command
+    changed (another transmission's release profile)."""
+    from shiftlab.data import Experiment
+
+    ch = dict(shift.channels)
+    ch["offgoing_pressure_cmd_bar"] = ch["offgoing_pressure_cmd_bar"] * offgoing_factor
+    md = {"shift_command_time_s": shift.metadata["shift_command_time_s"]}
+    return Experiment(shift.time, ch, md, "vehicle")
+
+
+def _optimize_files(tmp_path, shift, name):
+    from shiftlab.control.api import optimize_files
+    from shiftlab.data import write_experiment
+
+    fit = tmp_path / "fit.json"
+    fit.write_text(json.dumps({"model": "combined", "theta": Combined().theta_to_dict(
+        Combined().nominal_theta())}))
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[control]\nmax_iter = 3\nknot_spacing_s = 0.05\nplant_robust = false\n")
+    sf = write_experiment(shift, tmp_path / f"{name}.csv")
+    return sf, optimize_files(fit, sf, tmp_path / name, cfg, checkpoint=False)[0]
+
+
+def test_calibration_keeps_the_vehicles_logged_pressures(tmp_path, shift):
+    """The exported calibration keeps the optimized shift's own off-going pressure and
+    fill (its command channels), not the plant's nominal ones; it says which it kept."""
+    from shiftlab.plant import Commands
+
+    veh = _vehicle_shift(shift)
+    sf, res = _optimize_files(tmp_path, veh, "veh")
+    assert "pressure-command channels" in res.baseline_source and str(sf) in res.baseline_source
+    tab = calibration_table(res)
+    tau = tab["time_since_shift_command_s"].to_numpy()
+    logged = np.interp(tau, veh.time_from_command, veh["offgoing_pressure_cmd_bar"])
+    np.testing.assert_allclose(tab["offgoing_pressure_cmd_bar"], logged, rtol=1e-12)
+    nominal = Commands.nominal().at(tau)["offgoing_pressure_cmd_bar"]
+    assert np.max(np.abs(tab["offgoing_pressure_cmd_bar"] - nominal)) > 0.5  # bar
+    fill = tau <= float(res.knots["oncoming_clutch"][0])
+    np.testing.assert_allclose(tab["oncoming_pressure_cmd_bar"][fill], np.interp(
+        tau[fill], veh.time_from_command, veh["oncoming_pressure_cmd_bar"]), atol=1e-9)
+    assert "kept from " + str(sf) in (tmp_path / "veh" / "calibration.dcm").read_text()
+    again = ControlResult.load(tmp_path / "veh" / "control.json")  # the JSON keeps it
+    assert again.baseline_source == res.baseline_source
+    np.testing.assert_array_equal(to_commands(again).offgoing_pressure_cmd_bar,
+                                  to_commands(res).offgoing_pressure_cmd_bar)
+
+
+def test_calibration_without_logged_commands_keeps_the_plant_nominal(tmp_path, shift):
+    from shiftlab.data import Experiment
+    from shiftlab.errors import DataError
+    from shiftlab.plant import Commands
+
+    veh = _vehicle_shift(shift)
+    bare = Experiment(veh.time, {k: v for k, v in veh.channels.items() if "_cmd_" not in k},
+                      dict(veh.metadata), "bare")
+    _, res = _optimize_files(tmp_path, bare, "bare")
+    assert res.baseline_commands == {} and res.baseline_source == ""
+    tab = calibration_table(res)
+    tau = tab["time_since_shift_command_s"].to_numpy()
+    np.testing.assert_allclose(tab["offgoing_pressure_cmd_bar"],
+                               Commands.nominal().at(tau)["offgoing_pressure_cmd_bar"])
+    assert "plant's nominal calibration" in (tmp_path / "bare" / "calibration.dcm").read_text()
+    from shiftlab.control.api import logged_baseline
+
+    gap = _vehicle_shift(shift)  # a dropout the file loader lets through (API input)
+    gap.channels["oncoming_pressure_cmd_bar"] = gap["oncoming_pressure_cmd_bar"].copy()
+    gap.channels["oncoming_pressure_cmd_bar"][40] = np.nan
+    with pytest.raises(DataError, match=r"gap\.csv: its logged pressure commands are "
+                                        r"unusable \(Commands.oncoming_pressure_cmd_bar is "
+                                        r"not finite at sample 40\)"):
+        logged_baseline(gap, "gap.csv")
+
+
 def test_no_dip_setpoint(problem):
     """Default setpoints: propshaft torque at its pre-shift level through the torque phase."""
     s = problem.setpoints[:, 0]

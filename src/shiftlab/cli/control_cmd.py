@@ -57,19 +57,23 @@ def optimize(
     ``\\[control] plant_robust = true`` then tune the phase-structured feedforward on the
     mean cost over truth-plant variations (what `shiftlab demo` does)."""
     from shiftlab.control.api import optimize_files
+    from shiftlab.control.plant_eval import baseline_description
 
     out = prepare_out(resolve_out(out, resume), force, ("control.json",))
     res, files = optimize_files(fit, shift, out, config, resume=resume)
     summary = {"cost_initial": res.cost_initial, "cost_final": res.cost_final,
                "iterations": res.iterations, "status": res.status,
-               "plant_tune": res.plant_tune, "files": [str(f) for f in files]}
+               "plant_tune": res.plant_tune, "files": [str(f) for f in files],
+               "baseline": baseline_description(res)}
     pt = res.plant_tune
     tuned = (f"; plant-robust feedforward (start {pt['start']}): mean cost over "
              f"{pt['shifts']} plant variations {pt['cost_initial']:.4g} -> "
              f"{pt['cost_final']:.4g}" if pt else "")
     emit(summary, json_out, lambda: typer.echo(
         f"J {res.cost_initial:.4g} -> {res.cost_final:.4g} in {res.iterations} iterations "
-        f"({res.status}){tuned}; wrote {out / 'control.json'}"))
+        f"({res.status}){tuned}; fill and off-going pressure kept from "
+        f"{baseline_description(res)}; "
+        f"wrote {out / 'control.json'}"))
 
 
 @handle_errors

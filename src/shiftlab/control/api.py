@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from shiftlab.config import load_section
-from shiftlab.errors import ConfigError, SimulationError
+from shiftlab.errors import ConfigError, DataError, SimulationError
 
 from .export import export_calibration
 from .optimize import ControlResult, optimize_control
@@ -52,6 +52,7 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
                  "model_options": dict(f.get("model_options") or {})}
                 for p, f in zip(paths, fits, strict=True)]
     res.shift_source = str(shift_path)
+    res.baseline_commands, res.baseline_source = logged_baseline(exp, shift_path)
     out = Path(out)
     files = list(res.save(out))
     if res.status == "invalid_model_trajectory" and not res.feedforward:
@@ -66,6 +67,27 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
 
     files += save_figures(res, exp, out)  # Figs. 4-5, for the report
     return res, files
+
+
+def logged_baseline(exp, path) -> tuple[dict, str]:
+    """(pressure commands, source) of the shift's logged calibration - what the exported
+    commands keep where the optimized profile replaces nothing (the on-coming fill, the
+    off-going pressure) - or ({}, "") without command channels: the plant's nominal."""
+    from shiftlab.plant import Commands
+
+    if "commands" not in exp.metadata and not all(
+            c in exp for c in ("offgoing_pressure_cmd_bar", "oncoming_pressure_cmd_bar")):
+        return {}, ""
+    try:
+        c = Commands.from_experiment(exp)
+    except DataError as e:
+        raise DataError(f"{path}: its logged pressure commands are unusable ({e}); fix "
+                        "those channels or drop them (the plant's nominal calibration is "
+                        "then the baseline)") from None
+    pressures = Commands.from_arrays(c.time, c.offgoing_pressure_cmd_bar,
+                                     c.oncoming_pressure_cmd_bar)
+    what = "plant metadata" if "commands" in exp.metadata else "pressure-command channels"
+    return pressures.to_dict(), f"{path} ({what})"
 
 
 def evaluate_file(control_path, n_shifts=20, seed=0) -> dict:

@@ -74,10 +74,11 @@ def _rows(label, values, per_line=6):
     return out
 
 
-def write_dcm(table, path) -> Path:
-    """Write the DCM-style text file (format in the module docstring)."""
+def write_dcm(table, path, comments=()) -> Path:
+    """Write the DCM-style text file (format in the module docstring); ``comments``: more
+    header lines (``*`` comments)."""
     lines = ["* shiftlab feedforward calibration (time since shift command)",
-             "KONSERVIERUNG_FORMAT 2.0", ""]
+             *(f"* {c}" for c in comments), "KONSERVIERUNG_FORMAT 2.0", ""]
     x = np.asarray(table["time_since_shift_command_s"], float)
     for name, (col, unit, desc) in CURVES.items():
         w = np.asarray(table[col], float)
@@ -125,4 +126,7 @@ def export_calibration(result, folder, mapping=None) -> tuple[Path, Path]:
     tab = calibration_table(result, mapping)
     pc = folder / "calibration.csv"
     tab.to_csv(pc, index=False, float_format="%.6g")
-    return pc, write_dcm(tab, folder / "calibration.dcm")
+    from .plant_eval import baseline_description
+
+    return pc, write_dcm(tab, folder / "calibration.dcm", comments=[
+        f"on-coming fill and off-going pressure kept from {baseline_description(result)}"])

@@ -184,6 +184,12 @@ class ControlResult:
     #: ``source``, ``theta`` (name -> value) and ``model_options``; ``theta`` and
     #: ``model_options`` above are the first one's
     fits: list = field(default_factory=list)
+    #: the calibration the profile keeps where it replaces nothing - the on-coming fill
+    #: and the off-going pressure (:meth:`shiftlab.plant.Commands.to_dict`, pressures
+    #: only): the shift's logged commands; {} = the plant's nominal calibration
+    baseline_commands: dict = field(default_factory=dict)
+    #: where ``baseline_commands`` came from ("" = the plant's nominal calibration)
+    baseline_source: str = ""
 
     def to_dict(self) -> dict:
         d = {
@@ -201,7 +207,8 @@ class ControlResult:
             "shift_source": self.shift_source,
             "feedforward": dict(self.feedforward), "plant_tune": dict(self.plant_tune),
             "state_names": list(self.state_names), "model_options": dict(self.model_options),
-            "fits": list(self.fits),
+            "fits": list(self.fits), "baseline_commands": dict(self.baseline_commands),
+            "baseline_source": self.baseline_source,
         }
         return d
 
@@ -231,7 +238,9 @@ class ControlResult:
                    plant_tune=dict(d.get("plant_tune") or {}),
                    state_names=tuple(d.get("state_names") or ()),
                    model_options=dict(d.get("model_options") or {}),
-                   fits=list(d.get("fits") or []))
+                   fits=list(d.get("fits") or []),
+                   baseline_commands=dict(d.get("baseline_commands") or {}),
+                   baseline_source=str(d.get("baseline_source") or ""))
 
     def save(self, folder) -> tuple[Path, Path]:
         """Write ``control.json`` and ``control.csv`` into ``folder``."""

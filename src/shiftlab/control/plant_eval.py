@@ -23,6 +23,11 @@ Mapping (documented, nominal-plant values; see :class:`CommandMapping`):
   request is the driver's map at the variation's measured speed).  Without a raise the
   request stays the engine map, as in the baseline.
 * **Off-going pressure**: exogenous in eq. (11) — the baseline command, unchanged.
+* **Baseline**: the calibration these keep (fill, off-going pressure) is the optimized
+  shift's own logged pressure commands (``ControlResult.baseline_commands``, recorded by
+  ``optimize`` from the shift file's ``offgoing_pressure_cmd_bar`` /
+  ``oncoming_pressure_cmd_bar`` channels or its plant metadata), else the plant's
+  nominal calibration (``baseline_source`` says which).
 * **Invalid model trajectory**: a result whose model states are not finite (status
   ``invalid_model_trajectory``, e.g. an identified model that diverges under the
   optimized controls) cannot be mapped: :func:`to_commands` raises a DataError naming it
@@ -73,6 +78,29 @@ class CommandMapping:
                    speed_scale_rpm=float(scales.get("speed_rpm", 5000.0)), **kw)
 
 
+def baseline_commands(result):
+    """The calibration a result's commands start from and keep (fill, off-going
+    pressure): the optimized shift's logged pressure commands when ``optimize`` recorded
+    them, else - and for a plant-tuned feedforward, whose phases are the plant's - the
+    plant's nominal calibration."""
+    from shiftlab.plant import Commands
+
+    d = getattr(result, "baseline_commands", None)
+    if d and not getattr(result, "feedforward", None):
+        return Commands.from_dict(d)
+    return Commands.nominal()
+
+
+def baseline_description(result) -> str:
+    """Where :func:`baseline_commands` comes from, in words."""
+    if getattr(result, "feedforward", None):
+        return "the plant's nominal calibration (a plant-tuned phase feedforward)"
+    src = getattr(result, "baseline_source", "")
+    if getattr(result, "baseline_commands", None):
+        return src or "the shift's logged commands"
+    return "the plant's nominal calibration (no logged pressure commands)"
+
+
 def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
                 throttle_pct: float | None = None, model_mapping: bool = False,
                 params=None):
@@ -96,7 +124,7 @@ def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
         return commands(FeedforwardParams.from_dict(ff), thr, params)
     if result.status == "invalid_model_trajectory":
         raise DataError(f"to_commands: {result.message.split('; ', 1)[-1]}")
-    base = baseline or Commands.nominal()
+    base = baseline or baseline_commands(result)
     p = result.profiles
     t = np.asarray(result.time, float)
     pos = t >= 0
@@ -230,14 +258,15 @@ def _clean(v):
 
 def evaluate_result(result, n_shifts: int = 20, seed: int = 0,
                     mapping: CommandMapping | None = None, keep_trajectories=False) -> dict:
-    """{"baseline": ..., "optimized": ..., "change_pct": {metric: %}} on the plant."""
-    from shiftlab.plant import Commands
+    """{"baseline": ..., "optimized": ..., "change_pct": {metric: %}} on the plant; the
+    baseline is the calibration the optimized commands keep (:func:`baseline_commands`)
+    with the engine map's torque."""
 
     def optimized(p):  # per variation: its driver throttle and pre-shift speed (the
         # ECU's map lookup) - matters whenever the commands carry a torque request
         return to_commands(result, mapping, throttle_pct=p.throttle_pct, params=p)
 
-    ev = evaluate_commands({"baseline": Commands.nominal(), "optimized": optimized},
+    ev = evaluate_commands({"baseline": baseline_commands(result), "optimized": optimized},
                            n_shifts, seed, keep_trajectories)
     ev["change_pct"] = change_pct(ev["baseline"]["mean"], ev["optimized"]["mean"])
     return ev

@@ -26,9 +26,9 @@ def plot_inputs(result, measurement=None):
     T = float(result.scales.get("torque_Nm", 500.0))
     p, t = result.profiles, result.time
     fig, ax = _fig(3)
-    rows = [("engine_torque", "engine torque [N·m]"),
-            ("engine_torque_rate", "engine torque rate [N·m/s]"),
-            ("oncoming_clutch", "on-coming clutch torque [N·m]")]
+    rows = [("engine_torque", "engine torque\n[N·m]"),
+            ("engine_torque_rate", "engine torque rate\n[N·m/s]"),
+            ("oncoming_clutch", "on-coming clutch\ntorque [N·m]")]
     for a, (k, lab) in zip(ax, rows, strict=True):
         if f"measured_{k}" in p:
             a.plot(t, T * p[f"measured_{k}"], ".", ms=3, color="0.4", label="measurement")
@@ -42,6 +42,7 @@ def plot_inputs(result, measurement=None):
         a.grid(alpha=0.3)
     ax[0].legend(loc="best", fontsize=8)
     ax[-1].set_xlabel("time since shift command [s]")
+    fig.align_ylabels(ax)
     fig.suptitle(f"Fig. 4 — control inputs (J {result.cost_initial:.3g} → {result.cost_final:.3g})")
     fig.tight_layout()
     return fig
@@ -67,6 +68,7 @@ def plot_outputs(result, measured_outputs=None):
         a.grid(alpha=0.3)
     ax[0].legend(loc="best", fontsize=7, ncol=2)
     ax[-1].set_xlabel("time since shift command [s]")
+    fig.align_ylabels(ax)
     fig.suptitle("Fig. 5 — model outputs vs setpoints")
     fig.tight_layout()
     return fig
@@ -91,6 +93,7 @@ def plot_plant_comparison(baseline, optimized, labels=("baseline", "optimized"))
         a.grid(alpha=0.3)
     ax[0].legend(loc="best", fontsize=8)
     ax[-1].set_xlabel("time since shift command [s]")
+    fig.align_ylabels(ax)
     fig.suptitle("Plant: baseline calibration vs optimized feedforward")
     fig.tight_layout()
     return fig
