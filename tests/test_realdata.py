@@ -188,6 +188,31 @@ def test_segmentation_ignores_downshifts_and_other_gears():
     assert detect_upshifts(log, 2, 3)[0].size == 0
 
 
+def test_overlapping_windows_are_named(tmp_path):
+    """A window long enough to hold the next upshift's command says so (metadata, one
+    warning line per overlap in `shiftlab import`), instead of passing it on unremarked."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from shiftlab.cli import app
+    from shiftlab.data import write_experiment
+    from shiftlab.data.segment import overlap_warnings
+
+    log = drive_log(shift_times=(5.0, 15.0), gear=True, noise=1.0)
+    segs = segment_upshifts(log, before=0.5, after=11.0)
+    assert [s.metadata["overlaps"] for s in segs] == [["drive_12_001"], []]
+    [w] = overlap_warnings(segs)
+    assert w.startswith("drive_12_000: its window also holds the shift command of "
+                        "drive_12_001, +10 s away") and "--before/--after" in w
+    assert overlap_warnings(segment_upshifts(log, before=0.5, after=1.5)) == []
+    f = write_experiment(log, tmp_path / "drive.csv")
+    r = CliRunner().invoke(app, ["import", str(f), "--out", str(tmp_path / "imp"),
+                                 "--segment", "--after", "11", "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["warnings"] == [w]
+
+
 def test_segments_feed_the_metrics(tmp_path):
     # one long MDF log with three shifts built from the synthetic shift shape
     pieces, t_all = [], []

@@ -34,6 +34,7 @@ def import_logs(
 
     from shiftlab.config import load_config
     from shiftlab.data import load_shift_files, segment_upshifts, write_experiment
+    from shiftlab.data.segment import overlap_warnings
     from shiftlab.errors import ConfigError, DataError
 
     if format not in ("csv", "parquet"):
@@ -58,8 +59,14 @@ def import_logs(
     refuse_existing([out / f"{s.name}.{format}" for s in shifts], force)
     written = [str(write_experiment(s, out / f"{s.name}.{format}", overwrite=force))
                for s in shifts]
-    emit({"files": written, "shifts": len(written)}, json_out,
-         lambda: typer.echo(f"wrote {len(written)} shift file(s) to {out}"))
+    warnings = overlap_warnings(shifts) if opts.segment else []
+
+    def human():
+        for w in warnings:
+            typer.echo(f"warning: {w}", err=True)
+        typer.echo(f"wrote {len(written)} shift file(s) to {out}")
+
+    emit({"files": written, "shifts": len(written), "warnings": warnings}, json_out, human)
 
 
 def register(app: typer.Typer) -> None:

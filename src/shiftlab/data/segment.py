@@ -188,7 +188,9 @@ def segment_upshifts(log: Experiment, before: float = 0.5, after: float = 1.5,
 
     ``detect_kw`` go to :func:`detect_upshifts` (``ratio_tol``, ``ratio_delay_s``,
     ``use_gear``, ...).  A window cut by the log's ends is kept (metadata
-    ``window_truncated``) if it still holds the command.
+    ``window_truncated``) if it still holds the command.  A window that also holds
+    another detected upshift's command lists those (metadata ``overlaps``: their
+    segment names; :func:`overlap_warnings` words them).
     """
     if before < 0 or after <= 0:
         raise DataError(f"`before` must be >= 0 and `after` > 0 seconds (got {before}, {after})")
@@ -212,8 +214,25 @@ def segment_upshifts(log: Experiment, before: float = 0.5, after: float = 1.5,
             "window_truncated": bool(t0 < log.time[0] or t1 > log.time[-1]),
             "shift": f"{from_gear}-{to_gear}",
         })
+        seg.metadata["overlaps"] = [f"{log.name}_{from_gear}{to_gear}_{j:03d}"
+                                    for j, tj in enumerate(times) if j != k and t0 <= tj <= t1]
         segs.append(seg)
     return segs
 
 
-__all__ = ["GEAR_RATIOS", "RATIO_DELAY_S", "detect_upshifts", "segment_upshifts"]
+def overlap_warnings(segments) -> list[str]:
+    """One line per segment whose window holds another shift's command (``overlaps``)."""
+    out = []
+    t_cmd = {s.name: s.metadata.get("command_time_s") for s in segments}
+    for s in segments:
+        for other in s.metadata.get("overlaps") or ():
+            dt = t_cmd.get(other)
+            gap = "" if dt is None else f", {dt - s.metadata['command_time_s']:+.3g} s away"
+            out.append(f"{s.name}: its window also holds the shift command of {other}{gap}; "
+                       "it carries part of that shift: shorten --before/--after below the "
+                       "gap, or leave one of the two files out of identify")
+    return out
+
+
+__all__ = ["GEAR_RATIOS", "RATIO_DELAY_S", "detect_upshifts", "overlap_warnings",
+           "segment_upshifts"]
