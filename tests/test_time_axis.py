@@ -70,6 +70,22 @@ def test_a_bad_command_time_is_refused_by_name(shifts, bad):
         IdentificationProblem(TorqueConverter(), [e, shifts[1]])
 
 
+def test_another_segments_sidecar_is_refused_by_name(shifts, tmp_path):
+    """Segments of one log keep its clock; a sidecar copied from another segment puts the
+    command outside the file's time: refused, naming the sidecar, not fitted misaligned."""
+    import shutil
+
+    from shiftlab.data import read_experiment, write_experiment
+
+    a = write_experiment(_on_log_clock(shifts[0], 5.0), tmp_path / "a.csv")
+    b = write_experiment(_on_log_clock(shifts[1], 9.0), tmp_path / "b.csv")
+    assert read_experiment(a).command_time == 5.0
+    shutil.copy(f"{b}.json", f"{a}.json")
+    with pytest.raises(DataError, match=r"a\.csv\.json: its command_time_s 9 s lies outside "
+                                        r"a\.csv's time 4\.7\.\.5\.9 s"):
+        read_experiment(a)
+
+
 def test_a_log_clock_and_its_command_time_fit_as_time_since_the_command(shifts):
     """command_time_s (import's segments) puts t = 0 at the command, as the plant's."""
     moved = [_on_log_clock(e, 5.0 + 4 * k) for k, e in enumerate(shifts[:2])]

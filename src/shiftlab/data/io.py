@@ -150,6 +150,22 @@ def read_sidecar(path) -> dict:
     return d
 
 
+def _check_command_in_file(exp: Experiment, path) -> None:
+    """A sidecar's ``command_time_s`` (an imported segment's, on its log's clock) must lie
+    within the file's time (to a sample): else the sidecar belongs to another segment, and the shift
+    would be fitted on a wrong time axis."""
+    if "command_time_s" not in exp.metadata or exp.time.size == 0:
+        return
+    tc, t = exp.command_time, exp.time
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0  # a window cut at the command
+    if not t[0] - dt <= tc <= t[-1] + dt:
+        raise DataError(
+            f"{sidecar_path(path)}: its command_time_s {tc:.6g} s lies outside {Path(path).name}"
+            f"'s time {t[0]:.6g}..{t[-1]:.6g} s, so it is another file's sidecar (or the "
+            "table's clock was changed): put back the right sidecar, fix command_time_s, "
+            "or import the log again")
+
+
 def read_table(path) -> tuple[pd.DataFrame, bool]:
     """Read a CSV or Parquet file as a DataFrame (no checks); (frame, is_csv)."""
     path = Path(path)
@@ -211,6 +227,7 @@ def read_experiment(path, check_plausibility: bool = True) -> Experiment:
     meta["source"] = src
     name = str(side.get("name", path.stem))
     exp = Experiment.from_frame(df, metadata=meta, name=name)
+    _check_command_in_file(exp, path)
     if check_plausibility:
         _validate.check_plausibility(exp, src, csv)
     return exp
