@@ -187,11 +187,14 @@ def test_cli_optimize_evaluate(tmp_path, shift):
     d = json.loads((tmp_path / "opt" / "control.json").read_text())
     for k in ("cost_initial", "cost_final", "iterations", "status", "profiles"):
         assert k in d
+    assert "shift.csv (plant metadata)" in d["baseline_source"]  # the model-only default
     r = run.invoke(app, ["evaluate", "--control", str(tmp_path / "opt" / "control.json"),
                          "--shifts", "2", "--seed", "0", "--out", str(tmp_path / "ev")])
     assert r.exit_code == 0, r.output
     ev = json.loads((tmp_path / "ev" / "evaluation.json").read_text())
     assert set(ev["baseline"]) >= {"per_shift", "mean"} and "optimized" in ev
+    assert ev["baseline_calibration"] == d["baseline_source"]
+    assert f"baseline: {d['baseline_source']}" in r.output
     # again without --force: refused, one line
     r = run.invoke(app, ["evaluate", "--control", str(tmp_path / "opt" / "control.json"),
                          "--out", str(tmp_path / "ev")])
@@ -263,11 +266,17 @@ def test_cli_optimize_invalid_trajectory_writes_no_calibration(tmp_path, shift, 
         Combined().nominal_theta())}))
     sf = write_experiment(shift, tmp_path / "shift.csv")
     out = tmp_path / "opt"
+    out.mkdir()
+    for old in ("calibration.csv", "calibration.dcm", "fig4_inputs.png"):  # an earlier run's
+        (out / old).write_text("old")
     r = CliRunner().invoke(_app(), ["optimize", "--fit", str(fit), "--shift", str(sf),
-                                    "--out", str(out)])
+                                    "--out", str(out), "--force"])
     assert r.exit_code == 1, r.output
     assert "control.json" in r.output and "invalid_model_trajectory" in r.output
-    assert "not finite from t = 0.300 s" in r.output and "max_iter" in r.output
+    assert "(the model trajectory of the optimized controls is not finite from t = 0.300 s)" \
+        in r.output and "max_iter" in r.output
+    assert "removed the earlier run's calibration.csv, calibration.dcm, fig4_inputs.png" \
+        in r.output
     assert len(r.output.strip().splitlines()) == 1
     assert json.loads((out / "control.json").read_text())["status"] == "invalid_model_trajectory"
     assert not (out / "calibration.csv").exists() and not (out / "calibration.dcm").exists()
@@ -284,7 +293,7 @@ def _vehicle_shift(shift, offgoing_factor=1.2):
     return Experiment(shift.time, ch, md, "vehicle")
 
 
-def _optimize_files(tmp_path, shift, name):
+def _optimize_files(tmp_path, shift, name, extra=""):
     from shiftlab.control.api import optimize_files
     from shiftlab.data import write_experiment
 
@@ -292,7 +301,8 @@ def _optimize_files(tmp_path, shift, name):
     fit.write_text(json.dumps({"model": "combined", "theta": Combined().theta_to_dict(
         Combined().nominal_theta())}))
     cfg = tmp_path / "c.toml"
-    cfg.write_text("[control]\nmax_iter = 3\nknot_spacing_s = 0.05\nplant_robust = false\n")
+    cfg.write_text("[control]\nmax_iter = 3\nknot_spacing_s = 0.05\n"
+                   + (extra or "plant_robust = false\n"))
     sf = write_experiment(shift, tmp_path / f"{name}.csv")
     return sf, optimize_files(fit, sf, tmp_path / name, cfg, checkpoint=False)[0]
 
@@ -315,6 +325,13 @@ def test_calibration_keeps_the_vehicles_logged_pressures(tmp_path, shift):
     np.testing.assert_allclose(tab["oncoming_pressure_cmd_bar"][fill], np.interp(
         tau[fill], veh.time_from_command, veh["oncoming_pressure_cmd_bar"]), atol=1e-9)
     assert "kept from " + str(sf) in (tmp_path / "veh" / "calibration.dcm").read_text()
+    from shiftlab.control.plant_eval import baseline_commands
+
+    base = baseline_commands(res)  # what evaluate replays: the logged calibration
+    np.testing.assert_array_equal(base.offgoing_pressure_cmd_bar,
+                                  veh["offgoing_pressure_cmd_bar"])
+    np.testing.assert_array_equal(base.engine_torque_request_Nm,
+                                  veh["engine_torque_request_Nm"])
     again = ControlResult.load(tmp_path / "veh" / "control.json")  # the JSON keeps it
     assert again.baseline_source == res.baseline_source
     np.testing.assert_array_equal(to_commands(again).offgoing_pressure_cmd_bar,
@@ -341,10 +358,53 @@ def test_calibration_without_logged_commands_keeps_the_plant_nominal(tmp_path, s
     gap = _vehicle_shift(shift)  # a dropout the file loader lets through (API input)
     gap.channels["oncoming_pressure_cmd_bar"] = gap["oncoming_pressure_cmd_bar"].copy()
     gap.channels["oncoming_pressure_cmd_bar"][40] = np.nan
-    with pytest.raises(DataError, match=r"gap\.csv: its logged pressure commands are "
-                                        r"unusable \(Commands.oncoming_pressure_cmd_bar is "
-                                        r"not finite at sample 40\)"):
+    with pytest.raises(DataError, match=r"gap\.csv: its logged commands are unusable "
+                                        r"\(Commands.oncoming_pressure_cmd_bar is not finite "
+                                        r"at sample 40\)"):
         logged_baseline(gap, "gap.csv")
+    offset = _vehicle_shift(shift)  # a small negative offset commands nothing: clipped
+    offset.channels["offgoing_pressure_cmd_bar"] = offset["offgoing_pressure_cmd_bar"] - 0.05
+    d, _ = logged_baseline(offset, "offset.csv")
+    assert min(d["offgoing_pressure_cmd_bar"]) == 0.0
+    sign = _vehicle_shift(shift, offgoing_factor=-1.0)
+    with pytest.raises(DataError, match=r"sign\.csv: `offgoing_pressure_cmd_bar` is -\S+ bar "
+                                        r"at row \d+; a pressure command is >= 0"):
+        logged_baseline(sign, "sign.csv")
+    half = Experiment(veh.time, {k: v for k, v in veh.channels.items()
+                                 if k != "oncoming_pressure_cmd_bar"}, dict(veh.metadata))
+    with pytest.raises(DataError, match=r"half\.csv: has `offgoing_pressure_cmd_bar` but no "
+                                        r"`oncoming_pressure_cmd_bar`"):
+        logged_baseline(half, "half.csv")
+
+
+def test_plant_shift_baseline_is_its_exact_commands(tmp_path, shift, monkeypatch):
+    """A plant file's baseline is its exact commands (the nominal calibration with its
+    torque reduction), so evaluate's baseline is unchanged; plant_robust records none;
+    unusable logged commands fail before the optimization runs, not after it."""
+    import shiftlab.control.api as api
+    from shiftlab.control.plant_eval import baseline_commands
+    from shiftlab.errors import DataError
+    from shiftlab.plant import Commands
+
+    _, res = _optimize_files(tmp_path, shift, "plant")
+    assert "plant metadata" in res.baseline_source
+    nominal, base = Commands.nominal(), baseline_commands(res)
+    for k in ("time", "offgoing_pressure_cmd_bar", "oncoming_pressure_cmd_bar",
+              "torque_reduction"):
+        np.testing.assert_array_equal(getattr(base, k), getattr(nominal, k))
+    from shiftlab.control.plant_eval import baseline_description
+    from shiftlab.data import Experiment
+
+    _, tuned = _optimize_files(tmp_path, shift, "tuned", "plant_robust = true\n"
+                               "plant_shifts = 1\nplant_max_evals = 0\n")
+    assert tuned.feedforward and tuned.baseline_source == "" and not tuned.baseline_commands
+    assert "plant-tuned phase feedforward" in baseline_description(tuned)
+    veh = _vehicle_shift(shift)
+    half = Experiment(veh.time, {k: v for k, v in veh.channels.items()
+                                 if k != "oncoming_pressure_cmd_bar"}, dict(veh.metadata))
+    monkeypatch.setattr(api, "optimize_control", lambda *a, **k: pytest.fail("optimized"))
+    with pytest.raises(DataError, match=r"half\.csv: has `offgoing_pressure_cmd_bar` but no"):
+        _optimize_files(tmp_path, half, "half")
 
 
 def test_no_dip_setpoint(problem):

@@ -182,6 +182,32 @@ def test_dask_gradient_equals_single_process(backend, problem, point, reference,
     assert c2._ex is c._ex
 
 
+def test_dask_files_align_on_the_command_as_the_problem(backend, problem, tmp_path):
+    """Files on a log clock whose commands fall between samples: the shifts a sample
+    early (the first of a shard among them) drop that sample on their workers, as
+    IdentificationProblem does; the same J and gradient."""
+    from shiftlab.data import Experiment
+
+    files = []
+    for k, e in enumerate(problem.experiments):
+        tc = 5.0 + 4 * k - (0.007 if k % 2 else 0.0)  # odd shifts start 0.7 samples later
+        md = {kk: v for kk, v in e.metadata.items() if kk != "shift_command_time_s"}
+        moved = Experiment(e.time + 5.0 + 4 * k, dict(e.channels),
+                           {**md, "command_time_s": tc}, e.name)
+        files.append(str(write_experiment(moved, tmp_path / f"{e.name}.parquet")))
+    exps = read_experiments(tmp_path)
+    prob = IdentificationProblem(TorqueConverter(), exps, Rbar=1e-2, nuisance=None)
+    assert prob.first == [1, 0] * (E // 2)
+    th = prob.model.nominal_theta() * 1.03
+    q0 = prob.initial_states(th)
+    J, gt, gq = prob.cost(theta_ref=prob.model.nominal_theta()).value_and_grad(th, q0)
+    c = backend.build(prob.model, files, measured=prob.measured, Q=prob.Q, R0=0.0,
+                      Rbar=prob.Rbar, theta_ref=prob.model.nominal_theta())
+    assert c.n_shards == 4 and rel(c.t, prob.t) < 1e-12
+    J2, gt2, gq2 = c.value_and_grad(th, q0)
+    assert abs(J2 - J) <= 1e-12 * abs(J) and rel(gt2, gt) < 1e-12 and rel(gq2, gq) < 1e-12
+
+
 def test_identification_reaches_the_same_theta(backend, problem, shift_dir):
     from shiftlab.identify.fit import Variables
     from shiftlab.identify.optimizers import LBFGSB

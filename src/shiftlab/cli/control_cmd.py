@@ -111,14 +111,15 @@ def evaluate(
             fmt = lambda x: "nan" if x is None else f"{x:.4g}"  # noqa: E731
             typer.echo(f"{k:18s} baseline {fmt(b):>9s}  optimized {fmt(o):>9s}  "
                        f"({fmt(c)} %)")
+        typer.echo(f"baseline: {ev['baseline_calibration']}")
         if worse:
             typer.echo(f"warning: the optimized profile is worse than the baseline on the "
                        f"plant in {', '.join(worse)} (mean over {shifts} variations); a "
                        "model-based optimum need not transfer: see docs/control_results.md")
         typer.echo(f"wrote {out / 'evaluation.json'}")
 
-    emit({"metrics": summary, "worse": worse, "file": str(out / "evaluation.json")}, json_out,
-         human)
+    emit({"metrics": summary, "worse": worse, "baseline": ev["baseline_calibration"],
+          "file": str(out / "evaluation.json")}, json_out, human)
 
 
 def register(app: typer.Typer) -> None:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from shiftlab.config import load_section
 from shiftlab.errors import ConfigError, DataError, SimulationError
 
@@ -33,6 +35,9 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
     fits = [read_fit_json(p) for p in paths]
     opts = load_section(config, "control", ControlOptions)
     exp = load_shift_file(shift_path)
+    # the calibration the exported commands keep: checked before the optimization runs
+    # (a plant-tuned feedforward keeps the plant's own, see plant_eval.baseline_commands)
+    baseline = ({}, "") if opts.plant_robust else logged_baseline(exp, shift_path)
     ck = state = None
     if checkpoint or resume is not None:
         import dataclasses
@@ -52,16 +57,23 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
                  "model_options": dict(f.get("model_options") or {})}
                 for p, f in zip(paths, fits, strict=True)]
     res.shift_source = str(shift_path)
-    res.baseline_commands, res.baseline_source = logged_baseline(exp, shift_path)
+    res.baseline_commands, res.baseline_source = baseline
     out = Path(out)
     files = list(res.save(out))
     if res.status == "invalid_model_trajectory" and not res.feedforward:
-        # the profiles drive the model out of its valid region: no commands to export
+        # the profiles drive the model out of its valid region: no commands to export,
+        # and none of an earlier run in this folder left to be taken for this one's
+        stale = [f.name for f in (out / n for n in EXPORTS) if f.is_file()]
+        for name in stale:
+            (out / name).unlink()
+        why = res.message[res.message.find("the model trajectory"):] \
+            if "the model trajectory" in res.message else res.message
         raise SimulationError(
-            f"{out / 'control.json'}: optimization ended with status {res.status} "
-            f"({res.message.split('; ', 1)[-1]}); control.json is kept for diagnosis, no "
-            "calibration was written; try fewer iterations ([control] max_iter), a fit with "
-            "[identify] stability = \"all\", or [control] plant_robust = true")
+            f"{out / 'control.json'}: optimization ended with status {res.status} ({why}); "
+            "control.json is kept for diagnosis, no calibration was written"
+            + (f" (removed the earlier run's {', '.join(stale)})" if stale else "")
+            + "; try fewer iterations ([control] max_iter), a fit with [identify] "
+            "stability = \"all\", or [control] plant_robust = true")
     files += export_calibration(res, out)
     from .plots import save_figures
 
@@ -69,25 +81,54 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
     return res, files
 
 
+#: what ``optimize`` writes besides control.json (the calibration and Figs. 4-5)
+EXPORTS = ("calibration.csv", "calibration.dcm", "fig4_inputs.png", "fig5_outputs.png")
+#: a logged pressure command this far below 0 bar [bar] is an offset and counts as 0
+NEGATIVE_COMMAND_TOL_BAR = 0.5
+COMMAND_CHANNELS = ("offgoing_pressure_cmd_bar", "oncoming_pressure_cmd_bar")
+
+
 def logged_baseline(exp, path) -> tuple[dict, str]:
-    """(pressure commands, source) of the shift's logged calibration - what the exported
-    commands keep where the optimized profile replaces nothing (the on-coming fill, the
-    off-going pressure) - or ({}, "") without command channels: the plant's nominal."""
+    """(commands, source) of the shift's logged calibration - what the exported commands
+    keep where the optimized profile replaces nothing (the on-coming fill, the off-going
+    pressure) and what ``evaluate`` compares with: the plant's exact commands (metadata)
+    or the command channels (pressures, and the torque request where logged) - or
+    ({}, "") without them: the plant's nominal calibration."""
     from shiftlab.plant import Commands
 
-    if "commands" not in exp.metadata and not all(
-            c in exp for c in ("offgoing_pressure_cmd_bar", "oncoming_pressure_cmd_bar")):
-        return {}, ""
-    try:
-        c = Commands.from_experiment(exp)
-    except DataError as e:
-        raise DataError(f"{path}: its logged pressure commands are unusable ({e}); fix "
-                        "those channels or drop them (the plant's nominal calibration is "
-                        "then the baseline)") from None
-    pressures = Commands.from_arrays(c.time, c.offgoing_pressure_cmd_bar,
-                                     c.oncoming_pressure_cmd_bar)
-    what = "plant metadata" if "commands" in exp.metadata else "pressure-command channels"
-    return pressures.to_dict(), f"{path} ({what})"
+    if "commands" in exp.metadata:
+        try:
+            c, what = Commands.from_experiment(exp), "plant metadata"
+        except DataError as e:
+            raise DataError(f"{path}: its sidecar's `commands` are unusable ({e}); fix or "
+                            "remove them") from None
+    else:
+        have = [ch for ch in COMMAND_CHANNELS if ch in exp]
+        if not have:
+            return {}, ""
+        if len(have) == 1:
+            missing = next(ch for ch in COMMAND_CHANNELS if ch not in have)
+            raise DataError(f"{path}: has `{have[0]}` but no `{missing}`; the logged "
+                            "calibration needs both pressure commands: map the other one, "
+                            "or drop this one (the plant's nominal is then the baseline)")
+        p = {}
+        for ch in COMMAND_CHANNELS:
+            a = np.asarray(exp[ch], float)
+            low = int(np.argmin(a))
+            if a[low] < -NEGATIVE_COMMAND_TOL_BAR:
+                raise DataError(f"{path}: `{ch}` is {a[low]:.4g} bar at row {low}; a "
+                                "pressure command is >= 0: fix the channel's offset or sign")
+            p[ch] = np.maximum(a, 0.0)  # a small offset below 0 commands no pressure
+        req = exp["engine_torque_request_Nm"] if "engine_torque_request_Nm" in exp else None
+        try:
+            c = Commands(exp.time_from_command, p[COMMAND_CHANNELS[0]],
+                         p[COMMAND_CHANNELS[1]], req, None)
+        except DataError as e:
+            raise DataError(f"{path}: its logged commands are unusable ({e}); fix those "
+                            "channels or drop them (the plant's nominal calibration is "
+                            "then the baseline)") from None
+        what = "pressure-command channels"
+    return c.to_dict(), f"{path} ({what})"
 
 
 def evaluate_file(control_path, n_shifts=20, seed=0) -> dict:

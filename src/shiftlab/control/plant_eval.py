@@ -123,7 +123,9 @@ def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
         thr = m.throttle_pct if throttle_pct is None else throttle_pct
         return commands(FeedforwardParams.from_dict(ff), thr, params)
     if result.status == "invalid_model_trajectory":
-        raise DataError(f"to_commands: {result.message.split('; ', 1)[-1]}")
+        m = result.message
+        raise DataError("to_commands: " + (m[m.find("the model trajectory"):]
+                                           if "the model trajectory" in m else m))
     base = baseline or baseline_commands(result)
     p = result.profiles
     t = np.asarray(result.time, float)
@@ -269,6 +271,7 @@ def evaluate_result(result, n_shifts: int = 20, seed: int = 0,
     ev = evaluate_commands({"baseline": baseline_commands(result), "optimized": optimized},
                            n_shifts, seed, keep_trajectories)
     ev["change_pct"] = change_pct(ev["baseline"]["mean"], ev["optimized"]["mean"])
+    ev["baseline_calibration"] = baseline_description(result)
     return ev
 
 

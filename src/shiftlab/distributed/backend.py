@@ -54,6 +54,11 @@ class LocalExecutor:
     def load(self, specs):
         self.raw = [_shard.load_raw(s) for s in specs]
 
+    def skip_leading(self, specs, changed):
+        """Drop the leading samples ``specs[i].skip`` of the loaded shards ``changed``."""
+        for i in changed:
+            self.raw[i] = _shard.skip_leading(self.raw[i], specs[i].skip)
+
     def raw_map(self, fn, *args):
         return [fn(r, *args) for r in self.raw]
 
@@ -120,6 +125,14 @@ class DaskExecutor:
             self.raw = [self._submit(_shard.load_raw, s,
                                      worker=ws[i % len(ws)] if ws else None)
                         for i, s in enumerate(self.specs)]
+
+    def skip_leading(self, specs, changed):
+        """Drop the leading samples ``specs[i].skip`` of the loaded shards ``changed`` on
+        their workers (no file is read again); a shard rebuilt after a lost worker reads
+        its files with the skip of its spec."""
+        self.specs = list(specs)
+        for i in changed:
+            self.raw[i] = self._submit(_shard.skip_leading, self.raw[i], self.specs[i].skip)
 
     def raw_map(self, fn, *args):
         return self._gather([self._submit(fn, r, *args) for r in self.raw])
@@ -280,10 +293,11 @@ def build_cost(executor, model, sources, *, measured=None, scales=None, t=None, 
     if t is None:  # files or Experiments: one axis of time since each shift's command
         dt = float(np.median(np.diff(infos[0]["t0"])))
         _, first = common_start(names, [s for inf in infos for s in inf["starts"]], dt)
-        if any(first):  # a shift a sample early: reload its shard without that sample
+        if any(first):  # a shift a sample early: its shard drops that sample
+            changed = [i for i, (a, b) in enumerate(blocks) if any(first[a:b])]
             specs = [dataclasses.replace(s, skip=tuple(first[a:b]))
                      for s, (a, b) in zip(specs, blocks, strict=True)]
-            executor.load(specs)
+            executor.skip_leading(specs, changed)
             infos = executor.raw_map(_shard.raw_info)
     for inf in infos:
         if inf["bad_grid"]:

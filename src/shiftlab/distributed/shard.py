@@ -78,10 +78,17 @@ def load_raw(spec: ShardSpec) -> RawShard:
                 for p in spec.paths]
         names, times, us, ys = experiment_arrays(exps, spec.input_names, spec.measured,
                                                  spec.scales)
-    raw = RawShard(spec.index, list(names), list(times), list(us), list(ys))
-    for i, n in enumerate(spec.skip):
-        raw.times[i], raw.u[i], raw.y[i] = raw.times[i][n:], raw.u[i][n:], raw.y[i][n:]
-    return raw
+    return skip_leading(RawShard(spec.index, list(names), list(times), list(us), list(ys)),
+                        spec.skip)
+
+
+def skip_leading(raw: RawShard, skip) -> RawShard:
+    """``raw`` with ``skip[i]`` leading samples dropped from its shift i (the common
+    start on the time-since-command axis)."""
+    out = RawShard(raw.index, list(raw.names), list(raw.times), list(raw.u), list(raw.y))
+    for i, n in enumerate(skip):
+        out.times[i], out.u[i], out.y[i] = out.times[i][n:], out.u[i][n:], out.y[i][n:]
+    return out
 
 
 def raw_info(raw: RawShard) -> dict:
