@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from shiftlab.identify.arrow import DenseNormal, normal_matrix
 from shiftlab.identify.optimizers import GaussNewton, Status
 
 
@@ -40,12 +41,12 @@ def test_acceleration_is_the_second_order_geodesic_correction():
     res, B = quadratic_residuals()
     x = np.array([0.3, -0.2, 0.5])
     r, J = res(x)
-    H = J.T @ J
-    dH = np.diag(H)
-    A = H + 1e-2 * np.diag(dH)
+    N = DenseNormal(J)
+    dH = N.diag()
+    A = N.H + 1e-2 * np.diag(dH)
     v = -np.linalg.solve(A, J.T @ r) * 1e-2  # a short step: the correction is trusted
-    a = GaussNewton(geodesic_alpha=1e9)._acceleration(lambda z: res(z)[0], x, r, J, A,
-                                                      dH, v)
+    a = GaussNewton(geodesic_alpha=1e9)._acceleration(lambda z: res(z)[0], x, r, J, N,
+                                                      1e-2, dH, v)
     assert a is not None
     rvv = np.einsum("i,kij,j->k", v, B, v)
     np.testing.assert_allclose(a, -np.linalg.solve(A, J.T @ rvv), rtol=1e-6, atol=1e-14)
@@ -55,16 +56,16 @@ def test_untrusted_or_invalid_acceleration_falls_back_to_the_plain_step():
     res, _ = quadratic_residuals()
     x = np.zeros(3)
     r, J = res(x)
-    H = J.T @ J
-    dH = np.diag(H)
-    A = H + 1e-3 * np.diag(dH)
+    N = DenseNormal(J)
+    dH = N.diag()
+    A = N.H + 1e-3 * np.diag(dH)
     v = -np.linalg.solve(A, J.T @ r) * 100  # a long step: ‖a‖ ≫ ‖v‖
-    assert GaussNewton()._acceleration(lambda z: res(z)[0], x, r, J, A, dH, v) is None
+    assert GaussNewton()._acceleration(lambda z: res(z)[0], x, r, J, N, 1e-3, dH, v) is None
 
     def invalid(z):
         return np.full(r.size, np.nan)
 
-    assert GaussNewton()._acceleration(invalid, x, r, J, A, dH, v * 1e-4) is None
+    assert GaussNewton()._acceleration(invalid, x, r, J, N, 1e-3, dH, v * 1e-4) is None
 
 
 @pytest.mark.parametrize("geodesic", [True, False])
@@ -169,15 +170,86 @@ def test_trust_test_is_twice_as_strict_as_the_papers():
     res, _ = quadratic_residuals(seed=2)
     x = np.array([0.1, 0.2, -0.3])
     r, J = res(x)
-    H = J.T @ J
-    dH = np.diag(H)
-    A = H + 1e-2 * np.diag(dH)
+    N = DenseNormal(J)
+    dH = N.diag()
+    A = N.H + 1e-2 * np.diag(dH)
     v0 = -np.linalg.solve(A, J.T @ r) * 1e-3
     probe = lambda z: res(z)[0]  # noqa: E731
     gn = GaussNewton(geodesic_alpha=0.75)
     d = np.sqrt(dH)
-    a0 = GaussNewton(geodesic_alpha=1e9)._acceleration(probe, x, r, J, A, dH, v0)
+    a0 = GaussNewton(geodesic_alpha=1e9)._acceleration(probe, x, r, J, N, 1e-2, dH, v0)
     ratio0 = 2 * np.linalg.norm(d * a0) / np.linalg.norm(d * v0)  # ∝ step scale
     s_flip = 0.75 / ratio0
-    assert gn._acceleration(probe, x, r, J, A, dH, 0.99 * s_flip * v0) is not None
-    assert gn._acceleration(probe, x, r, J, A, dH, 1.01 * s_flip * v0) is None
+    assert gn._acceleration(probe, x, r, J, N, 1e-2, dH, 0.99 * s_flip * v0) is not None
+    assert gn._acceleration(probe, x, r, J, N, 1e-2, dH, 1.01 * s_flip * v0) is None
+
+
+def _variables(case, arrow, monkeypatch):
+    """Variables of a small problem of ``case``, with the Jacobian dense or an arrow."""
+    import importlib
+    import warnings
+
+    from shiftlab import plant
+    from shiftlab.identify import IdentificationProblem, start_point
+    from shiftlab.models import Combined, TorqueConverter
+
+    F = importlib.import_module("shiftlab.identify.fit")
+    ex = plant.ensemble(3, seed=3)
+    if case == "converter_gains":
+        prob = IdentificationProblem(TorqueConverter(), ex)
+    elif case == "combined_all_q0":  # every state of every shift free, and its gain
+        prob = IdentificationProblem(Combined(), ex, estimate_q0="all", Rbar=1e-3)
+    else:  # every prior: gains, stability, θ̄, q0
+        prob = IdentificationProblem(Combined(), ex, R0=1e-2, Rbar=1e-3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        th, _ = start_point(prob)
+    q0 = prob.initial_states(th)
+    monkeypatch.setattr(F, "ARROW_MIN_SHIFTS", 1 if arrow else 10 ** 9)
+    v = F.Variables(prob, th, q0, prob.cost(theta_ref=th * 1.01))
+    assert v.arrow == arrow
+    return v, v.pack(th, q0) + 0.01 * np.random.default_rng(0).standard_normal(v.size)
+
+
+@pytest.mark.parametrize("case", ["converter_gains", "combined_all_q0", "combined_priors"])
+def test_the_arrow_jacobian_is_the_dense_one(case, monkeypatch):
+    """Per-shift blocks + θ-only rows: the same matrix, products and damped LM solve as
+    the dense Jacobian (the normal matrix never formed over every shift's columns)."""
+    vd, z = _variables(case, False, monkeypatch)
+    va, _ = _variables(case, True, monkeypatch)
+    (r, J), (ra, Ja) = vd.residuals(z), va.residuals(z)
+    np.testing.assert_array_equal(ra, r)
+    Jd = Ja.toarray()
+    np.testing.assert_allclose(Jd, J, rtol=0, atol=1e-14 * np.abs(J).max())
+    assert np.count_nonzero(J[vd.problem.y.size:]) and Ja.shape == J.shape
+    x = np.random.default_rng(1).standard_normal(J.shape[1])
+    np.testing.assert_allclose(Ja @ x, J @ x, rtol=1e-12, atol=1e-12 * np.abs(J @ x).max())
+    np.testing.assert_allclose(Ja.T @ r, J.T @ r, rtol=1e-12,
+                               atol=1e-12 * np.abs(J.T @ r).max())
+    Nd, Na = normal_matrix(J), normal_matrix(Ja)
+    np.testing.assert_allclose(Na.diag(), Nd.diag(), rtol=1e-12)
+    d = np.maximum(Nd.diag(), 1e-12 * Nd.diag().max())
+    for mu in (1e-4, 1.0):
+        xd = Nd.solve(mu, d, J.T @ r)
+        np.testing.assert_allclose(Na.solve(mu, d, J.T @ r), xd, rtol=0,
+                                   atol=1e-9 * np.abs(xd).max())
+
+
+def test_gauss_newton_on_the_arrow_takes_the_dense_steps(monkeypatch):
+    """The whole fit: the same iterates (to rounding) with either Jacobian."""
+    import warnings
+
+    from shiftlab.identify import fit
+
+    out = []
+    for arrow in (False, True):
+        v, _ = _variables("combined_priors", arrow, monkeypatch)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            out.append(fit(v.problem, optimizer=GaussNewton(max_iter=8), covariance=False,
+                           train_validated=False))
+    dense, arrow = out
+    assert arrow.iterations == dense.iterations
+    np.testing.assert_allclose(arrow.cost_history, dense.cost_history, rtol=1e-9)
+    np.testing.assert_allclose(list(arrow.theta.values()), list(dense.theta.values()),
+                               rtol=1e-7)

@@ -20,6 +20,9 @@ from shiftlab.identify.problem import IdentificationProblem, output_jacobian, se
 from shiftlab.identify.result import FitResult
 
 Q0_SCALE = 0.05  # normalized-state scale of the q0 variables (5 % of full scale)
+#: from this many shifts on, Gauss-Newton keeps the Jacobian as an arrow (per-shift q0
+#: blocks, Schur-complement solve; identify.arrow) instead of a dense matrix
+ARROW_MIN_SHIFTS = 20
 
 
 def theta_scale(theta) -> np.ndarray:
@@ -66,6 +69,14 @@ class Variables:
         problem.check_pre_window()
         self.follows = bool(self.follow_idx)
         self._followed_at = None  # (θ, values, ∂/∂θ) of the last θ
+        #: the residuals' Jacobian as an arrow (identify.arrow): ensembles of at least
+        #: ARROW_MIN_SHIFTS shifts with the same number of free q0 entries each
+        counts = self.qmask.sum(axis=1)
+        self.arrow = bool(problem.n_experiments >= ARROW_MIN_SHIFTS and counts[0] > 0
+                          and not problem.gains_follow and np.all(counts == counts[0])
+                          and np.all(self.gmask.sum(axis=1) == self.gmask[0].sum()))
+        if self.arrow:  # each shift's free entries: their states, in z's order
+            self._qcols = np.array([np.flatnonzero(m) for m in self.qmask])
 
     def gain_prior_rows(self, theta, q0, jacobian: bool = True):
         """The gain prior ½·c·Σ (log g)² as residual rows √c·log g over every gain the
@@ -232,6 +243,8 @@ class Variables:
         return (self._sw * _weigh(states[..., p.meas_idx] - p.y, self._Lq)).reshape(-1)
 
     def _residuals(self, z):
+        if self.arrow:
+            return self._arrow_residuals(z)
         p = self.problem
         th, q0 = self.unpack(z)
         states, valid, jt, jq = sensitivities(p, th, q0)
@@ -251,6 +264,70 @@ class Variables:
         rows_r, rows_J = self._prior_rows(th, q0, Jr.shape[1])
         return (np.concatenate([r, *rows_r]), np.vstack([Jr, *rows_J]), bool(np.all(valid)),
                 states)
+
+    def _arrow_residuals(self, z):
+        """:meth:`_residuals` with the Jacobian as an :class:`~shiftlab.identify.arrow.
+        ArrowJacobian` (the same rows in the same order, tested against the dense one)."""
+        from shiftlab.identify.arrow import ArrowJacobian, RowGroup
+
+        p = self.problem
+        th, q0 = self.unpack(z)
+        states, valid, jt, jq = sensitivities(p, th, q0)
+        if self.follows:
+            jt = p.chain_q0(jt, jq, self.followed(th)[1])
+        E, K, m = p.y.shape
+        nt, R, cols = self.fi.size, K * m, self._qcols
+        c = cols.shape[1]
+        sw, Lq, st = self._sw, self._Lq, self.s_theta[self.fi]
+        T = (sw[..., None] * _weigh(jt[..., self.fi], Lq, axis=-2) * st).reshape(E, R, nt)
+        jqs = (sw[..., None] * _weigh(jq, Lq, axis=-2) * Q0_SCALE).reshape(E, R, -1)
+        Q = np.take_along_axis(jqs, cols[:, None, :], axis=2)
+        groups = [RowGroup(np.arange(E * R).reshape(E, R), T, Q)]
+        rows_r = self._prior_rows(th, q0)[0]  # values: [gain, stability, R̄, R0 rows]
+        at = E * R
+
+        def rows(n_per_shift):
+            nonlocal at
+            out = at + np.arange(E * n_per_shift).reshape(E, n_per_shift)
+            at += E * n_per_shift
+            return out
+
+        rg = rows_r[0]
+        if rg.size:  # gain prior √c·log g: per shift, on its own (estimated) gains; gains
+            ng = rg.size // E  # that follow θ come with estimate_q0="rule": no arrow
+            g = q0[self.gmask].reshape(E, ng)
+            Qg = np.zeros((E, ng, c))
+            states_g = np.array([np.flatnonzero(m) for m in self.gmask])  # (E, ng)
+            loc = np.array([np.searchsorted(cols[e], states_g[e]) for e in range(E)])
+            Qg[np.arange(E)[:, None], np.arange(ng)[None, :], loc] = \
+                np.sqrt(self._gc) / g * Q0_SCALE
+            groups.append(RowGroup(rows(ng), None, Qg))
+        shared_r, shared_G = [], []
+        k = 1
+        if self.stability is not None:
+            rs, Js = self.stability.residuals(th)
+            shared_G.append(Js[:, self.fi] * st)
+            shared_r.append(rs.size)
+            k += 1
+        if self._Lbar is not None:
+            shared_G.append(self._Lbar.T[:, self.fi] * st)
+            shared_r.append(rows_r[k].size)
+            k += 1
+        n_shared = int(sum(shared_r))
+        shared_rows = at + np.arange(n_shared)
+        at += n_shared
+        if self._L0 is not None:  # R0: each shift's measured q0 against its first samples
+            idx = list(p.meas_idx)
+            Q0 = np.zeros((E, len(idx), c))
+            for e in range(E):
+                free = np.isin(idx, cols[e])
+                loc = np.searchsorted(cols[e], np.asarray(idx)[free])
+                Q0[e][:, loc] = self._L0.T[:, free] * Q0_SCALE
+            groups.append(RowGroup(rows(len(idx)), None, Q0))
+        G = np.vstack(shared_G) if shared_G else np.zeros((0, nt))
+        r = np.concatenate([self._data_rows(states), *rows_r])
+        J = ArrowJacobian(groups, shared_rows, G, at, nt, E, c)
+        return r, J, bool(np.all(valid)), states
 
     def _prior_rows(self, theta, q0, ncols=None):
         """The residual rows after the data's - gain prior, stability penalty, θ̄ prior

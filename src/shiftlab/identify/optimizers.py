@@ -23,6 +23,8 @@ from enum import Enum
 import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
+from shiftlab.identify.arrow import normal_matrix
+
 
 class Status(Enum):
     """Outcome of an optimization; ``.message`` is one line for humans."""
@@ -472,15 +474,15 @@ class GaussNewton(_Checkpointing):
                 status = Status.CONVERGED
                 it -= 1
                 break
-            r, Jr = residuals(x)
-            H = Jr.T @ Jr
+            r, Jr = residuals(x)  # a dense Jacobian or an arrow (identify.arrow)
+            H = normal_matrix(Jr)
             gr = Jr.T @ r
-            dH = np.maximum(np.diag(H), 1e-12 * np.max(np.diag(H)))
+            hd = H.diag()
+            dH = np.maximum(hd, 1e-12 * np.max(hd))
             accepted = False
             for _ in range(20):
-                A = H + mu * np.diag(dH)
                 try:
-                    step = -np.linalg.solve(A, gr)
+                    step = -H.solve(mu, dH, gr)
                 except np.linalg.LinAlgError:
                     mu *= 10
                     continue
@@ -488,7 +490,7 @@ class GaussNewton(_Checkpointing):
                     if lb is not None:  # the acceleration of the step as bounded
                         step = _project(x + step, lb, ub) - x
                     tr.nfev += 1
-                    a = self._acceleration(probe, x, r, Jr, A, dH, step)
+                    a = self._acceleration(probe, x, r, Jr, H, mu, dH, step)
                     if a is not None:  # else the plain step (measured: better than
                         step = step + 0.5 * a  # rejecting it, see the class docstring)
                 xn = _project(x + step, lb, ub)
@@ -513,7 +515,7 @@ class GaussNewton(_Checkpointing):
                               status.message + tr.note(), tr.costs, tr.gnorms,
                               time.perf_counter() - t0)
 
-    def _acceleration(self, probe, x, r, Jr, A, dH, v):
+    def _acceleration(self, probe, x, r, Jr, H, mu, dH, v):
         """Geodesic acceleration a for the step v from ``probe(z) -> r``, or None where
         r(x + h v) is not finite or a is too large to trust (2‖a‖ > α‖v‖, scaled by D)."""
         h = self.geodesic_h
@@ -522,7 +524,7 @@ class GaussNewton(_Checkpointing):
             if not np.all(np.isfinite(rh)):
                 return None
             rvv = (2.0 / h) * ((rh - r) / h - Jr @ v)
-            a = -np.linalg.solve(A, Jr.T @ rvv)
+            a = -H.solve(mu, dH, Jr.T @ rvv)
             d = np.sqrt(dH)
             if not 2.0 * np.linalg.norm(d * a) <= self.geodesic_alpha * np.linalg.norm(d * v):
                 return None
