@@ -214,6 +214,40 @@ def test_explicit_profile_and_torque_request():
     np.testing.assert_array_equal(c3.engine_torque_request_Nm, req)
 
 
+def test_a_nan_request_sample_is_the_map():
+    """NaN request samples are the engine map at the plant's own speed: a request that is
+    NaN everywhere runs exactly as none (pre-roll included); JSON keeps them as null."""
+    c = Commands.nominal()
+    nan = Commands.from_arrays(c.time, c.offgoing_pressure_cmd_bar,
+                               c.oncoming_pressure_cmd_bar, np.full(c.time.size, np.nan),
+                               c.torque_reduction)
+    a, b = simulate_shift(commands=c), simulate_shift(commands=nan)
+    for k in ("engine_speed_rpm", "vehicle_speed_kmh", "propshaft_torque_Nm"):
+        np.testing.assert_array_equal(b[k], a[k])
+    d = nan.to_dict()
+    assert d["engine_torque_request_Nm"][0] is None
+    back = Commands.from_dict(json.loads(json.dumps(d, allow_nan=False)))
+    assert np.all(np.isnan(back.engine_torque_request_Nm))
+    with pytest.raises(DataError, match="engine_torque_request_Nm is not finite at sample 1"):
+        Commands.from_arrays([0.0, 1.0], [1, 1], [1, 1], [100.0, np.inf])
+
+
+def test_a_raised_request_shifts_from_the_baselines_state():
+    """The plant-tuned feedforward raises the request only after the command: before it
+    (pre-roll and pre-shift window) the run is the baseline's, so both shifts start from
+    the same speed and torque (a request array held at its first sample in the pre-roll
+    had made the optimized run shift 1.8 km/h and 106 rpm lower)."""
+    from shiftlab.control import plant_tune as pt
+
+    ff = pt.commands(pt.FeedforwardParams(**pt.PRETUNED), 30.0, None)
+    assert np.nanmax(ff.engine_torque_request_Nm) > 250.0  # the fill-in boost is there
+    a, b = simulate_shift(commands=Commands.nominal()), simulate_shift(commands=ff)
+    pre = a.time <= 0
+    for k in ("engine_speed_rpm", "vehicle_speed_kmh", "engine_torque_Nm",
+              "propshaft_torque_Nm"):
+        np.testing.assert_allclose(b[k][pre], a[k][pre], rtol=1e-12, atol=1e-9, err_msg=k)
+
+
 def test_bad_commands_raise():
     with pytest.raises(DataError, match="increasing"):
         Commands.from_arrays([0.0, 0.0], [1, 1], [1, 1])

@@ -198,8 +198,10 @@ def _raised_request(m: CommandMapping, tau, t, rpm, target, params, throttle_pct
     # the request at τ is the torque wanted at τ + lead: the map at that time's speed
     tl = ta + np.where(ta > 0, m.request_lead_s, 0.0)
     ne = np.where(ta <= 0, np.interp(ta, tpre, nepre), np.interp(tl, t, rpm) + off)
-    return ta, np.minimum(engine_torque(ne, throttle_pct) * gain,
-                          engine_torque(ne, m.full_load_throttle_pct))
+    req = np.minimum(engine_torque(ne, throttle_pct) * gain,
+                     engine_torque(ne, m.full_load_throttle_pct))
+    req[ta < 0] = np.nan  # before the command: the driver's map, as the baseline's
+    return ta, req
 
 
 def _metrics(traj, rate=1000.0):

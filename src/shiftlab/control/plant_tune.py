@@ -168,10 +168,11 @@ def commands(ff: FeedforwardParams, throttle_pct: float = 30.0, params=None,
              end_s: float = 3.0):
     """Plant :class:`~shiftlab.plant.Commands` of a feedforward (nominal-plant pressures).
 
-    Engine torque request = map_throttle(N_e) × (1 + boost), N_e = the pre-shift measured
-    speed of ``params`` (the plant variation; None: nominal) for τ ≤ 0 — so the pre-shift
-    request is the driver's — and :func:`predicted_engine_speed` shifted to it at τ = 0
-    for τ > 0.
+    Engine torque request: before the command the driver's map (NaN samples: the plant
+    looks the map up at its own engine speed, so the pre-roll and the pre-shift window are
+    the baseline's); from τ = 0 map_throttle(N_e) × (1 + boost), N_e =
+    :func:`predicted_engine_speed` shifted at τ = 0 to the pre-shift measured speed of
+    ``params`` (the plant variation; None: nominal).
     """
     pre = pre_shift_engine_speed(params)
     return _commands(ff, throttle_pct, predicted_engine_speed(ff), pre, end_s)
@@ -202,6 +203,7 @@ def _commands(ff, throttle_pct, trace, pre, end_s=3.0):
                   [0.0, 0.0, ff.boost, ff.boost, 0.0, 0.0])
     req = np.minimum(engine_torque(ne, throttle_pct) * (1.0 + g),
                      engine_torque(ne, ff.full_load_throttle_pct))
+    req[tau < 0] = np.nan  # before the command: the driver's map, as the baseline's
     return Commands.from_arrays(tau, b["offgoing_pressure_cmd_bar"],
                                 b["oncoming_pressure_cmd_bar"], req, b["torque_reduction"])
 

@@ -78,7 +78,7 @@ def plot_plant_comparison(baseline, optimized, labels=("baseline", "optimized"))
     """Before/after on the plant: lists of PlantTrajectory (an ensemble each)."""
     fig, ax = _fig(5, 1.8)
     keys = [("propshaft_torque_Nm", "propshaft torque [N·m]"),
-            ("engine_speed_rpm", "engine / turbine speed [rpm]"),
+            ("engine_speed_rpm", "engine (solid) /\nturbine (dashed) [rpm]"),
             ("engine_torque_Nm", "engine torque [N·m]"),
             ("oncoming_pressure_bar", "on-coming pressure [bar]"),
             ("vehicle_accel_m_s2", "vehicle accel. [m/s²]")]

@@ -19,14 +19,15 @@ _FIELDS = ("offgoing_pressure_cmd_bar", "oncoming_pressure_cmd_bar",
            "engine_torque_request_Nm", "torque_reduction")
 
 
-def _arr(name, v, n):
+def _arr(name, v, n, allow_nan: bool = False):
     a = np.asarray(v, dtype=float)
     if a.ndim == 0:
         a = np.full(n, float(a))
     if a.shape != (n,):
         raise DataError(f"Commands.{name} has shape {a.shape}, expected ({n},) like `time`")
-    if not np.all(np.isfinite(a)):
-        bad = int(np.argmax(~np.isfinite(a)))
+    ok = np.isfinite(a) | (np.isnan(a) if allow_nan else False)
+    if not np.all(ok):
+        bad = int(np.argmax(~ok))
         raise DataError(f"Commands.{name} is not finite at sample {bad}")
     return a
 
@@ -39,7 +40,9 @@ class Commands:
     offgoing_pressure_cmd_bar / oncoming_pressure_cmd_bar: clutch pressure commands [bar]
     (>= 0; the plant clips at line pressure).
     engine_torque_request_Nm: engine torque request [N*m], or None for the engine map at
-    the plant's throttle and the current engine speed.
+    the plant's throttle and the current engine speed; a NaN sample is the map there
+    (a raised request after the command keeps the driver's map before it, so its
+    pre-roll is the baseline's).
     torque_reduction: fraction 0..1 of fast torque reduction (spark retard), delivered
     through the plant's reduction delay and lag; None means zero.
     """
@@ -67,7 +70,8 @@ class Commands:
                 continue
             if v is None:
                 v = np.zeros(t.size)
-            object.__setattr__(self, name, _arr(name, v, t.size))
+            object.__setattr__(self, name, _arr(name, v, t.size,
+                                                allow_nan=name == "engine_torque_request_Nm"))
         for name in _FIELDS[:2]:
             a = getattr(self, name)
             if np.any(a < 0):
@@ -192,8 +196,8 @@ class Commands:
         """JSON-serializable dict of lists (None kept as None)."""
         d = {"time": self.time.tolist()}
         for name in _FIELDS:
-            v = getattr(self, name)
-            d[name] = None if v is None else v.tolist()
+            v = getattr(self, name)  # a NaN request sample (the map) as null: strict JSON
+            d[name] = None if v is None else [None if np.isnan(x) else x for x in v.tolist()]
         return d
 
     @classmethod
@@ -201,8 +205,10 @@ class Commands:
         missing = [k for k in ("time", *_FIELDS[:2]) if k not in d]
         if missing:
             raise DataError(f"Commands.from_dict: missing key `{missing[0]}`")
+        req = d.get("engine_torque_request_Nm")  # null samples: the map (NaN)
+        req = None if req is None else np.array(req, dtype=float)
         return cls(d["time"], d["offgoing_pressure_cmd_bar"], d["oncoming_pressure_cmd_bar"],
-                   d.get("engine_torque_request_Nm"), d.get("torque_reduction"))
+                   req, d.get("torque_reduction"))
 
     @classmethod
     def from_experiment(cls, exp) -> Commands:

@@ -134,6 +134,8 @@ def rhs(t, y, m1, m2, filled, tcmd, P, knodes, trnodes, enodes, tc, coff, con, c
     # engine
     tmap = hermite(we * RPM, enodes)
     treq = interp(tau, tc, creq) if has_req else tmap
+    if treq != treq:  # a NaN request sample: the engine map there
+        treq = tmap
     redc = interp(tau - P[RED_DELAY], tc, cred) * P[RED_DEPTH]
     redc = min(max(redc, 0.0), 1.0)
     te = y[TEB] * (1.0 - y[RD])

@@ -147,9 +147,10 @@ def quasi_static_state(p: PlantParams, commands: Commands,
         + p.vehicle_mass_kg * dyn.G * P[dyn.SGRADE]
 
     def treq(we):
-        if commands.engine_torque_request_Nm is None:
+        r = c0.get("engine_torque_request_Nm")
+        if commands.engine_torque_request_Nm is None or not np.isfinite(r):  # the map
             return dyn.hermite(we * RPM_PER_RAD_S, enodes)
-        return c0["engine_torque_request_Nm"]
+        return r
 
     dwe = 0.0
     for _ in range(4):
