@@ -116,6 +116,24 @@ def test_corrupt_mdf(tmp_path, how):
     gc.collect()  # asammdf's half-built reader complains in __del__; let it happen here
 
 
+def test_mdf_gap_is_refused_not_interpolated(tmp_path):
+    """A logging gap in an MDF channel is named (the CSV path refuses it too) instead of
+    being resampled into invented samples; the gear, logged on change, may jump."""
+    exp = synthetic_shift()
+    keep = (exp.time < -0.1) | (exp.time > 0.2)  # 0.3 s lost
+    sigs = {c: (exp.time[keep], exp[c][keep], "") for c in exp.channels}
+    p = write_mdf(sigs, tmp_path / "gap.mf4")
+    with pytest.raises(DataError, match=r"gap\.mf4: channel `engine_speed_rpm` has a gap of "
+                                        r"0\.3\d* s at t = -0\.1"):
+        read_mdf(p)
+    geared = synthetic_shift(gear=True)
+    sigs = {c: (geared.time, geared[c], "") for c in geared.channels}
+    change = np.r_[0, np.flatnonzero(np.diff(geared["gear"])) + 1, geared.time.size - 1]
+    sigs["gear"] = (geared.time[change], geared["gear"][change], "")  # logged on change
+    back = read_mdf(write_mdf(sigs, tmp_path / "geared.mf4"))
+    assert set(np.unique(back["gear"])) == {1.0, 2.0}
+
+
 def test_write_mdf_refuses_overwrite(tmp_path):
     p = write_mdf(synthetic_shift(), tmp_path / "a.mf4")
     with pytest.raises(DataError, match="already exists"):

@@ -18,7 +18,7 @@ import numpy as np
 from shiftlab.data import validate as _validate
 from shiftlab.data.channel_map import ChannelMap
 from shiftlab.data.experiment import CANONICAL_COLUMNS, REQUIRED_COLUMNS, Experiment
-from shiftlab.data.resample import resample
+from shiftlab.data.resample import STEP_CHANNELS, resample
 from shiftlab.errors import DataError
 
 MDF_SUFFIXES = (".mf4", ".mdf", ".dat")
@@ -103,6 +103,13 @@ def read_mdf(path, channel_map: ChannelMap | dict | None = None, rate: float = 1
         _validate.check_finite(sname, x, src)
         _validate.check_finite(f"{sname}` time `t", t, src)
         _validate.check_time(t, f"{src}: channel `{sname}`")
+        gap = None if canon in STEP_CHANNELS else _validate.find_gap(t)  # gear: on change
+        if gap is not None:  # resampling would draw a line through it: invented samples
+            r, step, med = gap
+            raise DataError(
+                f"{src}: channel `{sname}` has a gap of {step:.6g} s at t = {t[r - 1]:.6g} s "
+                f"(its step is {med:.6g} s elsewhere); resampling would invent the missing "
+                "samples: cut the log at the gap, or log them")
         timed[canon] = (t, x)
     meta = {
         "source": src,

@@ -144,15 +144,29 @@ def sampling_problem(t: np.ndarray, csv: bool = False) -> str | None:
             f"first off-rate step at {where(r, csv)}); resample the file to one rate "
             "(shiftlab.data.resample) before loading"
         )
-    big = d > GAP_FACTOR * med
-    if big.any():
-        r = int(np.argmax(big)) + 1
+    gap = find_gap(t)
+    if gap is not None:
+        r, step, med = gap
         return (
-            f"`time_s` has a gap of {d[r - 1]:.6g} s before {where(r, csv)} "
+            f"`time_s` has a gap of {step:.6g} s before {where(r, csv)} "
             f"(the step is {med:.6g} s elsewhere); cut the file at the gap or log the "
             "missing samples"
         )
     return None
+
+
+def find_gap(t) -> tuple[int, float, float] | None:
+    """The first step of ``t`` above :data:`GAP_FACTOR` × its median step: (index of the
+    sample after it, the step [s], the median step [s]), or None."""
+    d = np.diff(np.asarray(t, float))
+    if d.size < 2:
+        return None
+    med = float(np.median(d))
+    big = d > GAP_FACTOR * med
+    if not big.any():
+        return None
+    r = int(np.argmax(big)) + 1
+    return r, float(d[r - 1]), med
 
 
 def check_excitation(values: np.ndarray, names, source: str) -> None:
