@@ -307,3 +307,21 @@ def test_optimize_interrupted_then_resumed(tmp_path, monkeypatch):
     r = run.invoke(app, [*base[:-3], "--config", str(cfg2), "--resume", str(b), "--force"])
     assert r.exit_code == 1 and "belongs to another run" in r.stderr, r.output
     assert {p: _sha(p) for p in (fit, sf, cfg)} == inputs
+
+
+def test_results_are_written_readable_as_open_would(tmp_path):
+    """Atomic writes (temp file + rename) give a file the permissions a plain open()
+    gives it, 0666 less the umask: results on a shared drive stay readable."""
+    import os
+
+    from shiftlab.atomic import write_json_atomic
+
+    old = os.umask(0o022)
+    try:
+        p = write_json_atomic(tmp_path / "r.json", {"a": 1})
+        assert (p.stat().st_mode & 0o777) == 0o644
+        os.umask(0o077)
+        q = write_json_atomic(tmp_path / "q.json", {"a": 1})
+        assert (q.stat().st_mode & 0o777) == 0o600
+    finally:
+        os.umask(old)

@@ -20,11 +20,20 @@ def _jsonable(o):
     raise TypeError(f"not JSON-serializable: {type(o).__name__}")
 
 
+def _umask() -> int:
+    """The process's umask (read by setting it, then put back)."""
+    mask = os.umask(0o22)
+    os.umask(mask)
+    return mask
+
+
 def replace_atomic(path: Path, write, mode: str = "wb", fsync: bool = False) -> Path:
     """Make ``path`` hold what ``write(f)`` writes to ``f``, a temp file in the same folder
     opened with ``mode`` ("wb", or "w": UTF-8 text, no newline translation), then renamed
     over ``path``: a concurrent reader sees the old file or the new one, never half of
-    one, and a failed write leaves no temp file.  ``fsync``: flush to disk first."""
+    one, and a failed write leaves no temp file.  The file gets the permissions a plain
+    ``open`` would give it (0666 less the umask), so colleagues can read shared results.
+    ``fsync``: flush to disk first."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -34,6 +43,7 @@ def replace_atomic(path: Path, write, mode: str = "wb", fsync: bool = False) -> 
             if fsync:
                 f.flush()
                 os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # as open() would make it (mkstemp: 0600)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
