@@ -181,14 +181,17 @@ def test_cli_optimize_evaluate(tmp_path, shift):
     cfg.write_text("[control]\nmax_iter = 5\nknot_spacing_s = 0.05\nplant_shifts = 2\n"
                    "plant_max_evals = 0\n")
     app, run = _app(), CliRunner()
-    r = run.invoke(app, ["optimize", "--fit", str(fit), "--shift", str(sf), "--out",
-                         str(tmp_path / "opt"), "--config", str(cfg), "--json"])
+    r = run.invoke(app, ["optimize", "--fit", str(fit), "--shift", str(tmp_path), "--out",
+                         str(tmp_path / "opt"), "--config", str(cfg)])
+    assert r.exit_code == 1 and "is a folder; --shift takes one shift file" in r.output
+    r = run.invoke(app, ["optimize", "--fit", str(fit.parent), "--shift", str(sf), "--out",
+                         str(tmp_path / "opt"), "--config", str(cfg), "--json"])  # its folder
     assert r.exit_code == 0, r.output
     d = json.loads((tmp_path / "opt" / "control.json").read_text())
     for k in ("cost_initial", "cost_final", "iterations", "status", "profiles"):
         assert k in d
     assert "shift.csv (plant metadata)" in d["baseline_source"]  # the model-only default
-    r = run.invoke(app, ["evaluate", "--control", str(tmp_path / "opt" / "control.json"),
+    r = run.invoke(app, ["evaluate", "--control", str(tmp_path / "opt"),  # the folder
                          "--shifts", "2", "--seed", "0", "--out", str(tmp_path / "ev")])
     assert r.exit_code == 0, r.output
     ev = json.loads((tmp_path / "ev" / "evaluation.json").read_text())

@@ -17,9 +17,16 @@ from shiftlab.cli.common import (
 from shiftlab.errors import ConfigError, DataError
 
 
-def read_fit_json(path) -> dict:
-    """result.json of an identification (keys ``model``, ``theta``, ``scales``)."""
+def fit_json_path(path) -> Path:
+    """``path``, or ``path/result.json`` for the folder ``identify --out`` wrote."""
     path = Path(path)
+    return path / "result.json" if path.is_dir() and (path / "result.json").is_file() else path
+
+
+def read_fit_json(path) -> dict:
+    """result.json of an identification (keys ``model``, ``theta``, ``scales``), or the
+    folder holding it."""
+    path = fit_json_path(path)
     if not path.is_file():
         raise DataError(f"{path}: fit result not found; pass --fit DIR/result.json")
     try:
@@ -91,6 +98,8 @@ def evaluate(
 
     if shifts < 1:
         raise ConfigError(f"--shifts must be >= 1, got {shifts}")
+    if Path(control).is_dir() and (Path(control) / "control.json").is_file():
+        control = Path(control) / "control.json"  # the optimize --out folder
     if not Path(control).is_file():
         raise DataError(f"{control}: control result not found; pass --control DIR/control.json")
     res = ControlResult.load(control)

@@ -23,17 +23,20 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
     ``out/checkpoint.{npz,json}`` is written atomically after every iteration (unless
     ``checkpoint=False``); ``resume`` (a folder holding one) continues that run - the
     fits, shift file and [control] options (except ``max_iter``) must be the same."""
-    from shiftlab.cli.control_cmd import read_fit_json
+    from shiftlab.cli.control_cmd import fit_json_path, read_fit_json
     from shiftlab.data import load_shift_file
 
     from .problem import RobustControlProblem
 
-    paths = [Path(p) for p in (fit_path if isinstance(fit_path, (list, tuple))
-                               else [fit_path])]
+    paths = [fit_json_path(p) for p in (fit_path if isinstance(fit_path, (list, tuple))
+                                        else [fit_path])]
     if not paths:
         raise ConfigError("no identification result; pass --fit DIR/result.json")
     fits = [read_fit_json(p) for p in paths]
     opts = load_section(config, "control", ControlOptions)
+    if Path(shift_path).is_dir():
+        raise DataError(f"{shift_path}: is a folder; --shift takes one shift file, e.g. "
+                        f"{Path(shift_path) / 'shift_000.csv'}")
     exp = load_shift_file(shift_path)
     # the calibration the exported commands keep: checked before the optimization runs
     # (a plant-tuned feedforward keeps the plant's own, see plant_eval.baseline_commands)

@@ -256,7 +256,13 @@ class ControlResult:
 
     @classmethod
     def load(cls, path) -> ControlResult:
+        """A control.json, or the folder ``optimize`` wrote it into."""
         path = Path(path)
+        if path.is_dir():
+            if not (path / "control.json").is_file():
+                raise DataError(f"{path}: a folder without control.json; pass the "
+                                "control.json that `shiftlab optimize` wrote")
+            path = path / "control.json"
         try:
             d = json.loads(path.read_text())
         except json.JSONDecodeError as e:
