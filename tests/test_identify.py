@@ -676,6 +676,10 @@ def test_training_shifts_are_validated_as_held_out_ones():
     assert len(warn) == 1 and f"{ch} 10.0 % (median) against 89.0 %" in warn[0]
     assert "estimated gains" in warn[0] and 'nuisance_fit = "pre_window"' in warn[0]
     assert "estimate_q0" not in warn[0]  # its start values are not estimated
+    m["train_validated"]["a"][ch] = m["train_validated"]["b"][ch] = {"fit": -np.inf}
+    warn = []
+    _warn_train_validated(m, prob, warn)  # diverged: said so, not "-inf %"
+    assert f"{ch} diverged (median) against 89.0 %" in warn[0] and "inf" not in warn[0]
     m["train_validated"] = m["train"]
     warn = []
     _warn_train_validated(m, prob, warn)
