@@ -168,6 +168,22 @@ def test_user_csv_with_vendor_names_and_header_units(tmp_path):
     assert r50.dt == pytest.approx(0.02)
 
 
+def test_semicolon_decimal_comma_csv_reads_as_the_comma_one(tmp_path):
+    """A CSV exported by a spreadsheet in a decimal-comma locale (';' between columns,
+    ',' in the numbers) reads to the same numbers as the comma-separated file."""
+    exp = synthetic_shift(noise=1.0)
+    df = exp.to_frame()
+    a = tmp_path / "comma.csv"
+    df.to_csv(a, index=False, float_format="%.10g")
+    b = tmp_path / "semicolon.csv"
+    df.to_csv(b, index=False, sep=";", decimal=",", float_format="%.10g")
+    assert ";" in b.read_text().splitlines()[1] and "," in b.read_text().splitlines()[1]
+    [ea], [eb] = load_shift_files(a), load_shift_files(b)
+    for c in ea.channels:
+        np.testing.assert_array_equal(eb[c], ea[c], err_msg=c)
+    np.testing.assert_array_equal(eb.time, ea.time)
+
+
 def test_load_dispatch_over_a_folder(tmp_path):
     exp = synthetic_shift(noise=1.0)
     write_experiment(exp, tmp_path / "a.csv")

@@ -43,13 +43,28 @@ def sidecar_path(path) -> Path:
     return p.with_name(p.name + ".json")
 
 
-def _refuse_duplicate_columns(path: Path) -> None:
+def csv_dialect(path) -> dict:
+    """``sep`` and ``decimal`` of a CSV file from its first two lines: comma-separated
+    with decimal points, or - as a spreadsheet set to a decimal-comma locale writes it -
+    semicolon-separated (tab-separated likewise) with decimal commas where the numbers
+    have them."""
+    import re
+
+    with open(path, encoding="utf-8", errors="replace") as f:
+        header, first = f.readline(), f.readline()
+    for sep in (";", "\t"):
+        if sep in header and "," not in header:
+            return {"sep": sep, "decimal": "," if re.search(r"\d,\d", first) else "."}
+    return {"sep": ",", "decimal": "."}
+
+
+def _refuse_duplicate_columns(path: Path, sep: str = ",") -> None:
     """A CSV header naming one column twice (pandas would rename the second ``name.1``
     and the first would be used silently)."""
     import csv
 
     with open(path, newline="", encoding="utf-8", errors="replace") as f:
-        header = next(csv.reader(f), [])
+        header = next(csv.reader(f, delimiter=sep), [])
     seen = set()
     for k, name in enumerate(c.strip() for c in header):
         if name in seen:
@@ -173,9 +188,10 @@ def read_table(path) -> tuple[pd.DataFrame, bool]:
         raise DataError(f"{path}: no such file")
     fmt = _format_of(path, None)
     if fmt == "csv":
-        _refuse_duplicate_columns(path)  # the header alone, before the whole parse
+        dialect = csv_dialect(path)
+        _refuse_duplicate_columns(path, dialect["sep"])  # the header, before the parse
         try:
-            df = pd.read_csv(path, skipinitialspace=True, **_ROUND_TRIP)
+            df = pd.read_csv(path, skipinitialspace=True, **dialect, **_ROUND_TRIP)
         except pd.errors.EmptyDataError:
             raise DataError(
                 f"{path}: the file is empty; expected a header line with the column names "

@@ -16,7 +16,13 @@ import pandas as pd
 from shiftlab.data import validate as _validate
 from shiftlab.data.channel_map import ChannelMap
 from shiftlab.data.experiment import CANONICAL_COLUMNS, REQUIRED_COLUMNS, Experiment
-from shiftlab.data.io import expand_paths, read_experiment, read_sidecar, read_table
+from shiftlab.data.io import (
+    csv_dialect,
+    expand_paths,
+    read_experiment,
+    read_sidecar,
+    read_table,
+)
 from shiftlab.data.mdf import MDF_SUFFIXES, read_mdf
 from shiftlab.data.resample import resample
 from shiftlab.errors import DataError
@@ -68,7 +74,7 @@ def _is_canonical(path: Path) -> bool:
     """Whether the table's header holds every required canonical column (cheap)."""
     try:
         if path.suffix.lower() == ".csv":
-            cols = pd.read_csv(path, nrows=0).columns
+            cols = pd.read_csv(path, nrows=0, sep=csv_dialect(path)["sep"]).columns
         else:
             import pyarrow.parquet as pq
 
