@@ -196,6 +196,13 @@ def test_cli_optimize_evaluate(tmp_path, shift):
     assert r.exit_code == 0, r.output
     ev = json.loads((tmp_path / "ev" / "evaluation.json").read_text())
     assert set(ev["baseline"]) >= {"per_shift", "mean"} and "optimized" in ev
+    assert "trajectories" not in ev["baseline"] and "overshoot_Nm" in ev["change_pct"]
+    assert (tmp_path / "ev" / "plant_comparison.png").stat().st_size > 10_000
+    from shiftlab.report.html import write_report
+
+    page = write_report(tmp_path / "ev").read_text()  # the evaluate folder alone
+    assert "<h3>ev</h3>" in page or ">ev<" in page
+    assert "plant_comparison.png" in page
     assert ev["baseline_calibration"] == d["baseline_source"]
     assert f"baseline: {d['baseline_source']}" in r.output
     # again without --force: refused, one line

@@ -103,10 +103,16 @@ def evaluate(
     if not Path(control).is_file():
         raise DataError(f"{control}: control result not found; pass --control DIR/control.json")
     res = ControlResult.load(control)
-    out = prepare_out(out, force, ("evaluation.json",))
-    ev = evaluate_result(res, n_shifts=shifts, seed=seed)
+    out = prepare_out(out, force, ("evaluation.json", "plant_comparison.png"))
+    ev = evaluate_result(res, n_shifts=shifts, seed=seed, keep_trajectories=True)
+    trajs = {k: ev[k].pop("trajectories") for k in ("baseline", "optimized")}
     ev["shifts"], ev["seed"] = shifts, seed
     write_json_atomic(out / "evaluation.json", ev)
+    from shiftlab.control.plots import plot_plant_comparison
+    from shiftlab.report.figures import save_figures
+
+    save_figures([("plant_comparison.png", lambda: plot_plant_comparison(
+        trajs["baseline"][:10], trajs["optimized"][:10]))], out)  # the first 10 variations
     summary = {k: {"baseline": ev["baseline"]["mean"][k], "optimized": ev["optimized"]["mean"][k],
                    "change_pct": ev["change_pct"][k]} for k in EVAL_METRICS}
 
@@ -125,7 +131,7 @@ def evaluate(
             typer.echo(f"warning: the optimized profile is worse than the baseline on the "
                        f"plant in {', '.join(worse)} (mean over {shifts} variations); a "
                        "model-based optimum need not transfer: see docs/control_results.md")
-        typer.echo(f"wrote {out / 'evaluation.json'}")
+        typer.echo(f"wrote {out / 'evaluation.json'} and {out / 'plant_comparison.png'}")
 
     emit({"metrics": summary, "worse": worse, "baseline": ev["baseline_calibration"],
           "file": str(out / "evaluation.json")}, json_out, human)

@@ -51,8 +51,10 @@ from shiftlab.errors import DataError
 from shiftlab.metrics import METRIC_NAMES, shift_quality, summarize
 
 #: metrics reported by the evaluation (all in shift_quality's units)
-EVAL_METRICS = ("torque_dip_Nm", "peak_jerk_m_s3", "rms_jerk_m_s3", "vdv_m_s175",
-                "shift_time_s", "clutch_energy_J")
+#: the shift-quality metrics ``evaluate`` compares, each better lower (the overshoot: the
+#: propshaft-torque bump over its post-shift level, at lock)
+EVAL_METRICS = ("torque_dip_Nm", "overshoot_Nm", "peak_jerk_m_s3", "rms_jerk_m_s3",
+                "vdv_m_s175", "shift_time_s", "clutch_energy_J")
 
 
 @dataclass(frozen=True)

@@ -108,6 +108,13 @@ def _evaluation_section(name: str, ev: dict) -> str:
     return (f"<h3>{html.escape(name)}</h3><p>mean over {n} plant shifts</p>" + table(rows))
 
 
+def _label(path: Path, run: Path) -> str:
+    """A result's heading: its folder relative to the run folder (the run folder's own
+    name for a result at its top)."""
+    rel = str(path.parent.relative_to(run))
+    return run.resolve().name if rel == "." else rel
+
+
 def write_report(run_dir, out: Path | None = None, title: str = "shiftlab report") -> Path:
     """Write ``run_dir/report.html`` (or ``out``) and return its path."""
     run = Path(run_dir)
@@ -126,15 +133,15 @@ def write_report(run_dir, out: Path | None = None, title: str = "shiftlab report
     results = sorted(run.rglob("result.json"))
     if results:
         parts.append("<h2>Identification</h2>")
-        parts += [_fit_section(str(p.parent.relative_to(run)), _load(p)) for p in results]
+        parts += [_fit_section(_label(p, run), _load(p)) for p in results]
     controls = sorted(run.rglob("control.json"))
     if controls:
         parts.append("<h2>Feedforward optimization</h2>")
-        parts += [_control_section(str(p.parent.relative_to(run)), _load(p)) for p in controls]
+        parts += [_control_section(_label(p, run), _load(p)) for p in controls]
     evals = sorted(run.rglob("evaluation.json"))
     if evals:
         parts.append("<h2>Evaluation on the plant</h2>")
-        parts += [_evaluation_section(str(p.parent.relative_to(run)), _load(p)) for p in evals]
+        parts += [_evaluation_section(_label(p, run), _load(p)) for p in evals]
     pngs = sorted(run.rglob("*.png"))
     if pngs:
         parts.append("<h2>Figures</h2>")
