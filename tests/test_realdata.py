@@ -184,6 +184,32 @@ def test_semicolon_decimal_comma_csv_reads_as_the_comma_one(tmp_path):
     np.testing.assert_array_equal(eb.time, ea.time)
 
 
+def test_implausible_file_hint_is_actionable_from_the_cli(tmp_path):
+    """The plausibility refusal names the TOML key that reads the file anyway, and the
+    key works for `shiftlab import` (the CLI has no check_plausibility argument)."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from shiftlab.cli import app
+
+    exp = synthetic_shift(noise=1.0)
+    exp.channels["oncoming_pressure_bar"] = exp["oncoming_pressure_bar"] * 100.0  # kPa
+    f = tmp_path / "kpa.csv"
+    exp.to_frame().to_csv(f, index=False)
+    run = CliRunner()
+    r = run.invoke(app, ["import", str(f), "--out", str(tmp_path / "a")])
+    assert r.exit_code == 1
+    assert "`[data] check_plausibility = false` in the --config TOML" in r.output
+    assert "[data] units = { <file channel> =" in r.output  # and how to declare the unit
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[data]\ncheck_plausibility = false\n")
+    r = run.invoke(app, ["import", str(f), "--out", str(tmp_path / "b"), "--config", str(cfg),
+                         "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["shifts"] == 1
+
+
 def test_load_dispatch_over_a_folder(tmp_path):
     exp = synthetic_shift(noise=1.0)
     write_experiment(exp, tmp_path / "a.csv")

@@ -111,7 +111,8 @@ class DataOptions:
     EngSpeed = "engine_speed_rpm"); units: your channel name -> unit (rpm, rad/s, 1/min,
     N*m, %, bar, kPa, ...); reference_torque_Nm: for torques logged in % of a reference;
     rate_hz: resampling rate; segment: cut 1-2 upshifts out of long logs; before_s /
-    after_s: window around each shift command [s]."""
+    after_s: window around each shift command [s]; check_plausibility: false reads files
+    whose values look implausible (wrong units, gaps) instead of refusing them."""
 
     channel_map: dict = dataclasses.field(default_factory=dict)
     units: dict = dataclasses.field(default_factory=dict)
@@ -120,6 +121,7 @@ class DataOptions:
     segment: bool = False
     before_s: float = 0.3
     after_s: float = 0.9
+    check_plausibility: bool = True
 
     def __post_init__(self):
         if not self.rate_hz >= MIN_RATE_HZ:

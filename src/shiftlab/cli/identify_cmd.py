@@ -59,7 +59,8 @@ def identify(
     from shiftlab.identify.options import IdentifyOptions
 
     opts = load_section(config, "identify", IdentifyOptions)
-    cmap = load_section(config, "data", DataOptions).channel_map_object()  # names, units
+    data = load_section(config, "data", DataOptions)
+    cmap = data.channel_map_object()  # names, units
     over = {"model": model}
     if config is not None and model == "torque-converter":
         over = {}  # the flag's default does not override the file
@@ -98,7 +99,8 @@ def identify(
             ctx = make_backend(scheduler) if scheduler else contextlib.nullcontext()
             with ctx as backend:
                 res = identify_files(train, validate, out, opts, callback=cb, force=True,
-                                     resume=resume, backend=backend, channel_map=cmap)
+                                     resume=resume, backend=backend, channel_map=cmap,
+                                     check_plausibility=data.check_plausibility)
     payload = res.to_dict()
     emit(payload, json_out, lambda: _print_summary(res, out))
 

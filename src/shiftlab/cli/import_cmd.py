@@ -43,7 +43,8 @@ def import_logs(
     over = {k: v for k, v in (("segment", segment), ("before_s", before), ("after_s", after),
                               ("rate_hz", rate)) if v is not None}
     opts = dataclasses.replace(opts, **over)
-    logs = load_shift_files([str(f) for f in files], opts.channel_map_object(), opts.rate_hz)
+    logs = load_shift_files([str(f) for f in files], opts.channel_map_object(), opts.rate_hz,
+                            opts.check_plausibility)
     shifts = []
     for log in logs:
         if opts.segment:

@@ -210,8 +210,9 @@ class ChannelMap:
                 raise DataError(
                     f"{where}channel `{name}` (-> `{canon}`) has unit `{unit}`"
                     f"{suggest(_units.normalize_unit(unit), _units.known_units())}, which shiftlab "
-                    "does not know; give its unit in the ChannelMap, e.g. "
-                    f"{{'{name}': ('{canon}', '{CANONICAL_COLUMNS[canon]}')}}"
+                    f"does not know; give one it knows: `[data] units = {{ {name} = "
+                    f"\"{CANONICAL_COLUMNS[canon]}\" }}` in the --config TOML (Python: "
+                    f"ChannelMap({{'{name}': ('{canon}', '{CANONICAL_COLUMNS[canon]}')}}))"
                 )
             try:
                 vals = _units.convert(values, unit, CANONICAL_COLUMNS[canon],
@@ -236,9 +237,10 @@ class ChannelMap:
                         break
         return (
             f"{where}no channel maps to required `{canon}`{hint}; file channels: "
-            f"{', '.join(avail[:30])}{' ...' if len(avail) > 30 else ''}; add it to the "
-            f"ChannelMap, e.g. {{'<file channel>': ('{canon}', "
-            f"'{CANONICAL_COLUMNS[canon]}')}}"
+            f"{', '.join(avail[:30])}{' ...' if len(avail) > 30 else ''}; map it: "
+            f"`<file channel> = \"{canon}\"` under `[data.channel_map]` in the --config "
+            f"TOML (Python: ChannelMap({{'<file channel>': ('{canon}', "
+            f"'{CANONICAL_COLUMNS[canon]}')}}))"
         )
 
 

@@ -116,6 +116,10 @@ def check_time(t: np.ndarray, source: str, csv: bool = False) -> None:
         )
 
 
+#: how to declare a unit, from the command line and from Python
+UNIT_HINT = ("declare its unit (`[data] units = { <file channel> = \"unit\" }` in the "
+             "--config TOML; Python: a ChannelMap) or convert the channel")
+
 #: a time step this many times the median step is a gap (a few lost samples are not)
 GAP_FACTOR = 3.0
 #: steps deviating from the median by more than this fraction count as another rate ...
@@ -233,7 +237,7 @@ def plausibility(exp: Experiment, csv: bool = False) -> list[str]:
         flagged.add("engine_speed_rpm")
         probs.append(
             f"`engine_speed_rpm` never exceeds {eng:.4g} rpm, below idle; the values look "
-            f"like {_probable_speed_unit(eng)}: declare the unit in a ChannelMap or convert"
+            f"like {_probable_speed_unit(eng)}: " + UNIT_HINT
         )
     # reference speed each channel is compared with, and the largest plausible ratio:
     # turbine <= engine under power (rad/s would give ~9.5); propshaft >= turbine / 2.393
@@ -250,7 +254,7 @@ def plausibility(exp: Experiment, csv: bool = False) -> list[str]:
             probs.append(
                 f"`{c}` peaks at {p:.4g} rpm while `{ref}` reaches {q:.4g} rpm "
                 f"(ratio {q / p:.3g}); the values look like {_probable_speed_unit(p)}: "
-                "declare the unit in a ChannelMap or convert"
+                + UNIT_HINT
             )
     for c, p in peak.items():
         if p > 15000.0:
@@ -271,7 +275,7 @@ def plausibility(exp: Experiment, csv: bool = False) -> list[str]:
             guess = "Pa" if top > 1e4 else "kPa or psi"
             probs.append(
                 f"`{c}` reaches {top:.4g} bar, above any transmission line pressure; the "
-                f"values look like {guess}: declare the unit in a ChannelMap or convert"
+                f"values look like {guess}: " + UNIT_HINT
             )
     for c in TORQUE_COLUMNS:
         if c in exp and float(np.max(np.abs(exp[c]))) > 20000.0:
@@ -294,5 +298,6 @@ def check_plausibility(exp: Experiment, source: str, csv: bool = False) -> None:
         extra = "" if len(probs) == 1 else f" (and {len(probs) - 1} more: " + "; ".join(
             probs[1:]) + ")"
         raise DataError(
-            f"{source}: {probs[0]}{extra}; pass check_plausibility=False to load anyway"
+            f"{source}: {probs[0]}{extra}; to read it anyway set `[data] check_plausibility "
+            "= false` in the --config TOML (Python: check_plausibility=False)"
         )

@@ -100,7 +100,8 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
 
 def identify_files(train, validate=(), out=None, options: IdentifyOptions | None = None,
                    callback=None, force: bool = False, checkpoint: bool = True,
-                   resume=None, backend=None, channel_map=None) -> FitResult:
+                   resume=None, backend=None, channel_map=None,
+                   check_plausibility: bool = True) -> FitResult:
     """Load shift files, fit, validate; write ``out/result.json`` (+ .npz) if ``out``.
 
     With ``out`` and ``checkpoint``, ``out/checkpoint.{npz,json}`` is written atomically
@@ -109,7 +110,8 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
 
     ``fit`` in the result is keyed by file name: {"train": {file: {channel: NRMSE %}}}.
     ``channel_map``: how files that are not in shiftlab's own format name their channels
-    and units (a :class:`shiftlab.data.ChannelMap`; the CLI's ``[data]`` section).
+    and units (a :class:`shiftlab.data.ChannelMap`; the CLI's ``[data]`` section);
+    ``check_plausibility=False`` reads files whose values look implausible.
     """
     from shiftlab.data import load_shift_file
     from shiftlab.data.load import _as_map
@@ -124,8 +126,10 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
             raise ConfigError(f"{p}: no such file; check the path")
         if p.is_dir():
             raise ConfigError(f"{p}: is a folder; pass its shift files, e.g. {p}/*.csv")
-    tr = [load_shift_file(p, channel_map) for p in train]
-    va = [load_shift_file(p, channel_map) for p in validate]
+    tr = [load_shift_file(p, channel_map, check_plausibility=check_plausibility)
+          for p in train]
+    va = [load_shift_file(p, channel_map, check_plausibility=check_plausibility)
+          for p in validate]
     for e, p in zip(tr + va, train + validate, strict=True):
         e.name = p.name
         _refuse_drive_logs(e, p)
