@@ -61,8 +61,12 @@ def demo(
         for key, label in (("torque_converter", "TorqueConverter"), ("combined", "Combined")):
             val = summary[key]["fit"].get("validate", {})
             for shift, ch in val.items():
-                fits = ", ".join(f"{c} {v:.1f} %" for c, v in ch.items())
-                typer.echo(f"{label} validation on {shift}: {fits}")
+                fits = ", ".join(f"{c} {v:.1f} %" if v is not None else f"{c} diverged"
+                                 for c, v in ch.items())
+                why = (" (fitted to one shift, as the paper's Fig. 3; like the paper's, it does "
+                       "not generalize: docs/identification_results.md)"
+                       if key == "combined" else "")
+                typer.echo(f"{label} validation on {shift}: {fits}{why}")
         c = summary["control"]
         typer.echo(f"feedforward: J {c['cost_initial']:.4g} -> {c['cost_final']:.4g} "
                    f"({c['status']})")
