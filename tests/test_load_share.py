@@ -177,6 +177,16 @@ def test_cli_identify_offgoing_and_optimize_with_jerk(tmp_path, shift):
               "--train", f, "--out", tmp_path / "bad", ok=False)
     assert bad.exit_code != 0 and "Traceback" not in bad.output
     assert "offgoing" in bad.output and "combined" in bad.output
+    # the option in a config without `model`, the model by flag: one run (docs' workflow)
+    idc = tmp_path / "id.toml"
+    idc.write_text('[identify]\nnuisance = []\noffgoing = "load_share"\n')
+    run("identify", "--model", "combined", "--train", f, "--out", tmp_path / "fit2",
+        "--config", idc, "--max-iter", 2, "--json")
+    res2 = json.loads((tmp_path / "fit2" / "result.json").read_text())
+    assert res2["model_options"]["offgoing"] == "load_share"
+    alone = run("identify", "--train", f, "--out", tmp_path / "bad2", "--config", idc, ok=False)
+    assert alone.exit_code == 1 and 'set `model = "combined"` (or pass --model combined)' \
+        in alone.output
 
 
 @pytest.mark.parametrize("rs", [0.0, 0.09, 0.24, 0.6])

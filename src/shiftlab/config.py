@@ -84,10 +84,14 @@ def build_options(cls, values: dict, where: str):
         raise ConfigError(f"{where}: {e}") from None
 
 
-def load_section(path, section: str, cls, sections: dict | None = None):
-    """Options of one section of config file ``path`` (defaults when absent or no file)."""
+def load_section(path, section: str, cls, sections: dict | None = None,
+                 overrides: dict | None = None):
+    """Options of one section of config file ``path`` (defaults when absent or no file);
+    ``overrides`` (e.g. command-line flags) replace the file's values before the options
+    are checked, so a check across keys sees what the run will use."""
     if path is None:
-        return cls()
+        return build_options(cls, dict(overrides or {}), "the command-line options") \
+            if overrides else cls()
     data = read_toml(path)
     if sections is not None:
         unknown = set(data) - set(sections)
@@ -95,7 +99,13 @@ def load_section(path, section: str, cls, sections: dict | None = None):
             k = sorted(unknown)[0]
             raise ConfigError(f"{path}: unknown section `[{k}]`{suggest(k, sections)}; "
                               f"valid sections: {', '.join(sections)}")
-    return build_options(cls, data.get(section, {}), f"{path} [{section}]")
+    values = data.get(section, {})
+    if overrides:
+        if not isinstance(values, dict):
+            raise ConfigError(f"{path} [{section}]: must be a table of options, got "
+                              f"{type(values).__name__}")
+        values = {**values, **overrides}
+    return build_options(cls, values, f"{path} [{section}]")
 
 
 # --- the run configuration: one section per options dataclass ---------------------------

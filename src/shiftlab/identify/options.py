@@ -100,7 +100,8 @@ class IdentifyOptions:
                               f"got `{self.offgoing}`")
         if self.offgoing != "capacity" and self.model != "combined":
             raise ConfigError(f"`offgoing = \"{self.offgoing}\"` is an option of the combined"
-                              f" model; model `{self.model}` has no clutch inputs")
+                              f" model; model `{self.model}` has no clutch inputs: set "
+                              "`model = \"combined\"` (or pass --model combined)")
         if (isinstance(self.return_spring_bar, bool)
                 or not isinstance(self.return_spring_bar, (int, float))
                 or not 0 <= self.return_spring_bar < 10):
