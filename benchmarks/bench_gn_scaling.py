@@ -21,7 +21,7 @@ import subprocess
 import sys
 
 ONE = r"""
-import json, resource, sys, time, warnings, importlib
+import json, sys, time, warnings, importlib
 import numpy as np
 from shiftlab import plant
 from shiftlab.identify import IdentificationProblem, fit
@@ -37,8 +37,10 @@ with warnings.catch_warnings():
     r = fit(prob, optimizer=GaussNewton(max_iter=iters, geodesic=False), covariance=False,
             train_validated=False, callback=lambda *a: ts.append(time.perf_counter()))
 E_, K, m = prob.y.shape
+with open("/proc/self/status") as f:  # VmHWM: ru_maxrss counts the forking parent's too
+    rss = next(int(ln.split()[1]) / 1024 for ln in f if ln.startswith("VmHWM:"))
 print(json.dumps({"s_per_iter": float(np.median(np.diff(ts))), "J": r.cost,
-                  "rss_MB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                  "rss_MB": rss,
                   "columns": int(38 + prob.q0_mask.sum()),
                   "dense_q0_GB": E_ * K * m * E_ * prob.model.n_states * 8 / 1e9}))
 """

@@ -385,6 +385,12 @@ def test_calibration_without_logged_commands_keeps_the_plant_nominal(tmp_path, s
     with pytest.raises(DataError, match=r"half\.csv: has `offgoing_pressure_cmd_bar` but no "
                                         r"`oncoming_pressure_cmd_bar`"):
         logged_baseline(half, "half.csv")
+    drop = _vehicle_shift(shift)  # a logged request with a dropout: not "the map" there
+    drop.channels["engine_torque_request_Nm"] = drop["engine_torque_request_Nm"].copy()
+    drop.channels["engine_torque_request_Nm"][7] = np.nan
+    with pytest.raises(DataError, match=r"drop\.csv: `engine_torque_request_Nm` is not finite "
+                                        r"at row 7"):
+        logged_baseline(drop, "drop.csv")
 
 
 def test_plant_shift_baseline_is_its_exact_commands(tmp_path, shift, monkeypatch):
@@ -568,7 +574,7 @@ def test_model_optimum_from_excited_identification_transfers_for_the_dip():
     """Issue 5, the model-based path (control.excitation.transfer_optimum): 4 quick fits,
     each on 16 shifts of varied calibrations, the mean eq. (12) cost over them with the
     calibration's engine setpoint; mapped to plant commands, on 20 held-out variations
-    (seed 99) the dip is >= 25 % lower, the jerk no higher, the shift at most 2 % longer
+    (seed 99) the dip is >= 25 % lower, the jerk no higher, the shift at most 1 % longer
     (measured +0.3 % since both runs shift from the same pre-shift state; the jerk goal
     of -25 % is not met by this path; numbers in docs/control_results.md)."""
     from shiftlab.control.excitation import transfer_optimum
@@ -582,7 +588,7 @@ def test_model_optimum_from_excited_identification_transfers_for_the_dip():
     ch = change_pct(ev["baseline"]["mean"], ev["optimized"]["mean"])
     assert ev["optimized"]["n_ok"] == 20
     assert ch["torque_dip_Nm"] <= -25 and ch["peak_jerk_m_s3"] <= 0
-    assert ch["shift_time_s"] <= 2
+    assert ch["shift_time_s"] <= 1
 
 
 def test_fit_result_with_theta_by_name_is_accepted(shift):

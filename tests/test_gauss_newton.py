@@ -220,6 +220,7 @@ def test_the_arrow_jacobian_is_the_dense_one(case, monkeypatch):
     (r, J), (ra, Ja) = vd.residuals(z), va.residuals(z)
     np.testing.assert_array_equal(ra, r)
     Jd = Ja.toarray()
+    np.testing.assert_array_equal(np.asarray(Ja), Jd)  # what a dense consumer sees
     np.testing.assert_allclose(Jd, J, rtol=0, atol=1e-14 * np.abs(J).max())
     assert np.count_nonzero(J[vd.problem.y.size:]) and Ja.shape == J.shape
     x = np.random.default_rng(1).standard_normal(J.shape[1])

@@ -753,3 +753,23 @@ def test_geodesic_auto_resolves_by_the_number_of_shifts():
             r = fit(IdentificationProblem(TorqueConverter(), shifts), covariance=False,
                     train_validated=False)
             assert r.options["geodesic"] is geo
+
+
+def test_cli_identify_expands_a_quoted_glob(tmp_path):
+    """`--train "dir/*.csv"` (quoted: the shell left the pattern alone) is expanded, as
+    `import` does; a pattern that matches nothing is named."""
+    from shiftlab import plant
+    from shiftlab.data import write_experiment
+    from test_cli_e2e import run
+
+    d = tmp_path / "shifts"
+    d.mkdir()
+    for e in plant.ensemble(2, seed=4):
+        write_experiment(e, d / f"{e.name}.csv")
+    run("identify", "--train", str(d / "*.csv"), "--out", tmp_path / "fit", "--max-iter", 2,
+        "--json")
+    res = json.loads((tmp_path / "fit" / "result.json").read_text())
+    assert sorted(res["fit"]["train"]) == ["shift_000.csv", "shift_001.csv"]
+    bad = run("identify", "--train", str(d / "*.parquet"), "--out", tmp_path / "no",
+              ok=False)
+    assert bad.exit_code == 1 and "*.parquet: pattern matches no files" in bad.output

@@ -202,12 +202,29 @@ def test_implausible_file_hint_is_actionable_from_the_cli(tmp_path):
     assert r.exit_code == 1
     assert "`[data] check_plausibility = false` in the --config TOML" in r.output
     assert "[data] units = { <file channel> =" in r.output  # and how to declare the unit
+    assert "subtract 1.013" not in r.output  # kPa's negative noise is not a sign error
     cfg = tmp_path / "c.toml"
     cfg.write_text("[data]\ncheck_plausibility = false\n")
     r = run.invoke(app, ["import", str(f), "--out", str(tmp_path / "b"), "--config", str(cfg),
                          "--json"])
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout)["shifts"] == 1
+
+
+def test_missing_channel_hint_never_suggests_a_mapped_one(tmp_path):
+    """A missing engine torque does not get 'did you mean PropShaftTorque?' when that
+    channel is already the propshaft torque."""
+    exp = synthetic_shift(noise=1.0)
+    df = pd.DataFrame({"time_s": exp.time, "EngSpeed": exp["engine_speed_rpm"],
+                       "TurbineSpeed": exp["turbine_speed_rpm"],
+                       "OutputShaftSpeed": exp["propshaft_speed_rpm"],
+                       "PropShaftTorque": exp["propshaft_torque_Nm"]})
+    p = tmp_path / "no_eng.csv"
+    df.to_csv(p, index=False)
+    with pytest.raises(DataError, match="engine_torque_Nm") as e:
+        load_shift_files(p)
+    assert "did you mean `PropShaftTorque`" not in str(e.value)
+    assert "[data.channel_map]" in str(e.value)
 
 
 def test_load_dispatch_over_a_folder(tmp_path):

@@ -123,6 +123,10 @@ def logged_baseline(exp, path) -> tuple[dict, str]:
                                 "pressure command is >= 0: fix the channel's offset or sign")
             p[ch] = np.maximum(a, 0.0)  # a small offset below 0 commands no pressure
         req = exp["engine_torque_request_Nm"] if "engine_torque_request_Nm" in exp else None
+        if req is not None and not np.all(np.isfinite(req)):  # (NaN would mean "the map")
+            bad = int(np.argmax(~np.isfinite(req)))
+            raise DataError(f"{path}: `engine_torque_request_Nm` is not finite at row {bad}; "
+                            "fill the dropout or drop the channel")
         try:
             c = Commands(exp.time_from_command, p[COMMAND_CHANNELS[0]],
                          p[COMMAND_CHANNELS[1]], req, None)

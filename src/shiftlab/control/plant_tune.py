@@ -233,11 +233,13 @@ def plant_metrics(ff_or_cmds, params_list, sim_kw=None):
 
 #: pre-tuned start: :func:`tune` (n_train 6, seed 7) run offline: 500 evaluations from the
 #: baseline, 300 with the final request mapping, 220 with the flare term (training cost
-#: 2.03 -> 0.858; training flare 34 -> 0.06 rpm).  Reads as: fill-in boost +93 % of the
-#: driver-map torque (capped at full load) at 0.20-0.27 s, a shorter overlap (torque
-#: phase 0.151-0.239 s) to 6.9 bar, inertia phase at 5.8 bar with 34 % reduction ending
-#: at 0.42 s, a long (0.29 s) lock ramp from 0.41 s (the on-coming pressure rises through
-#: sync instead of stepping at lock).
+#: 2.03 -> 0.858; training flare 34 -> 0.06 rpm).  Tuned before the 2026-12-16 pre-roll
+#: fix (the optimized runs' pre-roll then had the request's first sample); since, the
+#: same parameters cost 0.870 (flare 1.7 rpm) and ``tune`` starts from them; not re-tuned.
+#: Reads as: fill-in boost +93 % of the driver-map torque (capped at full load) at
+#: 0.20-0.27 s, a shorter overlap (torque phase 0.151-0.239 s) to 6.9 bar, inertia phase
+#: at 5.8 bar with 34 % reduction ending at 0.42 s, a long (0.29 s) lock ramp from 0.41 s
+#: (the on-coming pressure rises through sync instead of stepping at lock).
 PRETUNED: dict = {
     "boost": 0.9302,
     "boost_start_s": 0.2023,

@@ -233,7 +233,8 @@ class ControlOptions:
     """Options of ``shiftlab optimize`` (TOML section ``[control]``).
 
     Times [s] relative to the shift command.  Q: weights of (Ῡp, Ῡf, N̄p/N̄f, Ῡf/Ῡp, η).
-    setpoints: "transition" (Ῡp from its pre-shift mean to its post-shift mean along a
+    setpoints: "no_dip" (the default, below), "transition" (Ῡp from its pre-shift mean to
+    its post-shift mean along a
     smoothstep over [torque_phase_start_s, sync estimate]: a monotone, dip-free, overshoot-
     free transfer; other outputs at their measured post-shift means) or "constant" (every
     setpoint its measured pre-shift mean: the paper's constant setpoints; Ῡp then encodes
@@ -248,7 +249,7 @@ class ControlOptions:
     torque a straight ramp from fill end to its final measured value) or "measured".
     optimizer: "lbfgsb" or "linemin" (the paper's gradient + line minimization).
 
-    Defaults (issue 5 revision, reasons):
+    Why the defaults are what they are (measured, docs/control_results.md):
 
     * ``Q = (1, 0.3, 6, 0, 0)``: the speed-ratio progress weight doubled (3 → 6), so the
       model shift completes on time (J_final/J_initial 0.36 → 0.25 on a quick fit).

@@ -224,15 +224,17 @@ class ChannelMap:
             explicit[canon] = is_explicit
         return Mapped(out, sources, unmapped, assumed)
 
-    def missing_message(self, canon: str, available, source: str = "") -> str:
-        """Message for a required canonical channel that no source channel maps to."""
+    def missing_message(self, canon: str, available, source: str = "", used=()) -> str:
+        """Message for a required canonical channel that no source channel maps to
+        (``used``: file channels already mapped to another one, never suggested)."""
         where = f"{source}: " if source else ""
         avail = [str(a) for a in available]
-        hint = suggest(canon, avail)
+        free = [a for a in avail if a not in set(map(str, used))]
+        hint = suggest(canon, free)
         if not hint:
             for a in ALIASES:
                 if ALIASES[a] == canon:
-                    hint = suggest(a, avail)
+                    hint = suggest(a, free)
                     if hint:
                         break
         return (

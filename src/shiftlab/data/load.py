@@ -51,7 +51,8 @@ def read_mapped_table(path, channel_map: ChannelMap | None = None,
     m = cmap.apply({c: df[c].to_numpy() for c in df.columns}, side.get("units"), src)
     for c in REQUIRED_COLUMNS:
         if c not in m.channels:
-            raise DataError(cmap.missing_message(c, df.columns, src))
+            raise DataError(cmap.missing_message(c, df.columns, src,
+                                                 used=[v[0] for v in m.sources.values()]))
     for canon, x in m.channels.items():
         _validate.check_finite(m.sources[canon][0], x, src, csv)
     _validate.check_time(m.channels["time_s"], src, csv)

@@ -93,7 +93,8 @@ def read_mdf(path, channel_map: ChannelMap | dict | None = None, rate: float = 1
     m = cmap.apply(values, units, source=src)
     for c in REQUIRED_COLUMNS:
         if c != "time_s" and c not in m.channels:
-            raise DataError(cmap.missing_message(c, list(raw), src))
+            raise DataError(cmap.missing_message(c, list(raw), src,
+                                                 used=[v[0] for v in m.sources.values()]))
     timed = {}
     for canon, x in m.channels.items():
         if canon == "time_s":

@@ -264,13 +264,13 @@ def plausibility(exp: Experiment, csv: bool = False) -> list[str]:
             continue
         x = exp[c]
         r = int(np.argmin(x))
-        if x[r] < -NEGATIVE_PRESSURE_TOL_BAR:
+        top = float(np.max(x))
+        if x[r] < -NEGATIVE_PRESSURE_TOL_BAR and top <= 60.0:  # (else the unit is the cause)
             probs.append(
                 f"`{c}` is {x[r]:.4g} bar at {where(r, csv)}, negative beyond sensor noise; "
                 "clutch pressures are gauge pressures >= 0: fix the sensor offset or sign "
                 "(absolute pressure? subtract 1.013 bar)"
             )
-        top = float(np.max(x))
         if top > 60.0:
             guess = "Pa" if top > 1e4 else "kPa or psi"
             probs.append(

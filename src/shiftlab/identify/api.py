@@ -98,6 +98,23 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
     return res
 
 
+def _expand_patterns(paths) -> list[Path]:
+    """Paths, with glob patterns a shell left unexpanded (quoted ``"shifts/*.csv"``)
+    expanded (sorted; a pattern that matches nothing is named)."""
+    import re
+
+    from shiftlab.data.io import expand_paths
+    from shiftlab.data.load import SUFFIXES
+
+    out = []
+    for p in paths:
+        if re.search(r"[*?\[]", str(p)) and not Path(p).exists():
+            out += expand_paths(str(p), SUFFIXES)
+        else:
+            out.append(Path(p))
+    return out
+
+
 def identify_files(train, validate=(), out=None, options: IdentifyOptions | None = None,
                    callback=None, force: bool = False, checkpoint: bool = True,
                    resume=None, backend=None, channel_map=None,
@@ -117,8 +134,7 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
     from shiftlab.data.load import _as_map
 
     channel_map = _as_map(channel_map)  # a ChannelMap, a plain dict, or None
-    train = [Path(p) for p in train]
-    validate = [Path(p) for p in validate]
+    train, validate = _expand_patterns(train), _expand_patterns(validate)
     if not train:
         raise ConfigError("no training files; pass --train FILE...")
     for p in train + validate:

@@ -50,6 +50,10 @@ class ArrowJacobian:
     def T(self):
         return _Transposed(self)
 
+    def __array__(self, dtype=None, copy=None):  # np.asarray(J): the dense matrix
+        a = self.toarray()
+        return a if dtype is None else a.astype(dtype)
+
     def __matmul__(self, v):
         v = np.asarray(v, float)
         vt, vq = v[: self.p], v[self.p:].reshape(self.E, self.c)

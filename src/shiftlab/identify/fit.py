@@ -677,8 +677,9 @@ def _stability_info(problem, theta, warn: list) -> dict:
                                 f"{b['max_real_eig_1_s']:+.2f} 1/s" for b in bad)
                     + "): it may diverge on other shifts or inputs"
                     + ("" if problem.stability_mode == "all" else
-                       " (`stability = \"all\"` constrains it; see IdentificationProblem "
-                       "for when that helped on plant data)"))
+                       " (`[identify] stability = \"all\"` constrains it: on plant data "
+                       "that was needed for the combined model, and it validated worse for "
+                       "the converter alone; docs/identification_results.md)"))
     return info
 
 

@@ -51,8 +51,9 @@ def fig2(result, train_exp: Experiment, val_exp: Experiment, scales=None, train_
         a.set_title(f"{title}: {exp.name}", fontsize=9)
         a.legend(fontsize=7, ncol=2, loc="best")
     ax[-1].set_xlabel("time from shift command [s]")
-    fig.suptitle(f"Torque-converter model, {len(result.theta)} parameters, "
-                 f"{len(result.train)} training shifts")
+    fig.suptitle(f"Torque-converter model, {len(result.theta)} parameters, trained on "
+                 f"{len(result.train)} shifts (shown: {train_exp.name}); validated on "
+                 f"{val_exp.name}")
     return fig
 
 
@@ -82,7 +83,10 @@ def fig3(result, exp: Experiment, scales=None, index=0, split="train", states=No
         a.set_ylabel(f"{_LABEL[n]} [{unit}]")
         a.legend(fontsize=7, loc="best")
     ax[-1].set_xlabel("time from shift command [s]")
-    fig.suptitle(f"{result.model} model{result.structure_label()}, {len(result.free)} parameters, "
+    n_all, n_free = len(result.theta), len(result.free)
+    count = (f"{n_all} parameters" if n_free == n_all
+             else f"{n_all} parameters ({n_free} free)")
+    fig.suptitle(f"{result.model} model{result.structure_label()}, {count}, "
                  f"{split}: {exp.name}")
     return fig
 
@@ -95,9 +99,10 @@ def convergence(result):
     ax[0].semilogy(result.cost_history)
     ax[0].set_title("cost J")
     ax[1].semilogy(result.grad_norm_history)
-    ax[1].set_title("|dJ/dz|")
+    ax[1].set_title("gradient norm |dJ/dz| (z: θ/s_θ and the q0 entries, scaled)")
     for a in ax:
         a.set_xlabel("iteration")
+    fig.suptitle(f"{result.status}: {result.message}"[:110], fontsize=9)
     return fig
 
 
