@@ -46,15 +46,20 @@ def fig2(result, train_exp: Experiment, val_exp: Experiment, scales=None, train_
                    color=f"C{c}", label=f"{_LABEL[n]} measured")
             f = result.fit[split][exp.name][n]
             a.plot(tau[:m], _phys(n, states[:m, si], sc), "-", color=f"C{c}",
-                   label=f"model ({f:.1f} %)")
+                   label=f"model ({_fit_label(f)})")
         a.set_ylabel("speed [rpm]")
         a.set_title(f"{title}: {exp.name}", fontsize=9)
         a.legend(fontsize=7, ncol=2, loc="best")
     ax[-1].set_xlabel("time from shift command [s]")
     fig.suptitle(f"Torque-converter model, {len(result.theta)} parameters, trained on "
-                 f"{len(result.train)} shifts (shown: {train_exp.name}); validated on "
-                 f"{val_exp.name}")
+                 f"{len(result.train)} shifts\n(shown: {train_exp.name}; validated on "
+                 f"{val_exp.name})")
     return fig
+
+
+def _fit_label(f) -> str:
+    """A fit % for a legend: "diverged" where the simulation left the valid region."""
+    return f"{f:.1f} %" if f is not None and np.isfinite(f) else "diverged"
 
 
 def fig3(result, exp: Experiment, scales=None, index=0, split="train", states=None):
@@ -77,7 +82,7 @@ def fig3(result, exp: Experiment, scales=None, index=0, split="train", states=No
         a.plot(tau, _phys(n, exp.signal(n, sc), sc), ".", ms=2.5, color="C7",
                label="measured")
         f = result.fit.get(split, {}).get(exp.name, {}).get(n)
-        lab = "model" + (f" ({f:.1f} %)" if f is not None else "")
+        lab = "model" + (f" ({_fit_label(f)})" if f is not None else "")
         a.plot(tau[:k], _phys(n, st[:k, si], sc), "-", color="C3", label=lab)
         unit = "N·m" if "torque" in n else "rpm"
         a.set_ylabel(f"{_LABEL[n]} [{unit}]")
@@ -99,10 +104,13 @@ def convergence(result):
     ax[0].semilogy(result.cost_history)
     ax[0].set_title("cost J")
     ax[1].semilogy(result.grad_norm_history)
-    ax[1].set_title("gradient norm |dJ/dz| (z: θ/s_θ and the q0 entries, scaled)")
+    ax[1].set_title("gradient norm |dJ/dz| (z: scaled θ and q0)")
     for a in ax:
         a.set_xlabel("iteration")
-    fig.suptitle(f"{result.status}: {result.message}"[:110], fontsize=9)
+    import textwrap
+
+    fig.suptitle("\n".join(textwrap.wrap(f"{result.status}: {result.message}", 120)[:2]),
+                 fontsize=9)
     return fig
 
 
