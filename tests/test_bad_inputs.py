@@ -246,7 +246,8 @@ CASES = [
               "[data]\nchannel_map = { EngSpeed = \"engine_sped_rpm\" }\n",
               ("bad.toml", "[data]", "channel_map", "engine_sped_rpm", "engine_speed_rpm")),
     toml_case("config unknown unit", "[data]\nchannel_map = { EngSpeed = \"engine_speed_rpm\" }\n"
-              "units = { EngSpeed = \"furlongs\" }\n", ("bad.toml", "furlongs", "known units")),
+              "units = { EngSpeed = \"furlongs\" }\n",
+              ("bad.toml", "furlongs", "`units`", "known: rpm")),
     toml_case("config unknown optimizer", "[identify]\noptimizer = \"newton\"\n",
               ("bad.toml", "optimizer", "gauss-newton")),
     toml_case("unknown parameter (fixed)", "[identify]\nfixed = [\"theta99\"]\n",

@@ -99,6 +99,11 @@ def test_config_example_validates_and_bad_config_is_one_line(tmp_path):
     assert r.exit_code == 1
     assert "unknown key `optimiser`" in r.output and "did you mean `optimizer`" in r.output
     assert "Traceback" not in r.output
+    unit = tmp_path / "unit.toml"  # a bad unit is named as the `units` entry it is
+    unit.write_text('[data]\nunits = { TransInputShaftSpeed = "rads" }\n')
+    r = run("config", "--check", unit, ok=False)
+    assert '`units`: `TransInputShaftSpeed = "rads"` is not a unit' in r.output
+    assert "did you mean `rad/s`" in r.output and "channel_map" not in r.output
 
 
 @pytest.mark.slow

@@ -140,8 +140,15 @@ class DataOptions:
                               "need several samples each (100 Hz is the usual CAN rate)")
         if self.before_s < 0 or self.after_s <= 0:
             raise ConfigError("`before_s` must be >= 0 and `after_s` > 0 [s]")
+        from shiftlab.data import units as _units
         from shiftlab.errors import DataError
 
+        for k, u in self.units.items():  # named as the `units` entry it is
+            if not isinstance(u, str) or not _units.is_known(u):
+                raise ConfigError(
+                    f"`units`: `{k} = \"{u}\"` is not a unit shiftlab knows"
+                    f"{suggest(_units.normalize_unit(str(u)), _units.known_units())}; "
+                    "known: rpm, rad/s, 1/min, rev/s, N*m, lbf*ft, %, bar, kPa, Pa, psi, MPa")
         try:  # `config --check` must catch a misspelled target channel or unit too
             self.channel_map_object()
         except DataError as e:
