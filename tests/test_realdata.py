@@ -94,6 +94,20 @@ def test_mdf4_channel_map_and_file_units(tmp_path):
     assert back["turbine_speed_rpm"].max() > 1500.0
 
 
+def test_config_unit_over_the_files_is_named_when_it_fails(tmp_path):
+    """A map unit replaces the unit the MDF declares (the file's can be wrong), on record;
+    when the values then look implausible, the message says which unit was replaced."""
+    exp = synthetic_shift(fs=1000.0)
+    p = write_mdf(_vendor_signals(exp), tmp_path / "o.mf4")  # turbine speed in rad/s
+    cmap = ChannelMap({"TransInputShaftSpeed": ("turbine_speed_rpm", "rpm")})
+    with pytest.raises(DataError, match=r"the config's units replaced the file's "
+                                        r"\(`TransInputShaftSpeed` `rad/s` by `rpm`\)"):
+        read_mdf(p, cmap)
+    back = read_mdf(p, cmap, check_plausibility=False)
+    assert back.metadata["unit_overrides"] == {
+        "TransInputShaftSpeed": {"file": "rad/s", "config": "rpm"}}
+
+
 def test_mdf4_missing_unit_caught_by_plausibility(tmp_path):
     exp = synthetic_shift(fs=1000.0)
     sigs = _vendor_signals(exp)

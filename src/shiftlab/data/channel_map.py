@@ -92,6 +92,8 @@ class Mapped(NamedTuple):
     unmapped: list[str]
     #: canonical names whose unit was assumed (no unit given anywhere)
     assumed: list[str]
+    #: source name -> (the file's unit, the map's unit that replaced it)
+    overridden: dict[str, tuple[str, str]] = {}
 
 
 def _entry(src: str, v) -> tuple[str, str | None]:
@@ -180,6 +182,7 @@ class ChannelMap:
         sources: dict[str, tuple[str, str]] = {}
         explicit: dict[str, bool] = {}
         unmapped, assumed = [], []
+        overridden: dict[str, tuple[str, str]] = {}
         for name, values in channels.items():
             hit = self.resolve(name)
             if hit is None:
@@ -202,6 +205,9 @@ class ChannelMap:
             file_unit = units.get(name)
             if unit is None and file_unit not in (None, ""):
                 unit = file_unit
+            elif (file_unit not in (None, "") and _units.is_known(file_unit)
+                  and _units.normalize_unit(unit) != _units.normalize_unit(file_unit)):
+                overridden[name] = (str(file_unit), str(unit))  # the map wins, on record
             if unit is None:
                 unit = CANONICAL_COLUMNS[canon]
                 if _key(name) != _key(canon):
@@ -222,7 +228,7 @@ class ChannelMap:
             out[canon] = vals
             sources[canon] = (name, unit)
             explicit[canon] = is_explicit
-        return Mapped(out, sources, unmapped, assumed)
+        return Mapped(out, sources, unmapped, assumed, overridden)
 
     def missing_message(self, canon: str, available, source: str = "", used=()) -> str:
         """Message for a required canonical channel that no source channel maps to

@@ -119,9 +119,19 @@ def read_mdf(path, channel_map: ChannelMap | dict | None = None, rate: float = 1
     }
     if m.assumed:
         meta["assumed_units"] = {c: CANONICAL_COLUMNS[c] for c in m.assumed}
+    if m.overridden:  # the config's unit replaced the one the file declares
+        meta["unit_overrides"] = {k: {"file": f, "config": c}
+                                  for k, (f, c) in m.overridden.items()}
     exp = resample(timed, rate, name=path.stem, metadata=meta)
     if check_plausibility:
-        _validate.check_plausibility(exp, src)
+        try:
+            _validate.check_plausibility(exp, src)
+        except DataError as e:
+            if not m.overridden:
+                raise
+            said = ", ".join(f"`{k}` `{f}` by `{c}`" for k, (f, c) in m.overridden.items())
+            raise DataError(f"{e}; note: the config's units replaced the file's ({said}): "
+                            "drop those [data] units entries to use the file's") from None
     return exp
 
 
