@@ -79,15 +79,19 @@ def identify(
     opts = load_section(config, "identify", IdentifyOptions, overrides=over)
     out = resolve_out(out, resume)
     prepare_out(out, force, ("result.json",))
-    with Progress(TextColumn("[bold]identify[/] {task.description}"), BarColumn(),
-                  TextColumn("it {task.completed:.0f}/{task.total:.0f}  J={task.fields[J]}"),
-                  TimeElapsedColumn(), disable=json_out, transient=True) as prog:
-        task = prog.add_task(f"{opts.model} on {len(train)} shifts", total=opts.max_iter,
-                             J="-")
+    prog = Progress(TextColumn("[bold]identify[/] {task.description}"), BarColumn(),
+                    TextColumn("it {task.completed:.0f}/{task.total:.0f}  J={task.fields[J]}"),
+                    TimeElapsedColumn(), disable=json_out, transient=True)
+    task = prog.add_task(f"{opts.model} on {len(train)} shifts", total=opts.max_iter, J="-")
+    shown = []  # the bar appears with the first iteration: an input error stays one line
 
-        def cb(it, J, g):
-            prog.update(task, completed=it, J=f"{J:.4g}")
+    def cb(it, J, g):
+        if not shown:
+            prog.start()
+            shown.append(True)
+        prog.update(task, completed=it, J=f"{J:.4g}")
 
+    try:
         import warnings
 
         with warnings.catch_warnings():  # the summary prints the warnings itself
@@ -101,6 +105,9 @@ def identify(
                 res = identify_files(train, validate, out, opts, callback=cb, force=True,
                                      resume=resume, backend=backend, channel_map=cmap,
                                      check_plausibility=data.check_plausibility)
+    finally:
+        if shown:
+            prog.stop()
     payload = res.to_dict()
     emit(payload, json_out, lambda: _print_summary(res, out))
 
