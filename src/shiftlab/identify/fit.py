@@ -242,24 +242,32 @@ class Variables:
         p = self.problem
         return (self._sw * _weigh(states[..., p.meas_idx] - p.y, self._Lq)).reshape(-1)
 
-    def _residuals(self, z):
-        if self.arrow:
-            return self._arrow_residuals(z)
+    def _weighted_sensitivities(self, z):
+        """(θ, q0, states, valid, T, Q) at z: the data rows' Jacobian, weighted as the rows
+        are, per shift - T (E, K·m, free θ) in z's θ scale, Q (E, K·m, n) in its q0 scale
+        (every state; the free ones are picked by the caller)."""
         p = self.problem
         th, q0 = self.unpack(z)
         states, valid, jt, jq = sensitivities(p, th, q0)
         if self.follows:
             jt = p.chain_q0(jt, jq, self.followed(th)[1])
-        r = self._data_rows(states)
-        sw, Lq = self._sw, self._Lq
         E, K, m = p.y.shape
-        n = p.model.n_states
-        jtL = _weigh(jt[..., self.fi], Lq, axis=-2)
-        Jt = (sw[..., None] * jtL * self.s_theta[self.fi]).reshape(-1, self.fi.size)
-        Jq = np.zeros((E * K * m, E * n))
-        jqs = sw[..., None] * _weigh(jq, Lq, axis=-2) * Q0_SCALE  # (E,K,m,n)
+        sw, Lq = self._sw, self._Lq
+        T = (sw[..., None] * _weigh(jt[..., self.fi], Lq, axis=-2)
+             * self.s_theta[self.fi]).reshape(E, K * m, self.fi.size)
+        Q = (sw[..., None] * _weigh(jq, Lq, axis=-2) * Q0_SCALE).reshape(E, K * m, -1)
+        return th, q0, states, valid, T, Q
+
+    def _residuals(self, z):
+        if self.arrow:
+            return self._arrow_residuals(z)
+        th, q0, states, valid, T, jqs = self._weighted_sensitivities(z)
+        r = self._data_rows(states)
+        E, R, n = jqs.shape
+        Jt = T.reshape(-1, self.fi.size)
+        Jq = np.zeros((E * R, E * n))
         for e in range(E):
-            Jq[e * K * m:(e + 1) * K * m, e * n:(e + 1) * n] = jqs[e].reshape(K * m, n)
+            Jq[e * R:(e + 1) * R, e * n:(e + 1) * n] = jqs[e]
         Jr = np.hstack([Jt, Jq[:, self.qmask.reshape(-1)]])
         rows_r, rows_J = self._prior_rows(th, q0, Jr.shape[1])
         return (np.concatenate([r, *rows_r]), np.vstack([Jr, *rows_J]), bool(np.all(valid)),
@@ -271,16 +279,11 @@ class Variables:
         from shiftlab.identify.arrow import ArrowJacobian, RowGroup
 
         p = self.problem
-        th, q0 = self.unpack(z)
-        states, valid, jt, jq = sensitivities(p, th, q0)
-        if self.follows:
-            jt = p.chain_q0(jt, jq, self.followed(th)[1])
-        E, K, m = p.y.shape
-        nt, R, cols = self.fi.size, K * m, self._qcols
+        th, q0, states, valid, T, jqs = self._weighted_sensitivities(z)
+        E, R, _ = jqs.shape
+        nt, cols = self.fi.size, self._qcols
         c = cols.shape[1]
-        sw, Lq, st = self._sw, self._Lq, self.s_theta[self.fi]
-        T = (sw[..., None] * _weigh(jt[..., self.fi], Lq, axis=-2) * st).reshape(E, R, nt)
-        jqs = (sw[..., None] * _weigh(jq, Lq, axis=-2) * Q0_SCALE).reshape(E, R, -1)
+        st = self.s_theta[self.fi]
         Q = np.take_along_axis(jqs, cols[:, None, :], axis=2)
         groups = [RowGroup(np.arange(E * R).reshape(E, R), T, Q)]
         rows_r = self._prior_rows(th, q0)[0]  # values: [gain, stability, R̄, R0 rows]
@@ -302,18 +305,12 @@ class Variables:
             Qg[np.arange(E)[:, None], np.arange(ng)[None, :], loc] = \
                 np.sqrt(self._gc) / g * Q0_SCALE
             groups.append(RowGroup(rows(ng), None, Qg))
-        shared_r, shared_G = [], []
-        k = 1
+        shared_G = []  # rows of θ alone, in _prior_rows' order: stability, θ̄
         if self.stability is not None:
-            rs, Js = self.stability.residuals(th)
-            shared_G.append(Js[:, self.fi] * st)
-            shared_r.append(rs.size)
-            k += 1
+            shared_G.append(self.stability.residuals(th)[1][:, self.fi] * st)
         if self._Lbar is not None:
             shared_G.append(self._Lbar.T[:, self.fi] * st)
-            shared_r.append(rows_r[k].size)
-            k += 1
-        n_shared = int(sum(shared_r))
+        n_shared = sum(g.shape[0] for g in shared_G)
         shared_rows = at + np.arange(n_shared)
         at += n_shared
         if self._L0 is not None:  # R0: each shift's measured q0 against its first samples
