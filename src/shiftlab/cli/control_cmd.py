@@ -98,11 +98,7 @@ def evaluate(
 
     if shifts < 1:
         raise ConfigError(f"--shifts must be >= 1, got {shifts}")
-    if Path(control).is_dir() and (Path(control) / "control.json").is_file():
-        control = Path(control) / "control.json"  # the optimize --out folder
-    if not Path(control).is_file():
-        raise DataError(f"{control}: control result not found; pass --control DIR/control.json")
-    res = ControlResult.load(control)
+    res = ControlResult.load(control)  # a control.json or the optimize --out folder
     out = prepare_out(out, force, ("evaluation.json", "plant_comparison.png"))
     ev = evaluate_result(res, n_shifts=shifts, seed=seed, keep_trajectories=True)
     trajs = {k: ev[k].pop("trajectories") for k in ("baseline", "optimized")}

@@ -69,10 +69,9 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
         stale = [f.name for f in (out / n for n in EXPORTS) if f.is_file()]
         for name in stale:
             (out / name).unlink()
-        why = res.message[res.message.find("the model trajectory"):] \
-            if "the model trajectory" in res.message else res.message
         raise SimulationError(
-            f"{out / 'control.json'}: optimization ended with status {res.status} ({why}); "
+            f"{out / 'control.json'}: optimization ended with status {res.status} "
+            f"({res.invalid_reason()}); "
             "control.json is kept for diagnosis, no calibration was written"
             + (f" (removed the earlier run's {', '.join(stale)})" if stale else "")
             + "; try fewer iterations ([control] max_iter), a fit with [identify] "

@@ -185,11 +185,18 @@ class ControlResult:
     #: ``model_options`` above are the first one's
     fits: list = field(default_factory=list)
     #: the calibration the profile keeps where it replaces nothing - the on-coming fill
-    #: and the off-going pressure (:meth:`shiftlab.plant.Commands.to_dict`, pressures
-    #: only): the shift's logged commands; {} = the plant's nominal calibration
+    #: and the off-going pressure - and ``evaluate`` replays as its baseline
+    #: (:meth:`shiftlab.plant.Commands.to_dict`): the shift's logged commands; {} = the
+    #: plant's nominal calibration
     baseline_commands: dict = field(default_factory=dict)
     #: where ``baseline_commands`` came from ("" = the plant's nominal calibration)
     baseline_source: str = ""
+
+    def invalid_reason(self) -> str:
+        """Why the model trajectory is invalid, from ``message`` (its own clause, without
+        the optimizer's outcome before it)."""
+        m = self.message
+        return m[m.find("the model trajectory"):] if "the model trajectory" in m else m
 
     def to_dict(self) -> dict:
         d = {
@@ -258,11 +265,11 @@ class ControlResult:
     def load(cls, path) -> ControlResult:
         """A control.json, or the folder ``optimize`` wrote it into."""
         path = Path(path)
-        if path.is_dir():
-            if not (path / "control.json").is_file():
-                raise DataError(f"{path}: a folder without control.json; pass the "
-                                "control.json that `shiftlab optimize` wrote")
+        if path.is_dir() and (path / "control.json").is_file():
             path = path / "control.json"
+        if not path.is_file():
+            raise DataError(f"{path}: control result not found; pass --control "
+                            "DIR/control.json (the folder `shiftlab optimize` wrote)")
         try:
             d = json.loads(path.read_text())
         except json.JSONDecodeError as e:

@@ -125,9 +125,7 @@ def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
         thr = m.throttle_pct if throttle_pct is None else throttle_pct
         return commands(FeedforwardParams.from_dict(ff), thr, params)
     if result.status == "invalid_model_trajectory":
-        m = result.message
-        raise DataError("to_commands: " + (m[m.find("the model trajectory"):]
-                                           if "the model trajectory" in m else m))
+        raise DataError(f"to_commands: {result.invalid_reason()}")
     base = baseline or baseline_commands(result)
     p = result.profiles
     t = np.asarray(result.time, float)
