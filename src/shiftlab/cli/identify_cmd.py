@@ -49,15 +49,15 @@ def identify(
     json_out: bool = typer.Option(False, "--json", help="print the result JSON on stdout"),
 ):
     """Identify MODEL's parameters from TRAIN shifts; report fit on VALIDATE shifts."""
+    import dataclasses
 
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from shiftlab.cli.common import prepare_out
-    from shiftlab.config import DataOptions, load_section, read_toml
+    from shiftlab.config import DataOptions, load_section
     from shiftlab.identify.api import identify_files
     from shiftlab.identify.options import IdentifyOptions
 
-    file_opts = (read_toml(config).get("identify") or {}) if config is not None else {}
     data = load_section(config, "data", DataOptions)
     cmap = data.channel_map_object()  # names, units
     over = {"model": model}
@@ -73,10 +73,10 @@ def identify(
         over["offgoing"] = offgoing
     if nuisance_fit is not None:
         over["nuisance_fit"] = nuisance_fit
-    if profile and not (isinstance(file_opts, dict) and file_opts.get("profile_ci")):
-        over["profile_ci"] = True  # a config's name list stays as it is
     # the flags over the file, checked together (`offgoing` in the file with --model)
     opts = load_section(config, "identify", IdentifyOptions, overrides=over)
+    if profile and not opts.profile_ci:  # a config's name list stays as it is
+        opts = dataclasses.replace(opts, profile_ci=True)
     out = resolve_out(out, resume)
     prepare_out(out, force, ("result.json",))
     prog = Progress(TextColumn("[bold]identify[/] {task.description}"), BarColumn(),
