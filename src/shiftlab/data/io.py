@@ -43,30 +43,30 @@ def sidecar_path(path) -> Path:
     return p.with_name(p.name + ".json")
 
 
-def csv_dialect(path) -> dict:
-    """``sep`` and ``decimal`` of a CSV file from its first two lines: comma-separated
-    with decimal points, or - as a spreadsheet set to a decimal-comma locale writes it -
-    semicolon-separated (tab-separated likewise) with decimal commas where the numbers
-    have them."""
+def csv_header(path) -> tuple[dict, list[str]]:
+    """(``sep``/``decimal`` for pandas, the column names) of a CSV file from its first two
+    lines: comma-separated with decimal points, or - as a spreadsheet set to a
+    decimal-comma locale writes it - semicolon-separated (tab-separated likewise) with
+    decimal commas where the numbers have them."""
+    import csv
     import re
 
-    with open(path, encoding="utf-8", errors="replace") as f:
+    with open(path, newline="", encoding="utf-8", errors="replace") as f:
         header, first = f.readline(), f.readline()
+    dialect = {"sep": ",", "decimal": "."}
     for sep in (";", "\t"):
         if sep in header and "," not in header:
-            return {"sep": sep, "decimal": "," if re.search(r"\d,\d", first) else "."}
-    return {"sep": ",", "decimal": "."}
+            dialect = {"sep": sep, "decimal": "," if re.search(r"\d,\d", first) else "."}
+            break
+    names = next(csv.reader([header], delimiter=dialect["sep"]), [])
+    return dialect, [c.strip() for c in names]
 
 
-def _refuse_duplicate_columns(path: Path, sep: str = ",") -> None:
+def _refuse_duplicate_columns(path: Path, names) -> None:
     """A CSV header naming one column twice (pandas would rename the second ``name.1``
     and the first would be used silently)."""
-    import csv
-
-    with open(path, newline="", encoding="utf-8", errors="replace") as f:
-        header = next(csv.reader(f, delimiter=sep), [])
     seen = set()
-    for k, name in enumerate(c.strip() for c in header):
+    for k, name in enumerate(names):
         if name in seen:
             raise DataError(f"{path}: the header names column `{name}` twice (column "
                             f"{k + 1}); rename or drop one of them")
@@ -188,8 +188,8 @@ def read_table(path) -> tuple[pd.DataFrame, bool]:
         raise DataError(f"{path}: no such file")
     fmt = _format_of(path, None)
     if fmt == "csv":
-        dialect = csv_dialect(path)
-        _refuse_duplicate_columns(path, dialect["sep"])  # the header, before the parse
+        dialect, names = csv_header(path)
+        _refuse_duplicate_columns(path, names)  # the header alone, before the parse
         try:
             df = pd.read_csv(path, skipinitialspace=True, **dialect, **_ROUND_TRIP)
         except pd.errors.EmptyDataError:

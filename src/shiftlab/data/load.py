@@ -11,13 +11,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import pandas as pd
-
 from shiftlab.data import validate as _validate
 from shiftlab.data.channel_map import ChannelMap
 from shiftlab.data.experiment import CANONICAL_COLUMNS, REQUIRED_COLUMNS, Experiment
 from shiftlab.data.io import (
-    csv_dialect,
+    csv_header,
     expand_paths,
     read_experiment,
     read_sidecar,
@@ -75,7 +73,7 @@ def _is_canonical(path: Path) -> bool:
     """Whether the table's header holds every required canonical column (cheap)."""
     try:
         if path.suffix.lower() == ".csv":
-            cols = pd.read_csv(path, nrows=0, sep=csv_dialect(path)["sep"]).columns
+            cols = csv_header(path)[1]
         else:
             import pyarrow.parquet as pq
 

@@ -100,19 +100,13 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
 
 def _expand_patterns(paths) -> list[Path]:
     """Paths, with glob patterns a shell left unexpanded (quoted ``"shifts/*.csv"``)
-    expanded (sorted; a pattern that matches nothing is named)."""
-    import re
-
+    expanded by :func:`shiftlab.data.io.expand_paths` (sorted; a pattern that matches
+    nothing is named); a folder stays itself (refused by the caller with a hint)."""
     from shiftlab.data.io import expand_paths
     from shiftlab.data.load import SUFFIXES
 
-    out = []
-    for p in paths:
-        if re.search(r"[*?\[]", str(p)) and not Path(p).exists():
-            out += expand_paths(str(p), SUFFIXES)
-        else:
-            out.append(Path(p))
-    return out
+    return [q for p in paths
+            for q in ([Path(p)] if Path(p).is_dir() else expand_paths(str(p), SUFFIXES))]
 
 
 def identify_files(train, validate=(), out=None, options: IdentifyOptions | None = None,
