@@ -25,6 +25,7 @@ def demo(
     from rich.table import Table
 
     from shiftlab.config import load_config
+    from shiftlab.identify.metrics import fit_text
     from shiftlab.pipeline import run_demo
 
     cfg = load_config(config)
@@ -61,8 +62,7 @@ def demo(
         for key, label in (("torque_converter", "TorqueConverter"), ("combined", "Combined")):
             val = summary[key]["fit"].get("validate", {})
             for shift, ch in val.items():
-                fits = ", ".join(f"{c} {v:.1f} %" if v is not None else f"{c} diverged"
-                                 for c, v in ch.items())
+                fits = ", ".join(f"{c} {fit_text(v)}" for c, v in ch.items())
                 why = (" (fitted to one shift, as the paper's Fig. 3; like the paper's, it does "
                        "not generalize: docs/identification_results.md)"
                        if key == "combined" else "")

@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 
 from shiftlab.errors import ConfigError
-from shiftlab.identify.metrics import channel_metrics
+from shiftlab.identify.metrics import channel_metrics, fit_text
 from shiftlab.identify.optimizers import (
     GaussNewton,
     OptimizeResult,
@@ -685,12 +685,6 @@ def _stability_info(problem, theta, warn: list) -> dict:
 TRAIN_VALIDATED_GAP = 10.0
 
 
-def _pct(v) -> str:
-    """An NRMSE fit % for a message: "diverged" where the simulation left the valid
-    region (the metric is -inf or NaN there)."""
-    return f"{v:.1f} %" if np.isfinite(v) else "diverged"
-
-
 def _warn_train_validated(metrics, problem, warn) -> None:
     """Warn when the fit leans on per-shift estimates that a new shift will not get."""
     def med(split, c):
@@ -708,7 +702,7 @@ def _warn_train_validated(metrics, problem, warn) -> None:
     warn.append(
         "the training shifts, validated as held-out ones (first-sample start"
         + (", gain calibrated on the pre-command window" if problem.nuisance else "")
-        + "), fit " + ", ".join(f"{c} {_pct(v)} (median) against {_pct(t)}"
+        + "), fit " + ", ".join(f"{c} {fit_text(v)} (median) against {fit_text(t)}"
                                 for c, t, v in worse)
         + f" with their estimated {what}: the fit leans on per-shift estimates a new shift "
         "will not get (result.json fit.train_validated); try " + " and ".join(tips))

@@ -18,6 +18,12 @@ def nrmse_fit(y, yhat) -> float:
     return float(100.0 * (1.0 - np.linalg.norm(y - yhat) / den))
 
 
+def fit_text(v) -> str:
+    """An NRMSE fit % for people: "82.5 %", or "diverged" where the simulation left the
+    valid region (the metric is -inf or NaN there, None in JSON)."""
+    return f"{v:.1f} %" if v is not None and np.isfinite(v) else "diverged"
+
+
 def rmse_physical(y, yhat, channel: str, scales: Scales) -> float:
     """RMSE of normalized signals converted to the channel's physical unit."""
     d = np.asarray(y, float) - np.asarray(yhat, float)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from shiftlab.data import Experiment
+from shiftlab.identify.metrics import fit_text
 
 _LABEL = {"engine_speed": "engine speed", "turbine_speed": "turbine speed",
           "propshaft_speed": "propshaft speed", "propshaft_torque": "propshaft torque",
@@ -46,7 +47,7 @@ def fig2(result, train_exp: Experiment, val_exp: Experiment, scales=None, train_
                    color=f"C{c}", label=f"{_LABEL[n]} measured")
             f = result.fit[split][exp.name][n]
             a.plot(tau[:m], _phys(n, states[:m, si], sc), "-", color=f"C{c}",
-                   label=f"model ({_fit_label(f)})")
+                   label=f"model ({fit_text(f)})")
         a.set_ylabel("speed [rpm]")
         a.set_title(f"{title}: {exp.name}", fontsize=9)
         a.legend(fontsize=7, ncol=2, loc="best")
@@ -55,11 +56,6 @@ def fig2(result, train_exp: Experiment, val_exp: Experiment, scales=None, train_
                  f"{len(result.train)} shifts\n(shown: {train_exp.name}; validated on "
                  f"{val_exp.name})")
     return fig
-
-
-def _fit_label(f) -> str:
-    """A fit % for a legend: "diverged" where the simulation left the valid region."""
-    return f"{f:.1f} %" if f is not None and np.isfinite(f) else "diverged"
 
 
 def fig3(result, exp: Experiment, scales=None, index=0, split="train", states=None):
@@ -82,7 +78,7 @@ def fig3(result, exp: Experiment, scales=None, index=0, split="train", states=No
         a.plot(tau, _phys(n, exp.signal(n, sc), sc), ".", ms=2.5, color="C7",
                label="measured")
         f = result.fit.get(split, {}).get(exp.name, {}).get(n)
-        lab = "model" + (f" ({_fit_label(f)})" if f is not None else "")
+        lab = "model" + (f" ({fit_text(f)})" if f is not None else "")
         a.plot(tau[:k], _phys(n, st[:k, si], sc), "-", color="C3", label=lab)
         unit = "N·m" if "torque" in n else "rpm"
         a.set_ylabel(f"{_LABEL[n]} [{unit}]")
