@@ -37,12 +37,13 @@ class RowGroup:
 class ArrowJacobian:
     """J with per-shift row groups and shared rows; columns [θ (p), shift 0's c, …].
 
-    groups: :class:`RowGroup` list; shared_rows (R_s,) and G (R_s, p): rows of θ alone;
-    n_rows: the residual vector's length.
+    groups: :class:`RowGroup` list; shared_rows (R_s,) and G (R_s, p): rows of θ alone
+    (R_s may be 0); n_rows: the residual vector's length.
     """
 
     def __init__(self, groups, shared_rows, G, n_rows: int, p: int, E: int, c: int):
-        self.groups, self.shared_rows, self.G = list(groups), shared_rows, G
+        self.groups, self.shared_rows = list(groups), np.asarray(shared_rows, int)
+        self.G = np.asarray(G, float).reshape(-1, int(p))
         self.p, self.E, self.c = int(p), int(E), int(c)
         self.shape = (int(n_rows), self.p + self.E * self.c)
 
@@ -65,8 +66,7 @@ class ArrowJacobian:
             if g.Q is not None:
                 y += np.matmul(g.Q, vq[..., None])[..., 0]
             out[g.rows] = y
-        if self.G is not None and self.G.size:
-            out[self.shared_rows] = self.G @ vt
+        out[self.shared_rows] = self.G @ vt
         return out
 
     def rmatvec(self, r):
@@ -80,8 +80,7 @@ class ArrowJacobian:
                 gt += g.T.reshape(-1, self.p).T @ re.reshape(-1)
             if g.Q is not None:
                 gq += np.matmul(re[:, None, :], g.Q)[:, 0]
-        if self.G is not None and self.G.size:
-            gt += self.G.T @ r[self.shared_rows]
+        gt += self.G.T @ r[self.shared_rows]
         return np.concatenate([gt, gq.reshape(-1)])
 
     def normal(self) -> ArrowNormal:
@@ -99,8 +98,7 @@ class ArrowJacobian:
                 Hqq += Qt @ g.Q
                 if g.T is not None:
                     Htq += np.swapaxes(g.T, 1, 2) @ g.Q
-        if self.G is not None and self.G.size:
-            Htt += self.G.T @ self.G
+        Htt += self.G.T @ self.G
         return ArrowNormal(Htt, Htq, Hqq)
 
     def toarray(self) -> np.ndarray:
@@ -113,8 +111,7 @@ class ArrowJacobian:
                     out[g.rows[e], : self.p] = g.T[e]
                 if g.Q is not None:
                     out[np.ix_(g.rows[e], cols[e])] = g.Q[e]
-        if self.G is not None and self.G.size:
-            out[self.shared_rows, : self.p] = self.G
+        out[self.shared_rows, : self.p] = self.G
         return out
 
 
