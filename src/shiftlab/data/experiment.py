@@ -242,9 +242,9 @@ class Experiment:
         )
 
 
-def common_start(names, starts, dt: float) -> tuple[float, list[int]]:
-    """The shared start [s] of shifts on the time-since-command axis, and per shift the
-    leading samples it drops to reach it.
+def common_start(names, starts, dt: float) -> list[int]:
+    """Per shift the leading samples it drops to reach the shifts' shared start on the
+    time-since-command axis.
 
     names, starts [s]: each shift's name and first time since its command; dt [s]: the
     common sample interval.  The latest start is the shared one; a shift that starts more
@@ -263,4 +263,4 @@ def common_start(names, starts, dt: float) -> tuple[float, list[int]]:
                 "the shifts are fitted on one time axis (time since the command: `time_s` "
                 "minus the sidecar's command_time_s, else `time_s`), so give them the same "
                 "window around their command (`shiftlab import --before`), or trim the files")
-    return start, first
+    return first

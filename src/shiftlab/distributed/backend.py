@@ -292,7 +292,7 @@ def build_cost(executor, model, sources, *, measured=None, scales=None, t=None, 
     names = [n for inf in infos for n in inf["names"]]
     if t is None:  # files or Experiments: one axis of time since each shift's command
         dt = float(np.median(np.diff(infos[0]["t0"])))
-        _, first = common_start(names, [s for inf in infos for s in inf["starts"]], dt)
+        first = common_start(names, [s for inf in infos for s in inf["starts"]], dt)
         if any(first):  # a shift a sample early: its shard drops that sample
             changed = [i for i, (a, b) in enumerate(blocks) if any(first[a:b])]
             specs = [dataclasses.replace(s, skip=tuple(first[a:b]))

@@ -377,7 +377,7 @@ class IdentificationProblem:
         exps = self.experiments
         taus = [e.time_from_command for e in exps]
         dt = float(np.median(np.diff(taus[0])))
-        _, self.first = common_start([e.name for e in exps], [te[0] for te in taus], dt)
+        self.first = common_start([e.name for e in exps], [te[0] for te in taus], dt)
         sizes = [te.size - n for te, n in zip(taus, self.first, strict=True)]
         K = min(sizes)
         short = exps[sizes.index(K)]
