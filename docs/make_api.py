@@ -35,9 +35,9 @@ def render() -> str:
     for modname in MODULES:
         try:
             mod = importlib.import_module(modname)
-        except ImportError as e:  # pragma: no cover
-            out += [f"## `{modname}`", "", f"(not importable: {e})", ""]
-            continue
+        except ImportError as e:  # a reference with holes must not be written over a whole one
+            raise SystemExit(f"make_api: {modname} is not importable ({e}); run it in the "
+                             "project's environment (pip install -e .)") from None
         out += [f"## `{modname}`", "", _doc(mod).split("\n\n")[0], ""]
         names = getattr(mod, "__all__", None) or [
             n for n, o in vars(mod).items() if not n.startswith("_")
