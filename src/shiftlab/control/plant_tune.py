@@ -235,7 +235,10 @@ def plant_metrics(ff_or_cmds, params_list, sim_kw=None):
 #: baseline, 300 with the final request mapping, 220 with the flare term (training cost
 #: 2.03 -> 0.858; training flare 34 -> 0.06 rpm).  Tuned before the 2026-12-16 pre-roll
 #: fix (the optimized runs' pre-roll then had the request's first sample); since, the
-#: same parameters cost 0.870 (flare 1.7 rpm) and ``tune`` starts from them; not re-tuned.
+#: same parameters cost 0.870 (flare 1.7 rpm) and ``tune`` starts from them.  A re-tune
+#: from them (500 more evaluations, 2026-12-17) reached 0.847, all of it from the flare
+#: term, and was worse on the held-out variations (seeds 99 / 123, 20 each: dip -78.2 ->
+#: -77.1 / -81.7 -> -80.4 %, peak jerk -50.8 -> -46.8 / -48.0 -> -43.4 %), so not adopted.
 #: Reads as: fill-in boost +93 % of the driver-map torque (capped at full load) at
 #: 0.20-0.27 s, a shorter overlap (torque phase 0.151-0.239 s) to 6.9 bar, inertia phase
 #: at 5.8 bar with 34 % reduction ending at 0.42 s, a long (0.29 s) lock ramp from 0.41 s
