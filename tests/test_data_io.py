@@ -388,6 +388,26 @@ def test_mixed_rate_resampling_antialias():
     assert out["gear"][np.searchsorted(g, 0.7)] == 2.0
 
 
+def test_commands_resampled_without_ringing():
+    """A pressure command's steps come through a 200 -> 100 Hz resampling as steps: no
+    filter overshoot (it read 1.36 bar before a 0 -> 4.5 bar fill step, 15.7 bar on a
+    15 bar line), and a threshold crossing at the logged time; measurements are still
+    anti-aliased."""
+    t = np.arange(0, 401) / 200.0
+    cmd = np.where(t < 1.005, 0.0, np.where(t < 1.1, 4.5, 1.2))
+    off = np.where(t < 1.2, 15.0, 6.0)
+    tone = np.cos(2 * np.pi * 90.0 * t)  # would alias at 100 Hz
+    out = resample({"oncoming_pressure_cmd_bar": (t, cmd), "offgoing_pressure_cmd_bar": (t, off),
+                    "engine_speed_rpm": (t, tone)}, rate=100.0)
+    g = out.time
+    on, of = out["oncoming_pressure_cmd_bar"], out["offgoing_pressure_cmd_bar"]
+    assert on.min() >= 0.0 and on.max() <= 4.5 and of.min() >= 6.0 and of.max() <= 15.0
+    np.testing.assert_array_equal(on[g < 1.0], 0.0)
+    assert g[np.argmax(on > 1.0)] == pytest.approx(1.01)  # the first grid time after 1.005
+    np.testing.assert_allclose(on, np.interp(g, t, cmd))
+    assert np.max(np.abs(out["engine_speed_rpm"][10:-10])) < 0.05  # filtered, not aliased
+
+
 def test_resample_experiment_keeps_metadata(shift):
     out = resample(shift, rate=50.0)
     assert out.is_uniform() and out.dt == pytest.approx(0.02)

@@ -6,7 +6,10 @@ with a zero-phase Butterworth filter (order 4, ``scipy.signal.sosfiltfilt``) at
 0.8 x the target Nyquist frequency (40 Hz for 100 Hz) to prevent aliasing, then linearly
 interpolated; an unevenly sampled fast channel is first put on a uniform grid at its
 median rate.  Step channels (``gear`` by default) take the previous value (zero-order
-hold), never an interpolated one.
+hold), never an interpolated one.  Command channels (the clutch-pressure commands and the
+engine-torque request by default) are interpolated linearly without the filter: a
+command is a set value, wanted at each grid time, and a filter rings at its steps (a
+0 -> 4.5 bar fill step read 1.36 bar before the step and 15.7 bar on a 15 bar line).
 """
 
 from __future__ import annotations
@@ -20,6 +23,9 @@ from shiftlab.errors import DataError
 
 #: channels resampled by previous value
 STEP_CHANNELS = frozenset({"gear"})
+#: channels interpolated linearly, never low-pass filtered (set values, not measurements)
+COMMAND_CHANNELS = frozenset({"offgoing_pressure_cmd_bar", "oncoming_pressure_cmd_bar",
+                              "engine_torque_request_Nm"})
 #: anti-alias cut-off as a fraction of the target Nyquist frequency
 ANTIALIAS_FRACTION = 0.8
 ANTIALIAS_ORDER = 4
@@ -88,11 +94,14 @@ def _check(name: str, t, x) -> tuple[np.ndarray, np.ndarray]:
 
 def resample(exp_or_channels, rate: float = 100.0, *, t_start: float | None = None,
              t_end: float | None = None, step_channels=STEP_CHANNELS,
-             antialias: bool = True, name: str | None = None,
+             command_channels=COMMAND_CHANNELS, antialias: bool = True,
+             name: str | None = None,
              metadata: dict | None = None) -> Experiment:
     """Resample an Experiment, or ``{channel: (time [s], values)}``, onto ``rate`` [Hz].
 
     The grid covers the span common to all channels (narrowed by ``t_start``/``t_end``).
+    ``step_channels`` take the previous value; ``command_channels`` are interpolated
+    without the anti-alias filter.
     Returns a new Experiment; ``metadata["resample_rate_Hz"]`` records the rate.
     """
     rate = float(rate)
@@ -125,7 +134,8 @@ def resample(exp_or_channels, rate: float = 100.0, *, t_start: float | None = No
         hi = min(hi, float(t_end))
     grid = uniform_grid(lo, hi, rate)
     out = {
-        k: resample_channel(t, x, grid, rate, step=k in step_channels, antialias=antialias)
+        k: resample_channel(t, x, grid, rate, step=k in step_channels,
+                            antialias=antialias and k not in command_channels)
         for k, (t, x) in chans.items() if k != "_"
     }
     meta.update(metadata or {})
@@ -133,4 +143,4 @@ def resample(exp_or_channels, rate: float = 100.0, *, t_start: float | None = No
     return Experiment(grid, out, meta, nm)
 
 
-__all__ = ["lowpass", "resample", "resample_channel", "uniform_grid"]
+__all__ = ["COMMAND_CHANNELS", "STEP_CHANNELS", "lowpass", "resample", "resample_channel", "uniform_grid"]
