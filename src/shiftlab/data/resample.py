@@ -143,4 +143,5 @@ def resample(exp_or_channels, rate: float = 100.0, *, t_start: float | None = No
     return Experiment(grid, out, meta, nm)
 
 
-__all__ = ["COMMAND_CHANNELS", "STEP_CHANNELS", "lowpass", "resample", "resample_channel", "uniform_grid"]
+__all__ = ["COMMAND_CHANNELS", "STEP_CHANNELS", "lowpass", "resample", "resample_channel",
+           "uniform_grid"]
