@@ -458,3 +458,63 @@ def test_loader_round_trip_random(tmp_path, data, n, suffix):
     back = read_experiment(p, check_plausibility=False)
     _assert_same(e, back)
     assert back.metadata["x"] == e.metadata["x"]
+
+
+# --- a shift file that gives no command time -------------------------------------------
+def _table_without_command_time(tmp_path, exp, name="log.csv", clock_offset_s=0.5):
+    """exp's channels as a plain table (no sidecar), its clock moved by clock_offset_s."""
+    df = pd.DataFrame({"time_s": exp.time + clock_offset_s, **exp.channels})
+    p = tmp_path / name
+    df.to_csv(p, index=False)
+    return p
+
+
+@pytest.mark.parametrize("commands", [True, False])
+def test_command_located_when_the_file_gives_none(tmp_path, commands):
+    """A per-shift log whose clock starts at 0 (here: command at 0.5 s) and that has no
+    sidecar got its command at t = 0 silently (no pre-command window); it is now placed at
+    the fill start, from the pressure command or else the measured pressure, and said."""
+    from shiftlab.data import load_shift_file
+
+    exp = synthetic_shift(commands=commands, seed=1)
+    p = _table_without_command_time(tmp_path, exp)
+    with pytest.warns(UserWarning, match=r"log\.csv: no `command_time_s`.*placed at t = 0\.4"):
+        got = load_shift_file(p)
+    # the command's step lies between two samples; the measured pressure here is an ideal
+    # step, which the rise rule's 10 Hz smoothing moves 40 ms early (on plant shifts,
+    # whose pressure lags the command, it lands 18-22 ms late)
+    assert got.command_time == pytest.approx(0.5, abs=0.011 if commands else 0.05)
+    assert "command_time_source" in got.metadata
+    assert got.time_from_command[0] == -got.command_time
+
+
+def test_command_time_convention_and_sidecar_kept(tmp_path):
+    """Time since the command (from before 0) and a sidecar's command time are kept as
+    they are, with no warning; a drive log to be segmented is not located."""
+    import warnings
+
+    from shiftlab.data import load_shift_file
+
+    exp = synthetic_shift(seed=2)
+    p0 = _table_without_command_time(tmp_path, exp, "since.csv", clock_offset_s=0.0)
+    p1 = tmp_path / "canon.csv"
+    e1 = Experiment(exp.time + 7.0, exp.channels, {"command_time_s": 7.0}, "canon")
+    write_experiment(e1, p1)
+    p2 = _table_without_command_time(tmp_path, exp, "drive.csv", clock_offset_s=100.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert load_shift_file(p0).command_time == 0.0
+        assert load_shift_file(p1).command_time == 7.0
+        assert "command_time_s" not in load_shift_file(p2, locate=False).metadata
+
+
+def test_command_not_found_is_an_error_naming_the_file(tmp_path):
+    from shiftlab.data import load_shift_file
+
+    exp = synthetic_shift(seed=3)
+    ch = dict(exp.channels)
+    ch["oncoming_pressure_cmd_bar"] = np.zeros(exp.time.size)
+    ch["oncoming_pressure_bar"] = np.full(exp.time.size, 0.1)
+    p = _table_without_command_time(tmp_path, Experiment(exp.time, ch, {}, "x"), "flat.csv")
+    with pytest.raises(DataError, match=r"flat\.csv: no shift command time.*command_time_s"):
+        load_shift_file(p, check_plausibility=False)

@@ -58,7 +58,14 @@ def expand_multi_value(argv: list[str]) -> list[str]:
     return out
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """A Python warning as one ``warning: ...`` line on stderr (no source location)."""
+    typer.echo(f"warning: {message}", err=True)
+
+
 def main():  # console-script entry point
     import sys
+    import warnings
 
+    warnings.showwarning = _show_warning
     app(args=expand_multi_value(sys.argv[1:]), prog_name="shiftlab")

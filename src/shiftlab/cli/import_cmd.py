@@ -44,7 +44,7 @@ def import_logs(
                               ("rate_hz", rate)) if v is not None}
     opts = dataclasses.replace(opts, **over)
     logs = load_shift_files([str(f) for f in files], opts.channel_map_object(), opts.rate_hz,
-                            opts.check_plausibility)
+                            opts.check_plausibility, locate=not opts.segment)
     shifts = []
     for log in logs:
         if opts.segment:

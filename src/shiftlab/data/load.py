@@ -23,6 +23,7 @@ from shiftlab.data.io import (
 )
 from shiftlab.data.mdf import MDF_SUFFIXES, read_mdf
 from shiftlab.data.resample import resample
+from shiftlab.data.segment import locate_command
 from shiftlab.errors import DataError
 
 TABLE_SUFFIXES = (".csv", ".parquet", ".pq")
@@ -85,17 +86,21 @@ def _is_canonical(path: Path) -> bool:
 
 
 def load_shift_file(path, channel_map=None, rate: float | None = None,
-                    check_plausibility: bool = True) -> Experiment:
+                    check_plausibility: bool = True, locate: bool = True) -> Experiment:
     """Load one shift file (CSV, Parquet or MDF4); resample to ``rate`` [Hz] if given.
 
     MDF logs are always resampled (to 100 Hz when ``rate`` is None), because their
-    channels have their own rasters.
+    channels have their own rasters.  ``locate``: a file that gives no shift command time
+    gets one at the on-coming clutch's fill start, with a warning
+    (:func:`~shiftlab.data.segment.locate_command`); False for a drive log to be
+    segmented.
     """
     path = Path(path)
     cmap = _as_map(channel_map)
     sfx = path.suffix.lower()
     if sfx in MDF_SUFFIXES:
-        return read_mdf(path, cmap, 100.0 if rate is None else rate, check_plausibility)
+        exp = read_mdf(path, cmap, 100.0 if rate is None else rate, check_plausibility)
+        return locate_command(exp) if locate else exp
     if sfx not in TABLE_SUFFIXES:
         raise DataError(
             f"{path}: unsupported file type `{path.suffix}`; supported: "
@@ -107,13 +112,13 @@ def load_shift_file(path, channel_map=None, rate: float | None = None,
         exp = read_mapped_table(path, cmap, check_plausibility)
     if rate is not None:
         exp = resample(exp, rate)
-    return exp
+    return locate_command(exp) if locate else exp
 
 
 def load_shift_files(paths, channel_map=None, rate: float | None = None,
-                     check_plausibility: bool = True) -> list[Experiment]:
+                     check_plausibility: bool = True, locate: bool = True) -> list[Experiment]:
     """Load shift files given as a path, a folder, a glob pattern or a list of them."""
-    return [load_shift_file(p, channel_map, rate, check_plausibility)
+    return [load_shift_file(p, channel_map, rate, check_plausibility, locate)
             for p in expand_paths(paths, SUFFIXES)]
 
 

@@ -60,7 +60,8 @@ FILL_LOOKBACK_S = 1.5
 
 
 def refine_by_pressure(log: Experiment, times, threshold_bar: float = FILL_START_BAR,
-                       lookback_s: float = FILL_LOOKBACK_S, keep_within_s: float = 0.0):
+                       lookback_s: float = FILL_LOOKBACK_S, keep_within_s: float = 0.0,
+                       first: bool = False):
     """Move each event time back to the on-coming clutch's fill start, when logged.
 
     A logged ``gear`` is often the *actual* gear, which changes at synchronisation, not at
@@ -74,7 +75,8 @@ def refine_by_pressure(log: Experiment, times, threshold_bar: float = FILL_START
     0.15-0.4 s before that crossing (on plant shifts 18-22 ms after the command, σ 2-7
     ms, at 100 and 1000 Hz).  An event already within ``keep_within_s`` of the found time
     is kept as it is (a gear channel that reports the commanded gear is exact;
-    smoothing would only blur it).
+    smoothing would only blur it).  ``first``: the first crossing in the window instead
+    of the last (a record of one shift, whose fill may dip below the threshold again).
     """
     col = next((c for c in ("oncoming_pressure_cmd_bar", "oncoming_pressure_bar") if c in log),
                None)
@@ -95,7 +97,7 @@ def refine_by_pressure(log: Experiment, times, threshold_bar: float = FILL_START
     for te in np.asarray(times, dtype=float):
         cand = up[(t[up] <= te + 1e-9) & (t[up] >= te - lookback_s)]
         if cand.size:
-            k = cand[-1]
+            k = cand[0] if first else cand[-1]
             if measured:  # back to where the rise started
                 pre = (t >= t[k] - 0.4) & (t <= t[k] - 0.15)
                 base = float(np.median(p[pre])) if pre.any() else float(p[max(k - 1, 0)])
@@ -115,6 +117,44 @@ def refine_by_pressure(log: Experiment, times, threshold_bar: float = FILL_START
         else:
             out.append(te)
     return np.asarray(out), moved
+
+
+def locate_command(exp: Experiment) -> Experiment:
+    """``exp`` with its shift command located when its file does not give one.
+
+    A record with ``command_time_s`` (or the plant's ``shift_command_time_s``) in its
+    metadata, or whose time axis runs from before 0 (time since the command, shiftlab's
+    convention), is returned as it is.  Otherwise a command at t = 0 would leave no samples
+    before it (a clock that starts at 0) or lie outside the record: the command is put at
+    the on-coming clutch's fill start by :func:`refine_by_pressure` (the rule ``shiftlab
+    import`` uses), recorded as ``command_time_s`` with ``command_time_source``, and a
+    warning says so.  Raises DataError, naming the file, when no fill start is found.
+    """
+    import warnings
+
+    md = exp.metadata
+    t = exp.time
+    if "command_time_s" in md or "shift_command_time_s" in md or t[0] < 0.0 <= t[-1]:
+        return exp
+    src = md.get("source", exp.name)
+    (tc,), found = refine_by_pressure(exp, [t[-1]], lookback_s=np.inf, first=True)
+    if not found:
+        raise DataError(
+            f"{src}: no shift command time: the file gives no `command_time_s` and its time "
+            f"axis ({t[0]:.6g} to {t[-1]:.6g} s) does not run from before 0 (time since "
+            "the command), and no on-coming pressure rise was found to place it; add "
+            "`command_time_s` to its sidecar (`<file>.json`, metadata) or cut the log "
+            "with `shiftlab import --segment`")
+    col = next(c for c in ("oncoming_pressure_cmd_bar", "oncoming_pressure_bar") if c in exp)
+    how = (f"the fill start of `{col}` (its crossing of {FILL_START_BAR:g} bar)"
+           if col == "oncoming_pressure_cmd_bar" else
+           f"the start of the rise of the measured `{col}`")
+    note = (f"{src}: no `command_time_s` in the file and its time axis does not run from "
+            f"before 0: the shift command is placed at t = {tc:.4f} s, {how}; put "
+            "`command_time_s` in its sidecar to set it")
+    warnings.warn(note, stacklevel=3)
+    meta = {**md, "command_time_s": float(tc), "command_time_source": note}
+    return Experiment(t, exp.channels, meta, exp.name)
 
 
 def detect_upshifts(log: Experiment, from_gear: int = 1, to_gear: int = 2, *,

@@ -531,6 +531,8 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
     model = problem.model
     names = list(model.param_names)
     warn = list(getattr(problem, "notes", []))  # the data's (e.g. shifts cut short)
+    warn += [e.metadata["command_time_source"] for e in [*problem.experiments, *validate]
+             if "command_time_source" in e.metadata]  # a command placed by the loader
     # --- training metrics
     t0 = time.perf_counter()
     states = v.states(res.x)
