@@ -145,6 +145,28 @@ def test_engine_torque_raise_maps_to_a_capped_request(result):
                        c0.at(tt)["oncoming_pressure_cmd_bar"])
 
 
+def test_calibration_engine_torque_is_the_optimum_at_the_shifts_level(result, tmp_path):
+    """A model optimum's table holds control.json's engine torque in N*m at the same
+    times; it held the plant's 30 % map request (176.8 N*m on a 400 N*m shift at 60 %
+    throttle) whenever the profile rose above the map.  The DCM states every mapping."""
+    r = ControlResult.from_dict(result.to_dict())
+    t = np.asarray(r.time)
+    pre = float(np.mean(np.asarray(r.profiles["engine_torque"])[t < 0]))
+    T = float(r.scales["torque_Nm"])
+    for yf in (np.full(t.size, 2.0 * pre),  # a high-load shift, no change
+               np.where((t > 0.15) & (t < 0.3), 3.2 * pre, 2.0 * pre)):  # with a fill-in
+        r.profiles["engine_torque"] = yf
+        tab = calibration_table(r)
+        tau = tab["time_since_shift_command_s"].to_numpy()
+        np.testing.assert_allclose(tab["engine_torque_Nm"], np.interp(tau, t, yf) * T,
+                                   rtol=1e-12)
+    from shiftlab.control.export import export_calibration
+
+    text = export_calibration(r, tmp_path)[1].read_text()
+    assert "SHIFT12_ENG_TQ: the optimized engine torque of control.json" in text
+    assert "SHIFT12_ONC_PRES_CMD:" in text and "32 ms early" in text
+
+
 def test_plant_evaluation_keys(result):
     ev = evaluate_result(result, n_shifts=2, seed=1)
     for lab in ("baseline", "optimized"):

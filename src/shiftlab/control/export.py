@@ -3,11 +3,16 @@
 Two formats, both on the axis "time since shift command" [s] (τ ≥ 0 only):
 
 **CSV** (``calibration.csv``): columns ``time_since_shift_command_s``,
-``engine_torque_Nm`` (the engine torque request at 30 % driver demand for a plant-tuned
-feedforward, else the model's engine-torque target), ``engine_torque_reduction``
-(fraction 0..1 of the map torque, the plant mapping of :mod:`shiftlab.control.plant_eval`),
-``oncoming_pressure_cmd_bar``,
-``offgoing_pressure_cmd_bar``.
+``engine_torque_Nm`` (a model optimum: its optimized engine torque, control.json's
+``engine_torque`` profile times the torque scale, at the shift's own level and time, no
+lead; a plant-tuned feedforward: its engine-torque request on the reference plant's map at
+the mapping's driver demand, 30 % by default, sent 50 ms early),
+``engine_torque_reduction`` (fraction 0..1 of the map torque, sent 25 ms early),
+``oncoming_pressure_cmd_bar`` (the model's clutch torque / clutch gain + return spring,
+sent 32 ms early against the fill lag; the fill itself kept from the baseline),
+``offgoing_pressure_cmd_bar`` (kept from the baseline).  The reduction, the pressures and
+their leads are the plant mapping of :func:`shiftlab.control.plant_eval.to_commands`
+(:class:`~shiftlab.control.plant_eval.CommandMapping`); the DCM file states them.
 
 **DCM-style text** (``calibration.dcm``), an ASAM CDF/DCM 2.0-like subset::
 
@@ -55,9 +60,10 @@ def calibration_table(result, mapping=None):
     tau = c.time[c.time >= 0]
     at = c.at(tau)
     T = float(result.scales.get("torque_Nm", 500.0))
-    if c.engine_torque_request_Nm is not None:  # plant-tuned feedforward: the request
+    if getattr(result, "feedforward", None):  # plant-tuned feedforward: its request
         eng = at["engine_torque_request_Nm"]
-    else:
+    else:  # the optimum's engine torque (a raised one maps to a request on the plant's
+        # map at its driver demand, which is not this shift's level: control.json's is)
         eng = np.interp(tau, result.time, result.profiles["engine_torque"]) * T
     return pd.DataFrame({
         "time_since_shift_command_s": tau, "engine_torque_Nm": eng,
@@ -129,4 +135,26 @@ def export_calibration(result, folder, mapping=None) -> tuple[Path, Path]:
     from .plant_eval import baseline_description
 
     return pc, write_dcm(tab, folder / "calibration.dcm", comments=[
-        f"on-coming fill and off-going pressure kept from {baseline_description(result)}"])
+        f"on-coming fill and off-going pressure kept from {baseline_description(result)}",
+        *mapping_description(result, mapping)])
+
+
+def mapping_description(result, mapping=None) -> list[str]:
+    """How the table's columns were made from the result, one line each (DCM comments)."""
+    from .plant_eval import CommandMapping
+
+    m = mapping or CommandMapping.from_scales(result.scales)
+    if getattr(result, "feedforward", None):
+        eng = (f"SHIFT12_ENG_TQ: the plant-tuned feedforward's engine-torque request on the "
+               f"reference plant's engine map at {m.throttle_pct:g} % driver demand, sent "
+               f"{1e3 * m.request_lead_s:.0f} ms early")
+    else:
+        eng = ("SHIFT12_ENG_TQ: the optimized engine torque of control.json (profile "
+               f"engine_torque x {float(result.scales.get('torque_Nm', 500.0)):g} N*m), no "
+               "lead")
+    return [eng,
+            f"SHIFT12_ENG_TQ_REDN: fraction of the engine-map torque, sent "
+            f"{1e3 * m.reduction_lead_s:.0f} ms early",
+            f"SHIFT12_ONC_PRES_CMD: model clutch torque / {m.clutch_gain_Nm_per_bar:g} N*m/bar "
+            f"+ {m.return_spring_bar:g} bar, sent {1e3 * m.oncoming_lead_s:.0f} ms early, "
+            f"clipped to 0-{m.line_pressure_bar:g} bar"]
