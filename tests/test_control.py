@@ -101,6 +101,12 @@ def test_result_json_csv_round_trip(result, tmp_path):
 
     df = pd.read_csv(pc)
     assert np.allclose(df["oncoming_clutch"], result.profiles["oncoming_clutch"], rtol=1e-8)
+    T, S = result.scales["torque_Nm"], result.scales["speed_rpm"]  # and in physical units
+    assert np.allclose(df["engine_torque_Nm"], T * result.profiles["engine_torque"], rtol=1e-8)
+    assert np.allclose(df["model_engine_speed_rpm"],
+                       S * result.profiles["model_engine_speed"], rtol=1e-8)
+    assert np.allclose(df["output_propshaft_torque_Nm"], T * result.outputs[:, 0], rtol=1e-8)
+    assert "output_speed_ratio_Nm" not in df and "output_speed_ratio" in df
 
 
 def test_export_formats_parse_back(result, tmp_path):

@@ -286,8 +286,30 @@ class ControlResult:
                             "optimize` wrote") from None
 
     def to_frame(self):
-        """pandas DataFrame: time, every profile, outputs and setpoints on the grid."""
+        """pandas DataFrame: time, every profile, outputs and setpoints on the grid.
+
+        Profiles and outputs are normalized (the paper's overbar: torques / ``scales
+        ["torque_Nm"]``, speeds / ``scales["speed_rpm"]``); each torque, torque rate and
+        speed also comes in physical units, in a column named with its unit
+        (``engine_torque_Nm``, ``engine_torque_rate_Nm_per_s``, ``model_engine_speed_rpm``,
+        ``output_propshaft_torque_Nm``, ...).
+        """
         import pandas as pd
+
+        T = float(self.scales.get("torque_Nm", 500.0))
+        S = float(self.scales.get("speed_rpm", 5000.0))
+
+        def physical(name):  # (suffix, scale) of a normalized column, or None
+            base = name.split("_", 1)[1] if name.startswith(
+                ("initial_", "measured_", "output_", "setpoint_")) else name
+            if base in ("engine_torque", "oncoming_clutch", "offgoing_clutch",
+                        "propshaft_torque"):
+                return "Nm", T
+            if base == "engine_torque_rate":
+                return "Nm_per_s", T
+            if base.endswith("engine_speed"):
+                return "rpm", S
+            return None
 
         cols = {"time_s": self.time}
         cols.update({k: v for k, v in self.profiles.items()})
@@ -296,6 +318,10 @@ class ControlResult:
                 cols[f"output_{n}"] = self.outputs[:, j]
             if self.setpoints.size:
                 cols[f"setpoint_{n}"] = self.setpoints[:, j]
+        for k in list(cols)[1:]:
+            unit = physical(k)
+            if unit is not None:
+                cols[f"{k}_{unit[0]}"] = np.asarray(cols[k], float) * unit[1]
         return pd.DataFrame(cols)
 
 
