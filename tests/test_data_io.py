@@ -508,7 +508,10 @@ def test_command_time_convention_and_sidecar_kept(tmp_path):
         assert "command_time_s" not in load_shift_file(p2, locate=False).metadata
 
 
-def test_command_not_found_is_an_error_naming_the_file(tmp_path):
+def test_record_without_a_fill_keeps_its_time_axis(tmp_path):
+    """No on-coming pressure rise (model-simulated data, a step test): t = 0, silently."""
+    import warnings
+
     from shiftlab.data import load_shift_file
 
     exp = synthetic_shift(seed=3)
@@ -516,5 +519,7 @@ def test_command_not_found_is_an_error_naming_the_file(tmp_path):
     ch["oncoming_pressure_cmd_bar"] = np.zeros(exp.time.size)
     ch["oncoming_pressure_bar"] = np.full(exp.time.size, 0.1)
     p = _table_without_command_time(tmp_path, Experiment(exp.time, ch, {}, "x"), "flat.csv")
-    with pytest.raises(DataError, match=r"flat\.csv: no shift command time.*command_time_s"):
-        load_shift_file(p, check_plausibility=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = load_shift_file(p, check_plausibility=False)
+    assert got.command_time == 0.0 and "command_time_s" not in got.metadata

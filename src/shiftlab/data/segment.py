@@ -128,7 +128,8 @@ def locate_command(exp: Experiment) -> Experiment:
     before it (a clock that starts at 0) or lie outside the record: the command is put at
     the on-coming clutch's fill start by :func:`refine_by_pressure` (the rule ``shiftlab
     import`` uses), recorded as ``command_time_s`` with ``command_time_source``, and a
-    warning says so.  Raises DataError, naming the file, when no fill start is found.
+    warning says so.  A record with no fill (no on-coming pressure rise: data simulated
+    by a model, a step test) keeps t = 0, as before.
     """
     import warnings
 
@@ -139,12 +140,7 @@ def locate_command(exp: Experiment) -> Experiment:
     src = md.get("source", exp.name)
     (tc,), found = refine_by_pressure(exp, [t[-1]], lookback_s=np.inf, first=True)
     if not found:
-        raise DataError(
-            f"{src}: no shift command time: the file gives no `command_time_s` and its time "
-            f"axis ({t[0]:.6g} to {t[-1]:.6g} s) does not run from before 0 (time since "
-            "the command), and no on-coming pressure rise was found to place it; add "
-            "`command_time_s` to its sidecar (`<file>.json`, metadata) or cut the log "
-            "with `shiftlab import --segment`")
+        return exp
     col = next(c for c in ("oncoming_pressure_cmd_bar", "oncoming_pressure_bar") if c in exp)
     how = (f"the fill start of `{col}` (its crossing of {FILL_START_BAR:g} bar)"
            if col == "oncoming_pressure_cmd_bar" else
