@@ -245,6 +245,12 @@ CASES = [
     toml_case("config channel map to a misspelled channel",
               "[data]\nchannel_map = { EngSpeed = \"engine_sped_rpm\" }\n",
               ("bad.toml", "[data]", "channel_map", "engine_sped_rpm", "engine_speed_rpm")),
+    toml_case("config channel map entry of the wrong shape",
+              "[data]\nchannel_map = { EngSpeed = [\"engine_speed_rpm\"] }\n",
+              ("bad.toml", "[data]", "channel_map", "EngSpeed", "[canonical, unit]")),
+    toml_case("config channel map table with a misspelled key",
+              "[data]\nchannel_map = { EngSpeed = { chanel = \"engine_speed_rpm\" } }\n",
+              ("bad.toml", "channel_map", "EngSpeed", "chanel", "did you mean `channel`")),
     toml_case("config unknown unit", "[data]\nchannel_map = { EngSpeed = \"engine_speed_rpm\" }\n"
               "units = { EngSpeed = \"furlongs\" }\n",
               ("bad.toml", "furlongs", "`units`", "known: rpm")),

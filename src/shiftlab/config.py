@@ -118,11 +118,13 @@ MIN_RATE_HZ = 20.0
 @dataclasses.dataclass
 class DataOptions:
     """How logs are read.  channel_map: your channel name -> canonical column (e.g.
-    EngSpeed = "engine_speed_rpm"); units: your channel name -> unit (rpm, rad/s, 1/min,
-    N*m, %, bar, kPa, ...); reference_torque_Nm: for torques logged in % of a reference;
-    rate_hz: resampling rate; segment: cut 1-2 upshifts out of long logs; before_s /
-    after_s: window around each shift command [s]; check_plausibility: false reads files
-    whose values look implausible (wrong units, gaps) instead of refusing them."""
+    EngSpeed = "engine_speed_rpm", or with its unit ["engine_speed_rpm", "1/min"] or
+    { channel = "engine_speed_rpm", unit = "1/min" }); units: your channel name -> unit
+    (rpm, rad/s, 1/min, N*m, %, bar, kPa, ...); reference_torque_Nm: for torques logged
+    in % of a reference; rate_hz: resampling rate; segment: cut 1-2 upshifts out of long
+    logs; before_s / after_s: window around each shift command [s]; check_plausibility:
+    false reads files whose values look implausible (wrong units, gaps) instead of
+    refusing them."""
 
     channel_map: dict = dataclasses.field(default_factory=dict)
     units: dict = dataclasses.field(default_factory=dict)
@@ -156,14 +158,24 @@ class DataOptions:
 
     def channel_map_object(self):
         """The ChannelMap of ``channel_map`` and ``units`` (None when both are empty): a
-        unit given for a channel shiftlab recognizes by name (not in channel_map) maps
-        that channel explicitly, so the unit is applied, never dropped."""
+        ``channel_map`` entry is a canonical channel, ``[canonical, unit]`` or ``{ channel
+        = ..., unit = ... }``; a unit in ``units`` completes it.  A unit given for a
+        channel shiftlab recognizes by name (not in channel_map) maps that channel
+        explicitly, so the unit is applied, never dropped."""
         from shiftlab.data import ChannelMap
+        from shiftlab.data.channel_map import parse_entry
         from shiftlab.errors import DataError
 
         if not self.channel_map and not self.units:
             return None
-        mapping = {k: (v, self.units.get(k)) for k, v in self.channel_map.items()}
+        mapping = {}
+        for k, v in self.channel_map.items():
+            canon, unit = parse_entry(k, v)
+            also = self.units.get(k)
+            if unit is not None and also is not None and unit != also:
+                raise DataError(f"channel map: `{k}` has unit `{unit}` there and `{also}` "
+                                "in `units`; give its unit in one place")
+            mapping[k] = (canon, unit if unit is not None else also)
         names = ChannelMap({})
         for k, unit in self.units.items():
             if k in mapping:

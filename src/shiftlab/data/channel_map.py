@@ -96,18 +96,31 @@ class Mapped(NamedTuple):
     overridden: dict[str, tuple[str, str]] = {}
 
 
-def _entry(src: str, v) -> tuple[str, str | None]:
-    if isinstance(v, str):
-        return v, None
+#: the keys of a table entry ``{ channel = ..., unit = ... }`` (``to``: the same as ``channel``)
+ENTRY_KEYS = ("channel", "to", "unit")
+
+
+def parse_entry(src: str, v) -> tuple[str, str | None]:
+    """(canonical channel, unit or None) of one channel map entry: a canonical channel
+    name, a ``(canonical, unit)`` pair (a TOML/JSON list) or a table ``{"channel": ...,
+    "unit": ...}``; anything else is a DataError naming ``src``."""
     if isinstance(v, dict):
-        return v.get("channel") or v.get("to"), v.get("unit")
-    try:
+        extra = [k for k in v if k not in ENTRY_KEYS]
+        if extra:
+            raise DataError(f"channel map: `{src}`: unknown key `{extra[0]}`"
+                            f"{suggest(str(extra[0]), ENTRY_KEYS)}; an entry table takes "
+                            "`channel` and optionally `unit`")
+        c, u = v.get("channel", v.get("to")), v.get("unit")
+    elif isinstance(v, str):
+        c, u = v, None
+    elif isinstance(v, (list, tuple)) and len(v) == 2:
         c, u = v
-    except (TypeError, ValueError):
+    else:
+        c, u = None, None
+    if not isinstance(c, str) or not (u is None or isinstance(u, str)):
         raise DataError(
-            f"channel map entry `{src}`: expected (canonical_channel, unit) or "
-            f"canonical_channel, got {v!r}"
-        ) from None
+            f"channel map: `{src}` must be a canonical channel name, a [canonical, unit] "
+            f"pair or a {{ channel = ..., unit = ... }} table, got {v!r}")
     return c, u
 
 
@@ -122,7 +135,7 @@ class ChannelMap:
     def __post_init__(self):
         m = {}
         for src, v in dict(self.mapping).items():
-            canon, unit = _entry(src, v)
+            canon, unit = parse_entry(src, v)
             if canon not in CANONICAL_COLUMNS:
                 raise DataError(
                     f"channel map: `{src}` maps to unknown channel `{canon}`"
@@ -252,4 +265,4 @@ class ChannelMap:
         )
 
 
-__all__ = ["ALIASES", "ChannelMap", "Mapped", "split_header_unit"]
+__all__ = ["ALIASES", "ChannelMap", "Mapped", "parse_entry", "split_header_unit"]
