@@ -55,3 +55,38 @@ def test_channel_map_entry_with_its_unit(entry, shift, tmp_path):
     got = read_experiment(json.loads(r.stdout)["files"][0])
     want = read_experiment(canonical)
     np.testing.assert_allclose(got["engine_speed_rpm"], want["engine_speed_rpm"], rtol=1e-9)
+
+
+def test_identify_reads_data_section_as_import_does(shift, tmp_path):
+    """[data] rate_hz (and the channel map) reach identify exactly as they reach import:
+    the fit runs on the grid the imported file has."""
+    from shiftlab.data import read_experiment
+
+    _, vendor = shift
+    cfg = _config(tmp_path, "[data]\nrate_hz = 50.0\n"
+                            "channel_map = { EngSpd = [\"engine_speed_rpm\", \"rad/s\"] }\n")
+    r = run("import", vendor, "--config", cfg, "--out", tmp_path / "imp", "--json")
+    imported = read_experiment(json.loads(r.stdout)["files"][0])
+    fit = tmp_path / "fit"
+    run("identify", "--config", cfg, "--train", vendor, "--max-iter", 1, "--out", fit)
+    t = np.load(fit / "result.npz")["t"]
+    np.testing.assert_allclose(np.diff(t), 0.02, rtol=1e-9)
+    np.testing.assert_allclose(t, imported.time_from_command[:t.size], atol=1e-9)
+
+
+def test_reference_torque_alone_is_applied(tmp_path, shift):
+    """`reference_torque_Nm` without a channel map still converts a torque logged in %."""
+    import pandas as pd
+
+    from shiftlab.data import read_experiment
+
+    canonical, _ = shift
+    df = pd.read_csv(canonical)
+    df["engine_torque_Nm"] *= 100 / 400
+    log = tmp_path / "pct.csv"
+    df.rename(columns={"engine_torque_Nm": "EngTorque [%]"}).to_csv(log, index=False)
+    cfg = _config(tmp_path, "[data]\nreference_torque_Nm = 400.0\n")
+    r = run("import", log, "--config", cfg, "--out", tmp_path / "imp", "--json")
+    got = read_experiment(json.loads(r.stdout)["files"][0])
+    want = read_experiment(canonical)
+    np.testing.assert_allclose(got["engine_torque_Nm"], want["engine_torque_Nm"], rtol=1e-9)

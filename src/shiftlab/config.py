@@ -121,22 +121,25 @@ class DataOptions:
     EngSpeed = "engine_speed_rpm", or with its unit ["engine_speed_rpm", "1/min"] or
     { channel = "engine_speed_rpm", unit = "1/min" }); units: your channel name -> unit
     (rpm, rad/s, 1/min, N*m, %, bar, kPa, ...); reference_torque_Nm: for torques logged
-    in % of a reference; rate_hz: resampling rate; segment: cut 1-2 upshifts out of long
-    logs; before_s / after_s: window around each shift command [s]; check_plausibility:
-    false reads files whose values look implausible (wrong units, gaps) instead of
-    refusing them."""
+    in % of a reference; rate_hz: resampling rate [Hz] (unset: import resamples to 100
+    Hz, identify and optimize keep a table's own rate and read MDF logs at 100 Hz);
+    check_plausibility: false reads files whose values look implausible (wrong units,
+    gaps) instead of refusing them.  These keys reach every command that reads shift
+    files; segment (cut 1-2 upshifts out of long logs) and before_s / after_s (the window
+    around each shift command [s]) are import's, since identify and optimize take one
+    shift per file."""
 
     channel_map: dict = dataclasses.field(default_factory=dict)
     units: dict = dataclasses.field(default_factory=dict)
     reference_torque_Nm: float | None = None
-    rate_hz: float = 100.0
+    rate_hz: float | None = None
     segment: bool = False
     before_s: float = 0.3
     after_s: float = 0.9
     check_plausibility: bool = True
 
     def __post_init__(self):
-        if not self.rate_hz >= MIN_RATE_HZ:
+        if self.rate_hz is not None and not self.rate_hz >= MIN_RATE_HZ:
             raise ConfigError(f"`rate_hz` must be at least {MIN_RATE_HZ:g} Hz, got "
                               f"{self.rate_hz}: a shift's ~0.3 s torque and inertia phases "
                               "need several samples each (100 Hz is the usual CAN rate)")
@@ -157,16 +160,16 @@ class DataOptions:
             raise ConfigError(str(e).replace("channel map: ", "`channel_map`: ", 1)) from None
 
     def channel_map_object(self):
-        """The ChannelMap of ``channel_map`` and ``units`` (None when both are empty): a
-        ``channel_map`` entry is a canonical channel, ``[canonical, unit]`` or ``{ channel
-        = ..., unit = ... }``; a unit in ``units`` completes it.  A unit given for a
-        channel shiftlab recognizes by name (not in channel_map) maps that channel
-        explicitly, so the unit is applied, never dropped."""
+        """The ChannelMap of ``channel_map``, ``units`` and ``reference_torque_Nm`` (None
+        when none is given): a ``channel_map`` entry is a canonical channel,
+        ``[canonical, unit]`` or ``{ channel = ..., unit = ... }``; a unit in ``units``
+        completes it.  A unit given for a channel shiftlab recognizes by name (not in
+        channel_map) maps that channel explicitly, so the unit is applied, never dropped."""
         from shiftlab.data import ChannelMap
         from shiftlab.data.channel_map import parse_entry
         from shiftlab.errors import DataError
 
-        if not self.channel_map and not self.units:
+        if not self.channel_map and not self.units and self.reference_torque_Nm is None:
             return None
         mapping = {}
         for k, v in self.channel_map.items():
@@ -187,6 +190,13 @@ class DataOptions:
                                 f"channel_map = {{ {k} = \"<canonical channel>\" }}")
             mapping[k] = (hit[0], unit)
         return ChannelMap(mapping, reference_torque_Nm=self.reference_torque_Nm)
+
+    def loader_args(self) -> dict:
+        """The keyword arguments of :func:`shiftlab.data.load_shift_file` (and of
+        ``load_shift_files``, ``identify_files``) for these options: the one place the
+        [data] keys reach the loader, so every command reads shift files alike."""
+        return {"channel_map": self.channel_map_object(), "rate": self.rate_hz,
+                "check_plausibility": self.check_plausibility}
 
 
 @dataclasses.dataclass

@@ -19,8 +19,8 @@ def identify(
                              "checkpoint.*); default: the --resume folder"),
     config: Path = typer.Option(None, "--config",
                                 help="TOML file: its \\[identify] section, and \\[data] "
-                                     "(channel names, units) for files not in shiftlab's "
-                                     "format"),
+                                     "(channel names, units, rate_hz) as `import` reads "
+                                     "it"),
     optimizer: str = typer.Option(None, "--optimizer",
                                   help="lbfgsb, cg, steepest or gauss-newton"),
     max_iter: int = typer.Option(None, "--max-iter", help="iteration limit"),
@@ -58,8 +58,7 @@ def identify(
     from shiftlab.identify.api import identify_files
     from shiftlab.identify.options import IdentifyOptions
 
-    data = load_section(config, "data", DataOptions)
-    cmap = data.channel_map_object()  # names, units
+    data = load_section(config, "data", DataOptions)  # names, units, rate: as import
     over = {"model": model}
     if config is not None and model == "torque-converter":
         over = {}  # the flag's default does not override the file
@@ -103,8 +102,8 @@ def identify(
             ctx = make_backend(scheduler) if scheduler else contextlib.nullcontext()
             with ctx as backend:
                 res = identify_files(train, validate, out, opts, callback=cb, force=True,
-                                     resume=resume, backend=backend, channel_map=cmap,
-                                     check_plausibility=data.check_plausibility)
+                                     resume=resume, backend=backend,
+                                     **data.loader_args())
     finally:
         if shown:
             prog.stop()

@@ -24,7 +24,7 @@ def import_logs(
                                  help="cut 1-2 upshifts out of long logs"),
     before: float = typer.Option(None, "--before", help="window before the command \\[s]"),
     after: float = typer.Option(None, "--after", help="window after the command \\[s]"),
-    rate: float = typer.Option(None, "--rate", help="resampling rate [Hz]"),
+    rate: float = typer.Option(None, "--rate", help="resampling rate \\[Hz] (default 100)"),
     format: str = typer.Option("csv", "--format", help="csv or parquet"),
     force: bool = typer.Option(False, "--force", help="overwrite existing files"),
     json_out: bool = typer.Option(False, "--json", help="print a JSON summary"),
@@ -34,17 +34,20 @@ def import_logs(
 
     from shiftlab.config import load_config
     from shiftlab.data import load_shift_files, segment_upshifts, write_experiment
+    from shiftlab.data.load import DEFAULT_RATE_HZ
     from shiftlab.data.segment import overlap_warnings
     from shiftlab.errors import ConfigError, DataError
 
     if format not in ("csv", "parquet"):
         raise ConfigError(f"--format must be `csv` or `parquet`, got `{format}`")
     opts = load_config(config).data
+    if opts.rate_hz is None:  # import puts every log on one grid, 100 Hz unless told
+        opts = dataclasses.replace(opts, rate_hz=DEFAULT_RATE_HZ)
     over = {k: v for k, v in (("segment", segment), ("before_s", before), ("after_s", after),
                               ("rate_hz", rate)) if v is not None}
     opts = dataclasses.replace(opts, **over)
-    logs = load_shift_files([str(f) for f in files], opts.channel_map_object(), opts.rate_hz,
-                            opts.check_plausibility, locate=not opts.segment)
+    logs = load_shift_files([str(f) for f in files], **opts.loader_args(),
+                            locate=not opts.segment)
     shifts = []
     for log in logs:
         if opts.segment:

@@ -28,6 +28,9 @@ from shiftlab.errors import DataError
 
 TABLE_SUFFIXES = (".csv", ".parquet", ".pq")
 SUFFIXES = TABLE_SUFFIXES + MDF_SUFFIXES
+#: the rate [Hz] where none is given: of MDF logs (their channels have their own rasters)
+#: and of ``shiftlab import``
+DEFAULT_RATE_HZ = 100.0
 
 
 def _as_map(channel_map) -> ChannelMap | None:
@@ -89,9 +92,9 @@ def load_shift_file(path, channel_map=None, rate: float | None = None,
                     check_plausibility: bool = True, locate: bool = True) -> Experiment:
     """Load one shift file (CSV, Parquet or MDF4); resample to ``rate`` [Hz] if given.
 
-    MDF logs are always resampled (to 100 Hz when ``rate`` is None), because their
-    channels have their own rasters.  ``locate``: a file that gives no shift command time
-    gets one at the on-coming clutch's fill start, with a warning
+    MDF logs are always resampled (to :data:`DEFAULT_RATE_HZ` when ``rate`` is None),
+    because their channels have their own rasters.  ``locate``: a file that gives no shift
+    command time gets one at the on-coming clutch's fill start, with a warning
     (:func:`~shiftlab.data.segment.locate_command`); False for a drive log to be
     segmented.
     """
@@ -99,7 +102,8 @@ def load_shift_file(path, channel_map=None, rate: float | None = None,
     cmap = _as_map(channel_map)
     sfx = path.suffix.lower()
     if sfx in MDF_SUFFIXES:
-        exp = read_mdf(path, cmap, 100.0 if rate is None else rate, check_plausibility)
+        exp = read_mdf(path, cmap, DEFAULT_RATE_HZ if rate is None else rate,
+                       check_plausibility)
         return locate_command(exp) if locate else exp
     if sfx not in TABLE_SUFFIXES:
         raise DataError(
@@ -122,4 +126,16 @@ def load_shift_files(paths, channel_map=None, rate: float | None = None,
             for p in expand_paths(paths, SUFFIXES)]
 
 
-__all__ = ["load_shift_file", "load_shift_files", "read_mapped_table"]
+def loader_fingerprint(channel_map=None, rate: float | None = None) -> dict:
+    """The loader options that change what a file's bytes mean, for a checkpoint's
+    fingerprint: the channel map and the resampling rate, each where given (neither: {},
+    so a checkpoint from before they were part of it still resumes)."""
+    out = {}
+    if channel_map is not None:
+        out["channel_map"] = _as_map(channel_map).to_dict()
+    if rate is not None:
+        out["rate_hz"] = float(rate)
+    return out
+
+
+__all__ = ["load_shift_file", "load_shift_files", "loader_fingerprint", "read_mapped_table"]

@@ -111,7 +111,7 @@ def _expand_patterns(paths) -> list[Path]:
 
 def identify_files(train, validate=(), out=None, options: IdentifyOptions | None = None,
                    callback=None, force: bool = False, checkpoint: bool = True,
-                   resume=None, backend=None, channel_map=None,
+                   resume=None, backend=None, channel_map=None, rate: float | None = None,
                    check_plausibility: bool = True) -> FitResult:
     """Load shift files, fit, validate; write ``out/result.json`` (+ .npz) if ``out``.
 
@@ -121,11 +121,13 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
 
     ``fit`` in the result is keyed by file name: {"train": {file: {channel: NRMSE %}}}.
     ``channel_map``: how files that are not in shiftlab's own format name their channels
-    and units (a :class:`shiftlab.data.ChannelMap`; the CLI's ``[data]`` section);
-    ``check_plausibility=False`` reads files whose values look implausible.
+    and units (a :class:`shiftlab.data.ChannelMap`); ``rate``: resample every file to it
+    [Hz] (None: tables at their own rate, MDF logs at 100 Hz); ``check_plausibility=False``
+    reads files whose values look implausible - the CLI passes its ``[data]`` section's
+    (:meth:`shiftlab.config.DataOptions.loader_args`).
     """
     from shiftlab.data import load_shift_file
-    from shiftlab.data.load import _as_map
+    from shiftlab.data.load import _as_map, loader_fingerprint
 
     channel_map = _as_map(channel_map)  # a ChannelMap, a plain dict, or None
     train, validate = _expand_patterns(train), _expand_patterns(validate)
@@ -136,10 +138,8 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
             raise ConfigError(f"{p}: no such file; check the path")
         if p.is_dir():
             raise ConfigError(f"{p}: is a folder; pass its shift files, e.g. {p}/*.csv")
-    tr = [load_shift_file(p, channel_map, check_plausibility=check_plausibility)
-          for p in train]
-    va = [load_shift_file(p, channel_map, check_plausibility=check_plausibility)
-          for p in validate]
+    tr = [load_shift_file(p, channel_map, rate, check_plausibility) for p in train]
+    va = [load_shift_file(p, channel_map, rate, check_plausibility) for p in validate]
     for e, p in zip(tr + va, train + validate, strict=True):
         e.name = p.name
         _refuse_drive_logs(e, p)
@@ -163,8 +163,7 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
             del o["return_spring_bar"]
         o.pop("max_iter")  # resuming with a higher limit is fine
         o.pop("profile_ci")  # computed after the fit: does not change it
-        if channel_map is not None:  # it changes what the files' bytes mean
-            o["channel_map"] = channel_map.to_dict()
+        o.update(loader_fingerprint(channel_map, rate))  # what the files' bytes mean
         fp = fingerprint("identify", train, o)
         if resume is not None:
             state = Checkpoint(resume, fp).load()
