@@ -90,3 +90,22 @@ def test_reference_torque_alone_is_applied(tmp_path, shift):
     got = read_experiment(json.loads(r.stdout)["files"][0])
     want = read_experiment(canonical)
     np.testing.assert_allclose(got["engine_torque_Nm"], want["engine_torque_Nm"], rtol=1e-9)
+
+
+def test_optimize_reads_data_section(shift, tmp_path):
+    """optimize --config maps (and resamples) its --shift file by [data], as identify
+    does: a vendor log it could not read before."""
+    from shiftlab.models import Combined
+
+    _, vendor = shift
+    m = Combined()
+    fit = tmp_path / "fit.json"
+    fit.write_text(json.dumps({"model": "combined",
+                               "theta": m.theta_to_dict(m.nominal_theta())}))
+    cfg = _config(tmp_path, "[data]\nrate_hz = 50.0\n"
+                            "channel_map = { EngSpd = [\"engine_speed_rpm\", \"rad/s\"] }\n"
+                            "[control]\nmax_iter = 1\n")
+    out = tmp_path / "ctrl"
+    run("optimize", "--fit", fit, "--shift", vendor, "--config", cfg, "--out", out)
+    t = np.array(json.loads((out / "control.json").read_text())["time"])
+    np.testing.assert_allclose(np.diff(t), 0.02, rtol=1e-9)

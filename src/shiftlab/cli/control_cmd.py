@@ -52,7 +52,9 @@ def optimize(
     shift: Path = typer.Option(..., "--shift", help="measured shift file (CSV/Parquet)"),
     out: Path = typer.Option(None, "--out", help="output folder (control.*, checkpoint.*); "
                              "default: the --resume folder"),
-    config: Path = typer.Option(None, "--config", help="TOML file with a \\[control] section"),
+    config: Path = typer.Option(None, "--config",
+                                help="TOML file: its \\[control] section, and \\[data] "
+                                     "(channel names, units, rate_hz) as `import` reads it"),
     resume: Path = typer.Option(None, "--resume",
                                 help="continue the interrupted run whose --out was DIR "
                                      "(same --fit, --shift and config)"),

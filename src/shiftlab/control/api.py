@@ -20,11 +20,15 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
     models) + a shift file, optimize, write control.json/.csv and the calibration (CSV +
     DCM) into ``out``; returns (result, written paths).
 
+    ``config``'s [control] section sets the optimization and its [data] section reads the
+    shift file, as ``import`` and ``identify`` read theirs.
     ``out/checkpoint.{npz,json}`` is written atomically after every iteration (unless
     ``checkpoint=False``); ``resume`` (a folder holding one) continues that run - the
     fits, shift file and [control] options (except ``max_iter``) must be the same."""
     from shiftlab.cli.control_cmd import fit_json_path, read_fit_json
+    from shiftlab.config import DataOptions
     from shiftlab.data import load_shift_file
+    from shiftlab.data.load import loader_fingerprint
 
     from .problem import RobustControlProblem
 
@@ -37,7 +41,8 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
     if Path(shift_path).is_dir():
         raise DataError(f"{shift_path}: is a folder; --shift takes one shift file, e.g. "
                         f"{Path(shift_path) / 'shift_000.csv'}")
-    exp = load_shift_file(shift_path)
+    load = load_section(config, "data", DataOptions).loader_args()
+    exp = load_shift_file(shift_path, **load)
     # the calibration the exported commands keep: checked before the optimization runs
     # (a plant-tuned feedforward keeps the plant's own, see plant_eval.baseline_commands)
     baseline = ({}, "") if opts.plant_robust else logged_baseline(exp, shift_path)
@@ -49,6 +54,7 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
 
         o = dataclasses.asdict(opts)
         o.pop("max_iter", None)
+        o.update(loader_fingerprint(load["channel_map"], load["rate"]))
         fp = fingerprint("optimize", [*paths, shift_path], o)
         state = None if resume is None else Checkpoint(resume, fp).load()
         ck = Checkpoint(out, fp) if checkpoint else None
