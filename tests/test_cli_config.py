@@ -109,3 +109,17 @@ def test_optimize_reads_data_section(shift, tmp_path):
     run("optimize", "--fit", fit, "--shift", vendor, "--config", cfg, "--out", out)
     t = np.array(json.loads((out / "control.json").read_text())["time"])
     np.testing.assert_allclose(np.diff(t), 0.02, rtol=1e-9)
+
+
+@pytest.mark.parametrize("given", [False, True])
+def test_identify_model_flag_beats_the_config(given, shift, tmp_path):
+    """An explicit --model torque-converter (the value of the options' default) overrides
+    the file's `model = "combined"`; with neither, the default model is fitted."""
+    canonical, _ = shift
+    args = ["identify", "--train", canonical, "--max-iter", 1, "--out", tmp_path / "fit",
+            "--json"]
+    if given:
+        cfg = _config(tmp_path, '[identify]\nmodel = "combined"\n')
+        args += ["--model", "torque-converter", "--config", cfg]
+    res = json.loads(run(*args).stdout)
+    assert res["model"] == "torque-converter" and len(res["theta"]) == 18

@@ -11,8 +11,9 @@ from shiftlab.cli.common import emit, handle_errors, resolve_out
 
 @handle_errors
 def identify(
-    model: str = typer.Option("torque-converter", "--model",
-                              help="torque-converter (eq. 3, 18 θ) or combined (eqs. 3&4, 38 θ)"),
+    model: str = typer.Option(None, "--model",
+                              help="torque-converter (eq. 3, 18 θ; the default) or combined "
+                                   "(eqs. 3&4, 38 θ)"),
     train: list[Path] = typer.Option(..., "--train", help="training shift files"),
     validate: list[Path] = typer.Option([], "--validate", help="held-out shift files"),
     out: Path = typer.Option(None, "--out", help="output folder (result.json, result.npz, "
@@ -59,20 +60,11 @@ def identify(
     from shiftlab.identify.options import IdentifyOptions
 
     data = load_section(config, "data", DataOptions)  # names, units, rate: as import
-    over = {"model": model}
-    if config is not None and model == "torque-converter":
-        over = {}  # the flag's default does not override the file
-    if optimizer is not None:
-        over["optimizer"] = optimizer
-    if max_iter is not None:
-        over["max_iter"] = max_iter
-    if geodesic is not None:
-        over["geodesic"] = geodesic
-    if offgoing is not None:
-        over["offgoing"] = offgoing
-    if nuisance_fit is not None:
-        over["nuisance_fit"] = nuisance_fit
-    # the flags over the file, checked together (`offgoing` in the file with --model)
+    # the flags given (None: not given, so the file's or the options' default stands)
+    # over the file, checked together (`offgoing` in the file with --model)
+    flags = {"model": model, "optimizer": optimizer, "max_iter": max_iter,
+             "geodesic": geodesic, "offgoing": offgoing, "nuisance_fit": nuisance_fit}
+    over = {k: v for k, v in flags.items() if v is not None}
     opts = load_section(config, "identify", IdentifyOptions, overrides=over)
     if profile and not opts.profile_ci:  # a config's name list stays as it is
         opts = dataclasses.replace(opts, profile_ci=True)
