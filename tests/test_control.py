@@ -109,6 +109,20 @@ def test_result_json_csv_round_trip(result, tmp_path):
     assert "output_speed_ratio_Nm" not in df and "output_speed_ratio" in df
 
 
+def test_result_round_trip_keeps_inf_and_nan(result, tmp_path):
+    """control.json carries non-finite numbers (as JSON's NaN / Infinity extension, which
+    Python reads back): a diverged cost or metric loads as the float it was, not None."""
+    import dataclasses
+
+    inf, nan = float("inf"), float("nan")
+    r = dataclasses.replace(result, cost_final=inf, cost_history=[1.0, inf, nan],
+                            breakdown={"dip": -inf, "jerk": nan}, theta=[1.0, nan])
+    back = ControlResult.load(r.save(tmp_path)[0])
+    assert back.cost_final == inf and back.breakdown["dip"] == -inf
+    assert np.isnan(back.breakdown["jerk"]) and np.isnan(back.theta[1])
+    assert back.cost_history[:2] == [1.0, inf] and np.isnan(back.cost_history[2])
+
+
 def test_export_formats_parse_back(result, tmp_path):
     tab = calibration_table(result)
     p = write_dcm(tab, tmp_path / "cal.dcm")

@@ -169,6 +169,80 @@ def test_fitresult_json_roundtrip(tc_clean, tmp_path):
     assert set(r2.fit["validate"]) == {"syn_0", "syn_1", "syn_2"}
 
 
+def _nonfinite_result():
+    """A FitResult with inf, -inf and NaN where fits put them (a flat direction, a
+    diverged validation shift, a failed fit), and nulls that are no numbers."""
+    inf, nan = float("inf"), float("nan")
+    return FitResult(
+        model="torque-converter", param_names=["theta1", "theta8"],
+        theta={"theta1": 1.5, "theta8": -2.9}, free=["theta1", "theta8"],
+        state_names=["engine_speed"], measured=["engine_speed"],
+        q0={"s": {"engine_speed": 0.4}}, cost=inf, cost_start=2.0, grad_norm=nan,
+        iterations=3, nfev=4, status="failed", message="diverged", optimizer="gauss-newton",
+        scales={"speed_rpm": 5000.0}, fit={"validate": {"s": {"engine_speed": -inf}}},
+        metrics={"validate": {"s": {"engine_speed": {"fit": -inf, "rmse": inf, "unit": "rpm",
+                                                     "acf1": nan}}}},
+        ci={"theta1": [1.0, 2.0], "theta8": [-inf, inf]}, std={"theta1": 0.25, "theta8": inf},
+        noise_std={"engine_speed": nan}, init={"stage_b": None}, options={"measured": None},
+        cost_history=np.array([2.0, inf]))
+
+
+def _same(a, b, where="result"):
+    """Equal, NaN equal to NaN, a float never loaded as None or int."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), where
+        for k in a:
+            _same(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _same(x, y, f"{where}[{i}]")
+    elif isinstance(a, float):
+        assert type(b) is float, f"{where}: {b!r}"
+        assert (np.isnan(a) and np.isnan(b)) or a == b, f"{where}: {a!r} != {b!r}"
+    else:
+        assert a == b, where
+
+
+def test_fitresult_round_trip_keeps_inf_and_nan(tmp_path):
+    """result.json holds inf / NaN as null (JSON has neither); load() gives them back
+    from the .npz, exactly: a std stays inf, a CI [-inf, inf], a fit % -inf."""
+    from dataclasses import fields
+
+    from shiftlab.identify.result import ARRAY_FIELDS
+
+    r = _nonfinite_result()
+    path = r.save(tmp_path / "res")
+    d = json.loads(path.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
+    assert d["std"]["theta8"] is None and d["ci"]["theta8"] == [None, None]
+    assert d["fit"]["validate"]["s"]["engine_speed"] is None and d["cost"] is None
+    r2 = FitResult.load(path)
+    for f in fields(FitResult):
+        if f.name not in ARRAY_FIELDS:
+            _same(getattr(r, f.name), getattr(r2, f.name), f.name)
+    np.testing.assert_array_equal(r2.cost_history, r.cost_history)
+    assert f"{r2.std['theta8']:.3g}" == "inf"
+    assert r2.to_frame().equals(r.to_frame())
+    r3 = FitResult.load(r2.save(tmp_path / "again"))  # and again: nothing drifts
+    _same(r2.metrics, r3.metrics)
+    _same(r2.ci, r3.ci)
+
+
+def test_fitresult_without_the_record_restores_nulls_from_context(tmp_path):
+    """A result.json from before the .npz record (or copied alone): its nulls become the
+    floats they stand for, never None; nulls that are no numbers stay None."""
+    path = _nonfinite_result().save(tmp_path / "res")
+    path.with_suffix(".npz").unlink()
+    r = FitResult.load(path)
+    assert r.std["theta8"] == np.inf and r.ci["theta8"] == [-np.inf, np.inf]
+    assert r.fit["validate"]["s"]["engine_speed"] == -np.inf
+    m = r.metrics["validate"]["s"]["engine_speed"]
+    assert m["fit"] == -np.inf and m["rmse"] == np.inf and np.isnan(m["acf1"])
+    assert np.isnan(r.noise_std["engine_speed"]) and np.isnan(r.cost)
+    assert r.options["measured"] is None and r.init["stage_b"] is None
+    assert r.std["theta1"] == 0.25 and r.ci["theta1"] == [1.0, 2.0]
+
+
 def test_metrics_on_known_inputs():
     y = np.sin(np.linspace(0, 6, 200))
     assert nrmse_fit(y, y) == pytest.approx(100.0)

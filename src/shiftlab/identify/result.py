@@ -16,22 +16,71 @@ ARRAY_FIELDS = ("theta_array", "q0_array", "cost_history", "grad_norm_history",
                 "covariance", "correlation", "train_states", "validate_states", "t")
 
 
-def _clean(o):
-    """JSON-safe: numpy -> python, non-finite floats -> None."""
+def _clean(o, found: list | None = None, path: tuple = ()):
+    """JSON-safe: numpy -> python, non-finite floats -> None.
+
+    ``found``: each non-finite float is appended to it as (path in the JSON, value), so
+    :meth:`FitResult.save` can keep what the nulls stood for in the .npz.
+    """
     if isinstance(o, dict):
-        return {str(k): _clean(v) for k, v in o.items()}
+        return {str(k): _clean(v, found, (*path, str(k))) for k, v in o.items()}
     if isinstance(o, (list, tuple)):
-        return [_clean(v) for v in o]
+        return [_clean(v, found, (*path, i)) for i, v in enumerate(o)]
     if isinstance(o, np.ndarray):
-        return _clean(o.tolist())
+        return _clean(o.tolist(), found, path)
     if isinstance(o, (np.floating, float)):
         v = float(o)
-        return v if math.isfinite(v) else None
+        if math.isfinite(v):
+            return v
+        if found is not None:
+            found.append((path, v))
+        return None
     if isinstance(o, (np.integer,)):
         return int(o)
     if isinstance(o, np.bool_):
         return bool(o)
     return o
+
+
+#: .npz entries recording the non-finite floats result.json holds as null: their JSON
+#: paths (each a JSON list of keys and indices) and values
+NONFINITE_PATHS, NONFINITE_VALUES = "nonfinite_paths", "nonfinite_values"
+
+
+def _restore(d: dict, paths, values) -> None:
+    """Put each recorded non-finite value back where ``d`` (the JSON) holds its null."""
+    for p, v in zip(paths, values, strict=True):
+        path = json.loads(str(p))
+        o = d
+        try:
+            for k in path[:-1]:
+                o = o[k]
+            if o[path[-1]] is None:
+                o[path[-1]] = float(v)
+        except (KeyError, IndexError, TypeError):  # edited since: that value is gone
+            continue
+
+
+def _nulls_to(o, value):
+    """``o`` with each null replaced by ``value(key)`` (its dict key or list index)."""
+    if isinstance(o, dict):
+        return {k: value(k) if v is None else _nulls_to(v, value) for k, v in o.items()}
+    if isinstance(o, list):
+        return [value(i) if v is None else _nulls_to(v, value) for i, v in enumerate(o)]
+    return o
+
+
+#: what a null stands for in a result.json without the .npz record (written before the
+#: record existed, or copied alone), by section and key: a std is inf (a flat direction
+#: of the cost), a CI [-inf, inf], a fit % -inf and an RMSE inf (a diverged simulation,
+#: :mod:`shiftlab.identify.metrics`); any other metric NaN
+CONTEXT_NULLS = {
+    "std": lambda k: math.inf,
+    "ci": lambda k: -math.inf if k == 0 else math.inf,
+    "fit": lambda k: -math.inf,
+    "metrics": lambda k: {"fit": -math.inf, "rmse": math.inf}.get(k, math.nan),
+    "noise_std": lambda k: math.nan,
+}
 
 
 @dataclass
@@ -117,26 +166,39 @@ class FitResult:
     def theta_vector(self) -> np.ndarray:
         return np.array([self.theta[k] for k in self.param_names])
 
-    def to_dict(self) -> dict:
+    def to_dict(self, found: list | None = None) -> dict:
+        """The result.json content (non-finite floats as null; ``found``: see
+        :func:`_clean`)."""
         d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k not in ARRAY_FIELDS}
         d["cost_history"] = self.cost_history
         d["grad_norm_history"] = self.grad_norm_history
-        return _clean(d)
+        return _clean(d, found)
 
     def save(self, folder, name: str = "result") -> Path:
-        """Write ``folder/result.json`` and ``folder/result.npz``; returns the JSON path."""
+        """Write ``folder/result.json`` and ``folder/result.npz``; returns the JSON path.
+
+        JSON has no inf or NaN, so result.json holds them as null; the .npz records
+        which value each null stands for and :meth:`load` puts it back (exact round trip).
+        """
         from shiftlab.atomic import replace_atomic, write_json_atomic
 
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
+        found: list = []
+        payload = self.to_dict(found)
+        found = [(p, v) for p, v in found if p[0] not in ARRAY_FIELDS]  # (in the .npz)
         arrays = {k: np.asarray(getattr(self, k), float) for k in ARRAY_FIELDS
                   if getattr(self, k) is not None}
+        arrays[NONFINITE_PATHS] = np.array([json.dumps(p) for p, _ in found], dtype=str)
+        arrays[NONFINITE_VALUES] = np.array([v for _, v in found], float)
         replace_atomic(folder / f"{name}.npz", lambda f: np.savez(f, **arrays))
-        return write_json_atomic(folder / f"{name}.json", self.to_dict())
+        return write_json_atomic(folder / f"{name}.json", payload)
 
     @classmethod
     def load(cls, path) -> FitResult:
-        """Load from ``result.json`` (or a folder holding it); arrays from the .npz."""
+        """Load from ``result.json`` (or a folder holding it); arrays from the .npz, and
+        the inf / NaN values result.json holds as null (from the .npz record, or by
+        :data:`CONTEXT_NULLS` where a file has none)."""
         path = Path(path)
         if path.is_dir():
             path = path / "result.json"
@@ -146,6 +208,17 @@ class FitResult:
             raise DataError(f"{path}: no fit result there; check the path") from None
         except json.JSONDecodeError as e:
             raise DataError(f"{path}: not valid JSON ({e})") from None
+        npz = path.with_suffix(".npz")
+        arrays = {}
+        if npz.exists():
+            with np.load(npz) as z:
+                arrays = {k: z[k] for k in z.files}
+        if isinstance(d, dict) and NONFINITE_PATHS in arrays:
+            _restore(d, arrays[NONFINITE_PATHS], arrays[NONFINITE_VALUES])
+        elif isinstance(d, dict):
+            for k, value in CONTEXT_NULLS.items():
+                if k in d:
+                    d[k] = _nulls_to(d[k], value)
         fields = set(cls.__dataclass_fields__)
         kw = {k: v for k, v in d.items() if k in fields and k not in ARRAY_FIELDS}
         missing = [k for k in ("model", "param_names", "theta") if k not in kw]
@@ -160,11 +233,9 @@ class FitResult:
         for k in ("cost", "cost_start", "grad_norm"):
             kw[k] = float("nan") if kw[k] is None else kw[k]
         r = cls(**kw)
-        npz = path.with_suffix(".npz")
-        if npz.exists():
-            with np.load(npz) as z:
-                for k in z.files:
-                    setattr(r, k, z[k])
+        for k in ARRAY_FIELDS:
+            if k in arrays:
+                setattr(r, k, arrays[k])
         return r
 
     def to_frame(self):
