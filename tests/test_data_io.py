@@ -275,6 +275,8 @@ def test_write_refuses_non_finite(tmp_path, shift):
     (1.0, "N·m", "N*m", 1.0),
     (1.0, "lbf*ft", "N*m", 1.3558179483314004),
     (100.0, "kPa", "bar", 1.0),
+    (1000.0, "hPa", "bar", 1.0),
+    (1000.0, "mbar", "bar", 1.0),
     (1e5, "Pa", "bar", 1.0),
     (1.0, "MPa", "bar", 10.0),
     (14.503773773020923, "psi", "bar", 1.0),
@@ -300,6 +302,31 @@ def test_unknown_and_incompatible_units():
         convert(1.0, "kpaa", "bar")
     with pytest.raises(DataError, match="cannot convert `rpm`"):
         convert(1.0, "rpm", "bar")
+
+
+@pytest.mark.parametrize("unit, needles", [
+    # a known unit with a prefix added is *not* that unit: the hint says so and how far off
+    ("kbar", ("not `bar`", "1000x too small")),
+    ("daN*m", ("not `n*m`", "10x too small")),
+    ("N*mm", ("not `n*m`", "1000x too large")),
+    ("kpsi", ("not `psi`", "1000x too small")),
+    # another close name: offered with its scale, never as if it were the same unit
+    ("kgf*m", ("did you mean `kn*m`, 1 kn*m = 1000 N*m", "only if")),
+    ("kpaa", ("did you mean `kpa`, 1 kpa = 0.01 bar", "only if")),
+    ("barr", ("did you mean `bar`, the canonical unit", "only if")),
+])
+def test_unit_hints_say_the_scale(unit, needles):
+    """A unit suggestion never proposes a unit of another scale unsaid (`hPa` was once
+    answered with `pa`, which read the pressure 100x too small)."""
+    with pytest.raises(DataError) as ei:
+        convert(1.0, unit, "bar")
+    for n in needles:
+        assert n in str(ei.value), str(ei.value)
+    with pytest.raises(DataError) as ei:  # so does a file's unit (as an MDF declares it)
+        ChannelMap({"P_On": "oncoming_pressure_bar"}).apply(
+            {"P_On": np.ones(3)}, {"P_On": unit}, source="log.mf4")
+    assert "log.mf4" in str(ei.value) and needles[0] in str(ei.value)
+    assert "did you mean `pa`" not in str(ei.value)
 
 
 # --- channel map ------------------------------------------------------------------

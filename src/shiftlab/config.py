@@ -152,7 +152,7 @@ class DataOptions:
             if not isinstance(u, str) or not _units.is_known(u):
                 raise ConfigError(
                     f"`units`: `{k} = \"{u}\"` is not a unit shiftlab knows"
-                    f"{suggest(_units.normalize_unit(str(u)), _units.known_units())}; "
+                    f"{_units.suggest_unit(str(u))}; "
                     "known: rpm, rad/s, 1/min, rev/s, N*m, lbf*ft, %, bar, kPa, Pa, psi, MPa")
         try:  # `config --check` must catch a misspelled target channel or unit too
             self.channel_map_object()

@@ -29,7 +29,13 @@ class SimulationError(ShiftlabError, RuntimeError):
     """A simulation diverged or left the model's valid region."""
 
 
+def closest(name: str, choices) -> str | None:
+    """The closest of ``choices`` to ``name`` (difflib, ratio >= 0.5), or None."""
+    match = difflib.get_close_matches(str(name), [str(c) for c in choices], n=1, cutoff=0.5)
+    return match[0] if match else None
+
+
 def suggest(name: str, choices) -> str:
     """Return ' (did you mean `x`?)' for the closest of `choices`, or ''."""
-    match = difflib.get_close_matches(str(name), [str(c) for c in choices], n=1, cutoff=0.5)
-    return f" (did you mean `{match[0]}`?)" if match else ""
+    match = closest(name, choices)
+    return f" (did you mean `{match}`?)" if match else ""

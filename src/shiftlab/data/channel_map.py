@@ -228,8 +228,9 @@ class ChannelMap:
             if not _units.is_known(unit):
                 raise DataError(
                     f"{where}channel `{name}` (-> `{canon}`) has unit `{unit}`"
-                    f"{suggest(_units.normalize_unit(unit), _units.known_units())}, which shiftlab "
-                    f"does not know; give one it knows: `[data] units = {{ {name} = "
+                    f"{_units.suggest_unit(unit)}, which shiftlab "
+                    f"does not know; convert the channel to a unit it knows and declare "
+                    f"that, e.g. for {CANONICAL_COLUMNS[canon]}: `[data] units = {{ {name} = "
                     f"\"{CANONICAL_COLUMNS[canon]}\" }}` in the --config TOML (Python: "
                     f"ChannelMap({{'{name}': ('{canon}', '{CANONICAL_COLUMNS[canon]}')}}))"
                 )

@@ -6,6 +6,9 @@ spaces removed and ``·``/``.`` read as ``*`` (``Nm``, ``N.m``, ``N·m`` are all
 
 ``%`` is a torque in percent of a reference torque (ECU style): ``convert`` needs the
 ``reference`` torque [N*m] for it.
+
+An unknown unit gets the closest known one as a hint (:func:`suggest_unit`), with its
+scale said: ``hPa`` must not be fixed by declaring ``Pa`` (100x too small).
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ import math
 
 import numpy as np
 
-from shiftlab.errors import DataError, suggest
+from shiftlab.errors import DataError, closest
 
 #: dimension -> canonical unit
 CANONICAL_UNITS: dict[str, str] = {
@@ -62,6 +65,7 @@ _UNITS: dict[str, tuple[str, float]] = {
     # pressures
     "bar": ("pressure", 1.0),
     "mbar": ("pressure", 1e-3),
+    "hpa": ("pressure", 1e-3),  # = mbar
     "pa": ("pressure", 1e-5),
     "kpa": ("pressure", 1e-2),
     "mpa": ("pressure", 10.0),
@@ -84,13 +88,68 @@ _UNITS: dict[str, tuple[str, float]] = {
 }
 
 
+def _spelled(unit: str) -> str:
+    """``unit`` without spaces and brackets, ``·``/``⋅`` as ``*``, case kept."""
+    u = str(unit).strip().replace(" ", "").replace("·", "*").replace("⋅", "*")
+    return u.replace("[", "").replace("]", "")
+
+
 def normalize_unit(unit: str) -> str:
     """Lookup key of a unit string: lower case, no spaces, ``·``/``.`` -> ``*``."""
-    u = str(unit).strip().lower().replace(" ", "").replace("·", "*").replace("⋅", "*")
-    u = u.replace("[", "").replace("]", "")
+    u = _spelled(unit).lower()
     if u not in _UNITS:
         u = u.replace(".", "*")
     return u
+
+
+#: SI prefixes as written (``m`` milli, ``M`` mega) -> factor
+_PREFIXES = {"da": 10.0, "h": 1e2, "k": 1e3, "K": 1e3, "M": 1e6, "G": 1e9, "d": 0.1,
+             "c": 1e-2, "m": 1e-3, "u": 1e-6, "µ": 1e-6}
+
+
+def _prefix_factor(unit: str, known: str) -> tuple[str, float] | None:
+    """(prefix, factor) when ``unit`` is the known unit key ``known`` with an SI prefix put
+    before it or before one of its factors (``hPa`` = h * ``pa``, ``N*mm`` = ``n*m``
+    with m on the metre), else None."""
+    key = normalize_unit(unit)
+    spelled = _spelled(unit)
+    if spelled.lower() != key:
+        spelled = spelled.replace(".", "*")
+    if spelled.lower() != key:  # lower() changed the length: positions do not align
+        spelled = key
+    for i in range(len(key)):
+        if i and key[i - 1] not in "*/-":
+            continue
+        for p, f in _PREFIXES.items():
+            if spelled.startswith(p, i) and key[:i] + key[i + len(p):] == known:
+                return p, f
+    return None
+
+
+def suggest_unit(unit: str) -> str:
+    """' (...)' hint for an unknown ``unit``: the closest known unit with its scale, or
+    (when ``unit`` is a known unit with a prefix added) that it is *not* that unit; ''
+    when nothing is close.  A hint never offers a unit of another scale unsaid."""
+    key = normalize_unit(unit)
+    m = None if key in _UNITS else closest(key, known_units())
+    if m is None:
+        return ""
+    dim, f = _UNITS[m]
+    pf = _prefix_factor(unit, m)
+    if pf is not None:
+        p, k = pf
+        off = f"{k:g}x too small" if k > 1 else f"{1 / k:g}x too large"
+        return (f" (not `{m}`: `{unit}` is `{m}` with the prefix `{p}`, {k:g} x `{m}`, so "
+                f"declaring `{m}` would read the values {off}; convert the channel to a "
+                "unit shiftlab knows)")
+    canon = CANONICAL_UNITS[dim]
+    if math.isnan(f):
+        scale = "a torque in % of the reference torque"
+    elif normalize_unit(canon) == m:
+        scale = "the canonical unit"
+    else:
+        scale = f"1 {m} = {f:.6g} {canon}"
+    return f" (did you mean `{m}`, {scale}? only if the values are at that scale)"
 
 
 def unit_info(unit: str) -> tuple[str, float]:
@@ -98,7 +157,7 @@ def unit_info(unit: str) -> tuple[str, float]:
     key = normalize_unit(unit)
     if key not in _UNITS:
         raise DataError(
-            f"unknown unit `{unit}`{suggest(key, _UNITS)}; known units: "
+            f"unknown unit `{unit}`{suggest_unit(unit)}; known units: "
             + ", ".join(sorted(k for k in _UNITS if k))
         )
     return _UNITS[key]
