@@ -166,9 +166,11 @@ class FitResult:
     def theta_vector(self) -> np.ndarray:
         return np.array([self.theta[k] for k in self.param_names])
 
-    def to_dict(self, found: list | None = None) -> dict:
-        """The result.json content (non-finite floats as null; ``found``: see
-        :func:`_clean`)."""
+    def to_dict(self) -> dict:
+        return self._json()
+
+    def _json(self, found: list | None = None) -> dict:
+        """The result.json content, non-finite floats as null (``found``: see _clean)."""
         d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k not in ARRAY_FIELDS}
         d["cost_history"] = self.cost_history
         d["grad_norm_history"] = self.grad_norm_history
@@ -185,7 +187,7 @@ class FitResult:
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         found: list = []
-        payload = self.to_dict(found)
+        payload = self._json(found)
         found = [(p, v) for p, v in found if p[0] not in ARRAY_FIELDS]  # (in the .npz)
         arrays = {k: np.asarray(getattr(self, k), float) for k in ARRAY_FIELDS
                   if getattr(self, k) is not None}
@@ -196,9 +198,10 @@ class FitResult:
 
     @classmethod
     def load(cls, path) -> FitResult:
-        """Load from ``result.json`` (or a folder holding it); arrays from the .npz, and
-        the inf / NaN values result.json holds as null (from the .npz record, or by
-        :data:`CONTEXT_NULLS` where a file has none)."""
+        """Load from ``result.json`` (or a folder holding it); arrays and inf/NaN from the .npz.
+
+        result.json holds inf / NaN as null: the .npz's record restores them exactly; a
+        file without the record gets them by :data:`CONTEXT_NULLS`."""
         path = Path(path)
         if path.is_dir():
             path = path / "result.json"
