@@ -130,6 +130,15 @@ def _radps(df):
     return df
 
 
+def _scaled(factor, *cols):
+    """The columns multiplied by ``factor``: logged in another unit than declared."""
+    def edit(df):
+        for c in cols:
+            df[c] = df[c] * factor
+        return df
+    return edit
+
+
 def _truncated(fmt):
     def build(tmp, good):
         from shiftlab.data import read_experiment, write_experiment
@@ -210,6 +219,11 @@ CASES = [
     csv_case("mixed sampling rates", _time_edit(_mixed),
              ("bad.csv", "time_s", "sampling", "resample")),
     csv_case("rad/s declared as rpm", _radps, ("bad.csv", "engine_speed_rpm", "rad/s")),
+    csv_case("torque in kN*m declared N*m", _scaled(1e-3, "propshaft_torque_Nm"),
+             ("bad.csv", "propshaft_torque_Nm", "kN*m", "bad.csv.json")),
+    csv_case("pressures in MPa declared bar",
+             _scaled(0.1, "offgoing_pressure_bar", "oncoming_pressure_bar"),
+             ("bad.csv", "offgoing_pressure_bar", "too low", "MPa")),
     csv_case("turbine speed zero", _set("turbine_speed_rpm", slice(None), 0.0),
              ("bad.csv", "turbine_speed_rpm", "zero", "sensor")),
     csv_case("turbine speed near zero", _set("turbine_speed_rpm", slice(None), 3.0),

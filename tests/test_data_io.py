@@ -233,6 +233,84 @@ def test_pressure_in_kpa_declared_bar(tmp_path):
         read_experiment(p)
 
 
+@pytest.mark.parametrize("channel, factor, needles", [
+    ("propshaft_torque_Nm", 1e-3, ("never exceeds", "kN*m")),  # kN*m declared N*m
+    ("engine_torque_Nm", 1e-3, ("never exceeds", "kN*m")),
+    ("propshaft_torque_Nm", 0.01, ("ratio 0.0211", "100x too small")),  # below any gear
+    ("offgoing_pressure_bar", 0.1, ("too low", "MPa")),  # MPa declared bar
+    ("oncoming_pressure_bar", 0.1, ("too low", "MPa")),
+])
+def test_unit_slips_below_the_upper_bounds(tmp_path, channel, factor, needles):
+    """Values too small (or a ratio off) by a unit slip are named with the likely unit
+    and where to declare it (here the canonical file's sidecar)."""
+    df = _frame(None)
+    df[channel] *= factor
+    p = _csv(tmp_path, df)
+    with pytest.raises(DataError) as ei:
+        read_experiment(p)
+    msg = str(ei.value)
+    assert "bad.csv" in msg and f"`{channel}`" in msg, msg
+    for n in needles:
+        assert n in msg, msg
+    if "MPa" in needles or "kN*m" in needles:
+        assert f'"units": {{"{channel}": "{needles[-1]}"}}' in msg and "bad.csv.json" in msg
+
+
+def test_pressure_that_does_not_follow_its_command(tmp_path):
+    df = synthetic_shift().to_frame()
+    df["oncoming_pressure_cmd_bar"] *= 0.25  # both peaks plausible alone (14, 3.5 bar)
+    with pytest.raises(DataError, match=r"`oncoming_pressure_bar` peaks at 14 bar while its "
+                       r"command `oncoming_pressure_cmd_bar` peaks at 3\.5 bar \(ratio 4\)"):
+        read_experiment(_csv(tmp_path, df))
+
+
+def test_clutch_pressure_that_cannot_hold_the_engine_torque():
+    e = synthetic_shift()
+    e.channels["engine_torque_Nm"] = e["engine_torque_Nm"] * 5  # 925 N*m on a 4 bar peak
+    probs = plausibility(e)
+    assert any("`offgoing_pressure_bar`" in p and "to transmit" in p for p in probs), probs
+
+
+def test_mapped_channel_unit_slip_names_the_file_channel():
+    """A mapped file's problem names its channel and the [data] units line that fixes it:
+    hPa declared as Pa (the walkthrough's MDF) reads the pressure 100x too small."""
+    e = synthetic_shift(commands=False)
+    e.channels["oncoming_pressure_bar"] = e["oncoming_pressure_bar"] * 0.01
+    e.metadata["channel_sources"] = {"oncoming_pressure_bar": ["P_On", "Pa"]}
+    (msg,) = plausibility(e)
+    assert "100x too small" in msg and '`[data] units = { P_On = "hPa" }`' in msg, msg
+
+
+def test_plant_data_keeps_a_margin_to_the_lower_bounds():
+    """The plant's shifts (seeds, throttles 12-100 %, excited calibrations) and the test
+    fixtures pass, each quantity at least 2x inside its bound (measured: torque ratio
+    >= 1.6 against 0.1, engine peak >= 47 N*m against 1, pressure peak >= 10.9 bar
+    (fixtures 4.0) against 2, engine torque / pressure peak <= 37 N*m/bar (fixtures 48)
+    against 200, measured / command peak within 1.15 against 3)."""
+    from shiftlab import plant
+    from shiftlab.control.excitation import excited_ensemble
+    from shiftlab.data import validate as v
+    from synthetic import drive_log
+
+    exps = [*plant.ensemble(3, seed=1), *excited_ensemble(6, seed=2, spread=1.0),
+            synthetic_shift(noise=1.0, seed=3), drive_log()]
+    for thr in (12.0, 100.0):
+        exps += plant.ensemble(2, seed=4, params=plant.PlantParams(throttle_pct=thr))
+    for e in exps:
+        assert plausibility(e) == [], e.name
+        eng = np.abs(e["engine_torque_Nm"]).max()
+        ratio = np.abs(e["propshaft_torque_Nm"]).max() / eng
+        assert ratio >= 2 * v.MIN_OUTPUT_TORQUE_RATIO and eng >= 2 * v.NEAR_ZERO_NM, e.name
+        top = {c: e[c].max() for c in v.PRESSURE_COLUMNS if c in e and np.ptp(e[c]) > 0}
+        for c, p in top.items():
+            assert p >= 2 * v.MIN_APPLIED_PRESSURE_BAR, (e.name, c)
+            assert eng / p <= v.MAX_CLUTCH_NM_PER_BAR / 2, (e.name, c)
+        for m, c in zip(v.PRESSURE_COLUMNS[:2], v.PRESSURE_COLUMNS[2:], strict=True):
+            if m in top and c in top:
+                r = top[m] / top[c]
+                assert max(r, 1 / r) <= v.PRESSURE_COMMAND_FACTOR / 2, (e.name, m)
+
+
 def test_plausible_data_has_no_problems(shift):
     assert plausibility(shift) == []
 

@@ -126,6 +126,21 @@ def _prefix_factor(unit: str, known: str) -> tuple[str, float] | None:
     return None
 
 
+#: the usual spelling of the units messages name (a subset of the known ones)
+SPELLED_UNITS = ("rpm", "rad/s", "rev/s", "N*m", "kN*m", "lbf*ft", "bar", "hPa", "mbar",
+                 "kPa", "MPa", "Pa", "psi", "s", "ms", "us", "km/h", "m/s", "mph")
+
+
+def unit_with_factor(dimension: str, factor: float) -> str | None:
+    """The usual spelling of the known ``dimension`` unit that is ``factor`` times the
+    canonical one (``("pressure", 10)`` -> ``MPa``), or None."""
+    for u in SPELLED_UNITS:
+        d, f = _UNITS[normalize_unit(u)]
+        if d == dimension and math.isclose(f, factor, rel_tol=1e-9):
+            return u
+    return None
+
+
 def suggest_unit(unit: str) -> str:
     """' (...)' hint for an unknown ``unit``: the closest known unit with its scale, or
     (when ``unit`` is a known unit with a prefix added) that it is *not* that unit; ''

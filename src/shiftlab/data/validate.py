@@ -7,10 +7,13 @@ is line 1).
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 
-from shiftlab.data.experiment import REQUIRED_COLUMNS, Experiment
+from shiftlab.data import units as _units
+from shiftlab.data.experiment import CANONICAL_COLUMNS, REQUIRED_COLUMNS, Experiment
 from shiftlab.errors import DataError, suggest
 
 #: a speed channel whose peak stays below this [rpm] is a dead sensor / wrong channel
@@ -26,6 +29,28 @@ PRESSURE_COLUMNS = (
     "oncoming_pressure_cmd_bar",
 )
 TORQUE_COLUMNS = ("propshaft_torque_Nm", "engine_torque_Nm", "engine_torque_request_Nm")
+
+# Lower bounds and ratios (a unit slip is a factor of 10 or more; each bound keeps a
+# factor of 2 or more to the plant's and the tests' data, see tests/test_data_io.py):
+#: a torque whose peak stays below this [N*m] is dead or not in N*m: a running engine
+#: overcomes its own friction (10 N*m and more) and drives the car through the shift
+NEAR_ZERO_NM = 1.0
+#: the propshaft torque peak is at least this times the engine torque peak: a forward gear
+#: (>= ~0.6) times the converter's torque ratio (>= 1) times the efficiency (>= ~0.85)
+#: gives >= ~0.5 (the plant ~2); kN*m declared as N*m gives ~0.002.  (Too large a
+#: propshaft torque, N*mm as N*m, exceeds 20000 N*m.)
+MIN_OUTPUT_TORQUE_RATIO = 0.1
+#: ... checked when the engine torque peaks at this [N*m] or more (under load)
+LOADED_ENGINE_NM = 20.0
+#: an applied clutch's pressure peaks above this [bar]: its return spring (~1 bar) plus
+#: the torque it holds (line pressures are 4-25 bar: MPa declared as bar gives 0.4-2.5)
+MIN_APPLIED_PRESSURE_BAR = 2.0
+#: the most torque one bar of clutch pressure holds [N*m/bar] (clutch packs 20-100, the
+#: plant 45): a pressure peak below engine torque / this cannot transmit the engine torque
+MAX_CLUTCH_NM_PER_BAR = 200.0
+#: a measured pressure's peak and its command's agree within this factor (a solenoid's
+#: gain is about 1)
+PRESSURE_COMMAND_FACTOR = 3.0
 
 
 def where(row: int, csv: bool) -> str:
@@ -208,6 +233,88 @@ def _probable_speed_unit(peak: float) -> str:
     return "not rpm"
 
 
+def _rescaled(exp: Experiment, c: str, k: float) -> str:
+    """How to fix channel ``c`` of ``exp`` whose values are ``k`` times too small (k > 1)
+    or too large: the unit to declare for its file channel, and where."""
+    src = exp.metadata.get("channel_sources", {}).get(c)
+    name, declared = (str(src[0]), str(src[1])) if src else (c, CANONICAL_COLUMNS[c])
+    dim, f = _units.unit_info(declared)
+    right = _units.unit_with_factor(dim, f * k)
+    off = f"{k:g}x too small" if k > 1 else f"{1 / k:g}x too large"
+    if right is None:
+        return f"the values look {off} for `{declared}`: convert the channel or " + UNIT_HINT
+    if src:
+        fix = (f"`[data] units = {{ {name} = \"{right}\" }}` in the --config TOML (Python: "
+               f"ChannelMap({{'{name}': ('{c}', '{right}')}}))")
+    else:  # a canonical file: its sidecar declares the units (no channel map applies)
+        side = Path(str(exp.metadata.get("source", "<file>"))).name + ".json"
+        fix = f"`\"units\": {{\"{c}\": \"{right}\"}}` in its sidecar {side}, or convert it"
+    return f"the values look {off} (logged in {right}, read as {declared}?): declare {right}: {fix}"
+
+
+def _decade(ratio: float) -> float:
+    """The power of ten nearest ``ratio`` (how far a unit slip put the values)."""
+    return float(10.0 ** round(np.log10(ratio)))
+
+
+def _torque_problems(exp: Experiment, flagged: set) -> list[str]:
+    """A torque near zero, and a propshaft torque below what any gear and converter give
+    from the engine torque (:data:`MIN_OUTPUT_TORQUE_RATIO`): kN*m declared as N*m."""
+    probs = []
+    peak = {c: float(np.max(np.abs(exp[c]))) for c in TORQUE_COLUMNS[:2] if c in exp}
+    for c, p in peak.items():
+        if p < NEAR_ZERO_NM:
+            flagged.add(c)
+            probs.append(
+                f"`{c}` never exceeds {p:.4g} N*m in magnitude, far below what a running "
+                "engine delivers (its friction alone is over 10 N*m); the sensor is dead, or "
+                + _rescaled(exp, c, 1000.0))
+    eng, out = peak.get("engine_torque_Nm"), peak.get("propshaft_torque_Nm")
+    if eng is None or out is None or flagged & set(peak) or eng < LOADED_ENGINE_NM:
+        return probs
+    if out < MIN_OUTPUT_TORQUE_RATIO * eng:
+        flagged.add("propshaft_torque_Nm")
+        probs.append(
+            f"`propshaft_torque_Nm` peaks at {out:.4g} N*m while `engine_torque_Nm` reaches "
+            f"{eng:.4g} N*m (ratio {out / eng:.3g}); any forward gear and the converter give "
+            f"{MIN_OUTPUT_TORQUE_RATIO:g} x the engine torque or more (typically about 2): "
+            + _rescaled(exp, "propshaft_torque_Nm", _decade(2.0 * eng / out)))
+    return probs
+
+
+def _pressure_problems(exp: Experiment, flagged: set, engine_Nm: float) -> list[str]:
+    """Clutch pressures whose peak could hold no torque (:data:`MIN_APPLIED_PRESSURE_BAR`)
+    or not the engine's (``engine_Nm`` / :data:`MAX_CLUTCH_NM_PER_BAR`), and measured
+    pressures that do not follow their command (MPa declared as bar, hPa as Pa, ...)."""
+    probs = []
+    top = {c: float(np.max(exp[c])) for c in PRESSURE_COLUMNS
+           if c in exp and c not in flagged and np.ptp(exp[c]) > 0}  # (constant: unused)
+    hold = engine_Nm / MAX_CLUTCH_NM_PER_BAR
+    need = max(MIN_APPLIED_PRESSURE_BAR, hold)
+    why = (f"to transmit `engine_torque_Nm`'s {engine_Nm:.4g} N*m (>= {hold:.3g} bar at "
+           f"{MAX_CLUTCH_NM_PER_BAR:g} N*m per bar)" if hold > MIN_APPLIED_PRESSURE_BAR else
+           f"for an applied clutch (>= {MIN_APPLIED_PRESSURE_BAR:g} bar)")
+    for c, p in top.items():
+        if 0.0 < p < need:
+            flagged.add(c)
+            probs.append(f"`{c}` peaks at {p:.4g} bar, too low {why}; the sensor is dead, or "
+                         + _rescaled(exp, c, max(10.0, _decade(10.0 / p))))
+    for m, c in zip(PRESSURE_COLUMNS[:2], PRESSURE_COLUMNS[2:], strict=True):
+        pm, pc = top.get(m), top.get(c)
+        if m in flagged or c in flagged or not pm or not pc or pm <= 0 or pc <= 0:
+            continue
+        if not 1 / PRESSURE_COMMAND_FACTOR <= pm / pc <= PRESSURE_COMMAND_FACTOR:
+            # the one farther from a typical 10 bar took the wrong unit
+            bad, ref = (m, c) if abs(np.log(pm / 10.0)) >= abs(np.log(pc / 10.0)) else (c, m)
+            flagged.add(bad)
+            probs.append(
+                f"`{m}` peaks at {pm:.4g} bar while its command `{c}` peaks at {pc:.4g} bar "
+                f"(ratio {pm / pc:.3g}); a pressure follows its command within a factor "
+                f"{PRESSURE_COMMAND_FACTOR:g}, so `{bad}` looks wrong: "
+                + _rescaled(exp, bad, _decade(top[ref] / top[bad])))
+    return probs
+
+
 def plausibility(exp: Experiment, csv: bool = False) -> list[str]:
     """Physical sanity checks of canonical channels; a list of problems (empty if fine).
 
@@ -216,7 +323,12 @@ def plausibility(exp: Experiment, csv: bool = False) -> list[str]:
     above 15000 rpm, pressures below -0.5 bar (more than sensor noise) or above 60 bar
     (probably kPa or psi), torques above 20000 N*m, a speed that stays near zero (dead
     sensor), gaps and mixed sampling rates in ``time_s``, and a time step above 0.5 s
-    (probably ms).
+    (probably ms).  Lower bounds, each against a unit slip (kN*m as N*m, MPa as bar, hPa
+    as Pa): a torque peak below 1 N*m; a propshaft torque peak below 0.1 x the engine's
+    (engine above 20 N*m); a clutch pressure peak below 2 bar or below the engine
+    torque / 200 N*m per bar (what no clutch could transmit the engine torque with); a
+    measured pressure peak off its command's by more than a factor 3.  Constant channels
+    (unused) are not judged.
     """
     probs: list[str] = []
     peak = {c: float(np.max(np.abs(exp[c]))) for c in SPEED_COLUMNS if c in exp}
@@ -272,6 +384,7 @@ def plausibility(exp: Experiment, csv: bool = False) -> list[str]:
                 "(absolute pressure? subtract 1.013 bar)"
             )
         if top > 60.0:
+            flagged.add(c)
             guess = "Pa" if top > 1e4 else "kPa or psi"
             probs.append(
                 f"`{c}` reaches {top:.4g} bar, above any transmission line pressure; the "
@@ -279,7 +392,12 @@ def plausibility(exp: Experiment, csv: bool = False) -> list[str]:
             )
     for c in TORQUE_COLUMNS:
         if c in exp and float(np.max(np.abs(exp[c]))) > 20000.0:
+            flagged.add(c)
             probs.append(f"`{c}` exceeds 20000 N*m; check its unit (N*m expected)")
+    probs += _torque_problems(exp, flagged)
+    eng_ok = "engine_torque_Nm" in exp and "engine_torque_Nm" not in flagged
+    probs += _pressure_problems(
+        exp, flagged, float(np.max(np.abs(exp["engine_torque_Nm"]))) if eng_ok else 0.0)
     samp = sampling_problem(exp.time, csv)
     if samp:
         probs.append(samp)
