@@ -110,14 +110,23 @@ def test_result_json_csv_round_trip(result, tmp_path):
 
 
 def test_result_round_trip_keeps_inf_and_nan(result, tmp_path):
-    """control.json carries non-finite numbers (as JSON's NaN / Infinity extension, which
-    Python reads back): a diverged cost or metric loads as the float it was, not None."""
+    """control.json is strict JSON (its NaN / Infinity tokens broke jq, JavaScript and
+    MATLAB readers): non-finite numbers are null there and listed under `nonfinite`, so a
+    diverged cost or metric loads as the float it was, not None."""
     import dataclasses
+    import json
 
     inf, nan = float("inf"), float("nan")
     r = dataclasses.replace(result, cost_final=inf, cost_history=[1.0, inf, nan],
                             breakdown={"dip": -inf, "jerk": nan}, theta=[1.0, nan])
-    back = ControlResult.load(r.save(tmp_path)[0])
+    pj = r.save(tmp_path)[0]
+
+    def refuse(token):
+        raise AssertionError(f"non-standard JSON token {token}")
+
+    raw = json.loads(pj.read_text(), parse_constant=refuse)
+    assert raw["cost_final"] is None and raw["nonfinite"]["values"][0] == "inf"
+    back = ControlResult.load(pj)
     assert back.cost_final == inf and back.breakdown["dip"] == -inf
     assert np.isnan(back.breakdown["jerk"]) and np.isnan(back.theta[1])
     assert back.cost_history[:2] == [1.0, inf] and np.isnan(back.cost_history[2])

@@ -20,6 +20,56 @@ def _jsonable(o):
     raise TypeError(f"not JSON-serializable: {type(o).__name__}")
 
 
+def json_safe(o, found: list | None = None, path: tuple = ()):
+    """A strict-JSON copy of ``o``: NumPy values as Python ones, non-finite floats as
+    None (JSON has no NaN or Infinity; Python's ``NaN`` tokens break jq, JavaScript and
+    MATLAB readers).  ``found``: each non-finite float is appended to it as (its path in
+    the JSON, value), for a writer that keeps what the nulls stood for elsewhere."""
+    import math
+
+    import numpy as np
+
+    if isinstance(o, dict):
+        return {str(k): json_safe(v, found, (*path, str(k))) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [json_safe(v, found, (*path, i)) for i, v in enumerate(o)]
+    if isinstance(o, np.ndarray):
+        return json_safe(o.tolist(), found, path)
+    if isinstance(o, (bool, np.bool_)):
+        return bool(o)
+    if isinstance(o, (np.floating, float)):
+        v = float(o)
+        if math.isfinite(v):
+            return v
+        if found is not None:
+            found.append((path, v))
+        return None
+    if isinstance(o, np.integer):
+        return int(o)
+    return o
+
+
+def restore_nonfinite(d, paths, values) -> None:
+    """Put each recorded non-finite value back where ``d`` (read JSON) holds its null:
+    ``paths`` as :func:`json_safe` found them (lists of keys and indices, or those as JSON
+    text), ``values`` floats or their text ("inf", "-inf", "nan")."""
+    for p, v in zip(paths, values, strict=True):
+        path = json.loads(str(p)) if isinstance(p, str) or not isinstance(p, list) else p
+        o = d
+        try:
+            for k in path[:-1]:
+                o = o[k]
+            if o[path[-1]] is None:
+                o[path[-1]] = float(v)
+        except (KeyError, IndexError, TypeError):  # edited since: that value is gone
+            continue
+
+
+def json_text(payload, **kw) -> str:
+    """``payload`` as strict JSON text (:func:`json_safe`), indented."""
+    return json.dumps(json_safe(payload), indent=2, default=_jsonable, allow_nan=False, **kw)
+
+
 def _umask() -> int:
     """The process's umask (read by setting it, then put back)."""
     mask = os.umask(0o22)
@@ -52,9 +102,10 @@ def replace_atomic(path: Path, write, mode: str = "wb", fsync: bool = False) -> 
 
 
 def write_json_atomic(path: Path, payload: dict) -> Path:
-    """Write JSON (indented, NumPy values as lists/numbers) by :func:`replace_atomic`."""
+    """Write strict JSON (:func:`json_text`: NumPy values as lists/numbers, non-finite
+    floats as null) by :func:`replace_atomic`."""
     def write(f):
-        json.dump(payload, f, indent=2, default=_jsonable)
+        f.write(json_text(payload))
         f.write("\n")
 
     return replace_atomic(path, write, "w")

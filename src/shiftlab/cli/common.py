@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-import json
 import os
 import sys
 from pathlib import Path
@@ -11,7 +10,7 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from shiftlab.atomic import _jsonable, write_json_atomic  # noqa: F401  (re-exported)
+from shiftlab.atomic import json_text, write_json_atomic  # noqa: F401  (re-exported)
 from shiftlab.errors import ShiftlabError
 
 console = Console(stderr=True)
@@ -53,7 +52,7 @@ def handle_errors(fn):
 def emit(payload: dict, as_json: bool, human=None):
     """Print ``payload`` as JSON on stdout when ``--json``, else call ``human()``."""
     if as_json:
-        sys.stdout.write(json.dumps(payload, indent=2, default=_jsonable) + "\n")
+        sys.stdout.write(json_text(payload) + "\n")
     elif human is not None:
         human()
 

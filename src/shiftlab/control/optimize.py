@@ -15,6 +15,7 @@ JSON (``control.json``) + CSV (``control.csv``).
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -139,6 +140,10 @@ def lbfgsb(fun_and_grad, x0, bounds=None, max_iter: int = 200, tol: float = 1e-1
                 history=[J0, *hist])
 
 
+#: control.json's record of the non-finite numbers it holds as null
+NONFINITE_KEY = "nonfinite"
+
+
 @dataclass
 class ControlResult:
     """Optimized feedforward profiles of one control problem.
@@ -221,6 +226,14 @@ class ControlResult:
 
     @classmethod
     def from_dict(cls, d: dict) -> ControlResult:
+        nf = d.get(NONFINITE_KEY)
+        if isinstance(nf, dict):  # the JSON's nulls that were inf / -inf / NaN
+            import copy
+
+            from shiftlab.atomic import restore_nonfinite
+
+            d = copy.deepcopy(d)
+            restore_nonfinite(d, nf.get("paths", []), nf.get("values", []))
         need = ("time", "profiles", "cost_initial", "cost_final", "status")
         for k in need:
             if k not in d:
@@ -229,11 +242,13 @@ class ControlResult:
         for k in ("engine_torque", "oncoming_clutch", "offgoing_clutch"):
             if k not in prof:
                 raise DataError(f"control result: missing profile `{k}`")
-        arr = lambda k: np.asarray(d.get(k, []), float)  # noqa: E731
+        arr = lambda k: np.asarray(d.get(k, []), float)  # noqa: E731  (null -> NaN)
+        num = lambda v: math.nan if v is None else float(v)  # noqa: E731  (null: not finite)
         return cls(time=np.asarray(d["time"], float), profiles=prof, outputs=arr("outputs"),
                    initial_outputs=arr("initial_outputs"), setpoints=arr("setpoints"),
-                   states=arr("states"), cost_initial=float(d["cost_initial"]),
-                   cost_final=float(d["cost_final"]), cost_history=list(d.get("cost_history", [])),
+                   states=arr("states"), cost_initial=num(d["cost_initial"]),
+                   cost_final=num(d["cost_final"]),
+                   cost_history=[num(v) for v in d.get("cost_history", [])],
                    iterations=int(d.get("iterations", 0)), status=str(d["status"]),
                    message=str(d.get("message", "")), optimizer=str(d.get("optimizer", "")),
                    scales=dict(d.get("scales", {})), theta=list(d.get("theta", [])),
@@ -250,12 +265,21 @@ class ControlResult:
                    baseline_source=str(d.get("baseline_source") or ""))
 
     def save(self, folder) -> tuple[Path, Path]:
-        """Write ``control.json`` and ``control.csv`` into ``folder``."""
-        from shiftlab.atomic import replace_atomic, write_json_atomic
+        """Write ``control.json`` and ``control.csv`` into ``folder``.
+
+        control.json is strict JSON: a non-finite number is null there, and its path and
+        value ("inf", "-inf", "nan") are listed under ``nonfinite`` so :meth:`load`
+        restores it."""
+        from shiftlab.atomic import json_safe, replace_atomic, write_json_atomic
 
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
-        pj = write_json_atomic(folder / "control.json", self.to_dict())
+        found = []  # strict JSON: non-finite numbers as null, recorded to load them back
+        payload = json_safe(self.to_dict(), found)
+        if found:
+            payload[NONFINITE_KEY] = {"paths": [list(p) for p, _ in found],
+                                      "values": [str(v) for _, v in found]}
+        pj = write_json_atomic(folder / "control.json", payload)
         frame = self.to_frame()
         pc = replace_atomic(folder / "control.csv",
                             lambda f: frame.to_csv(f, index=False, float_format="%.9g"), "w")

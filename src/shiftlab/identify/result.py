@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from shiftlab.atomic import json_safe, restore_nonfinite
 from shiftlab.errors import DataError
 
 #: arrays stored in the .npz next to result.json (not in the JSON)
@@ -16,49 +17,9 @@ ARRAY_FIELDS = ("theta_array", "q0_array", "cost_history", "grad_norm_history",
                 "covariance", "correlation", "train_states", "validate_states", "t")
 
 
-def _clean(o, found: list | None = None, path: tuple = ()):
-    """JSON-safe: numpy -> python, non-finite floats -> None.
-
-    ``found``: each non-finite float is appended to it as (path in the JSON, value), so
-    :meth:`FitResult.save` can keep what the nulls stood for in the .npz.
-    """
-    if isinstance(o, dict):
-        return {str(k): _clean(v, found, (*path, str(k))) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_clean(v, found, (*path, i)) for i, v in enumerate(o)]
-    if isinstance(o, np.ndarray):
-        return _clean(o.tolist(), found, path)
-    if isinstance(o, (np.floating, float)):
-        v = float(o)
-        if math.isfinite(v):
-            return v
-        if found is not None:
-            found.append((path, v))
-        return None
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, np.bool_):
-        return bool(o)
-    return o
-
-
 #: .npz entries recording the non-finite floats result.json holds as null: their JSON
 #: paths (each a JSON list of keys and indices) and values
 NONFINITE_PATHS, NONFINITE_VALUES = "nonfinite_paths", "nonfinite_values"
-
-
-def _restore(d: dict, paths, values) -> None:
-    """Put each recorded non-finite value back where ``d`` (the JSON) holds its null."""
-    for p, v in zip(paths, values, strict=True):
-        path = json.loads(str(p))
-        o = d
-        try:
-            for k in path[:-1]:
-                o = o[k]
-            if o[path[-1]] is None:
-                o[path[-1]] = float(v)
-        except (KeyError, IndexError, TypeError):  # edited since: that value is gone
-            continue
 
 
 def _nulls_to(o, value):
@@ -170,11 +131,11 @@ class FitResult:
         return self._json()
 
     def _json(self, found: list | None = None) -> dict:
-        """The result.json content, non-finite floats as null (``found``: see _clean)."""
+        """The result.json content, non-finite floats as null (``found``: see json_safe)."""
         d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k not in ARRAY_FIELDS}
         d["cost_history"] = self.cost_history
         d["grad_norm_history"] = self.grad_norm_history
-        return _clean(d, found)
+        return json_safe(d, found)
 
     def save(self, folder, name: str = "result") -> Path:
         """Write ``folder/result.json`` and ``folder/result.npz``; returns the JSON path.
@@ -217,7 +178,7 @@ class FitResult:
             with np.load(npz) as z:
                 arrays = {k: z[k] for k in z.files}
         if isinstance(d, dict) and NONFINITE_PATHS in arrays:
-            _restore(d, arrays[NONFINITE_PATHS], arrays[NONFINITE_VALUES])
+            restore_nonfinite(d, arrays[NONFINITE_PATHS], arrays[NONFINITE_VALUES])
         elif isinstance(d, dict):
             for k, value in CONTEXT_NULLS.items():
                 if k in d:

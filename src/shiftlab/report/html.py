@@ -89,8 +89,8 @@ def _fit_section(name: str, res: dict) -> str:
 def _control_section(name: str, res: dict) -> str:
     keys = ["status", "iterations", "cost_initial", "cost_final"]
     row = {k: res.get(k) for k in keys}
-    if res.get("cost_initial"):
-        row["J_final / J_initial"] = res.get("cost_final", float("nan")) / res["cost_initial"]
+    if res.get("cost_initial") and res.get("cost_final") is not None:  # null: not finite
+        row["J_final / J_initial"] = res["cost_final"] / res["cost_initial"]
     return f"<h3>{html.escape(name)}</h3>" + table([row])
 
 
