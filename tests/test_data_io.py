@@ -258,10 +258,33 @@ def test_unit_slips_below_the_upper_bounds(tmp_path, channel, factor, needles):
 
 def test_pressure_that_does_not_follow_its_command(tmp_path):
     df = synthetic_shift().to_frame()
-    df["oncoming_pressure_cmd_bar"] *= 0.25  # both peaks plausible alone (14, 3.5 bar)
-    with pytest.raises(DataError, match=r"`oncoming_pressure_bar` peaks at 14 bar while its "
-                       r"command `oncoming_pressure_cmd_bar` peaks at 3\.5 bar \(ratio 4\)"):
+    df["offgoing_pressure_cmd_bar"] *= 6.0  # both peaks plausible alone (4, 24 bar)
+    with pytest.raises(DataError, match=r"`offgoing_pressure_bar` peaks at 4 bar while its "
+                       r"command `offgoing_pressure_cmd_bar` peaks at 24 bar \(ratio 0\.167\)"
+                       r".*no unit slip explains the ratio"):  # 6x: not a decade
         read_experiment(_csv(tmp_path, df))
+    # 3x, a command above what the line pressure delivers: accepted
+    df["offgoing_pressure_cmd_bar"] = 3.0 * synthetic_shift().to_frame()["offgoing_pressure_bar"]
+    read_experiment(_csv(tmp_path, df))
+
+
+def test_pressure_floor_skips_an_on_coming_clutch_that_has_not_applied(tmp_path):
+    """A window that ends in the torque phase holds no applied on-coming pressure: only
+    the off-going clutch's peak is judged (the review's cut at 0.05-0.20 s was refused,
+    with the advice to declare MPa)."""
+    e = synthetic_shift()
+    for end in (0.05, 0.10, 0.20):
+        assert plausibility(e.slice(-0.5, end)) == [], end
+    cut = e.slice(-0.5, 0.2)
+    cut.channels["offgoing_pressure_bar"] = cut["offgoing_pressure_bar"] * 0.1
+    assert any("`offgoing_pressure_bar` peaks at 0.4 bar, too low" in p
+               for p in plausibility(cut))
+
+
+def test_constant_torque_channel_is_not_judged():
+    e = synthetic_shift()
+    e.channels["propshaft_torque_Nm"] = np.zeros(e.time.size)  # no sensor: zero-filled
+    assert not any("propshaft_torque_Nm" in p for p in plausibility(e))
 
 
 def test_clutch_pressure_that_cannot_hold_the_engine_torque():
@@ -286,7 +309,7 @@ def test_plant_data_keeps_a_margin_to_the_lower_bounds():
     fixtures pass, each quantity at least 2x inside its bound (measured: torque ratio
     >= 1.6 against 0.1, engine peak >= 47 N*m against 1, pressure peak >= 10.9 bar
     (fixtures 4.0) against 2, engine torque / pressure peak <= 37 N*m/bar (fixtures 48)
-    against 200, measured / command peak within 1.15 against 3)."""
+    against 200, measured / command peak within 1.15 against 5)."""
     from shiftlab import plant
     from shiftlab.control.excitation import excited_ensemble
     from shiftlab.data import validate as v

@@ -49,8 +49,8 @@ MIN_APPLIED_PRESSURE_BAR = 2.0
 #: plant 45): a pressure peak below engine torque / this cannot transmit the engine torque
 MAX_CLUTCH_NM_PER_BAR = 200.0
 #: a measured pressure's peak and its command's agree within this factor (a solenoid's
-#: gain is about 1)
-PRESSURE_COMMAND_FACTOR = 3.0
+#: gain is about 1; a command above what the line pressure delivers reads up to ~3)
+PRESSURE_COMMAND_FACTOR = 5.0
 
 
 def where(row: int, csv: bool) -> str:
@@ -233,16 +233,20 @@ def _probable_speed_unit(peak: float) -> str:
     return "not rpm"
 
 
-def _rescaled(exp: Experiment, c: str, k: float) -> str:
+def _rescaled(exp: Experiment, c: str, k: float | None) -> str:
     """How to fix channel ``c`` of ``exp`` whose values are ``k`` times too small (k > 1)
-    or too large: the unit to declare for its file channel, and where."""
+    or too large: the unit to declare for its file channel, and where (``k`` None: no
+    unit slip explains it, so only what to check)."""
+    if k is None:
+        return ("no unit slip explains the ratio; check the channel map (swapped or "
+                "wrong channels) and the units, or " + UNIT_HINT)
     src = exp.metadata.get("channel_sources", {}).get(c)
     name, declared = (str(src[0]), str(src[1])) if src else (c, CANONICAL_COLUMNS[c])
     dim, f = _units.unit_info(declared)
     right = _units.unit_with_factor(dim, f * k)
     off = f"{k:g}x too small" if k > 1 else f"{1 / k:g}x too large"
     if right is None:
-        return f"the values look {off} for `{declared}`: convert the channel or " + UNIT_HINT
+        return f"the values look {off} for `{declared}`: " + UNIT_HINT
     if src:
         fix = (f"`[data] units = {{ {name} = \"{right}\" }}` in the --config TOML (Python: "
                f"ChannelMap({{'{name}': ('{c}', '{right}')}}))")
@@ -252,16 +256,27 @@ def _rescaled(exp: Experiment, c: str, k: float) -> str:
     return f"the values look {off} (logged in {right}, read as {declared}?): declare {right}: {fix}"
 
 
-def _decade(ratio: float) -> float:
-    """The power of ten nearest ``ratio`` (how far a unit slip put the values)."""
-    return float(10.0 ** round(np.log10(ratio)))
+#: a ratio counts as a unit slip when it is this close to a power of ten (factor)
+DECADE_TOLERANCE = 1.5
+
+
+def _decade(ratio: float) -> float | None:
+    """The power of ten (not 1) within :data:`DECADE_TOLERANCE` of ``ratio``, else None:
+    a unit slip moves values by a decade, anything else is not a unit's doing."""
+    d = float(10.0 ** round(np.log10(ratio)))
+    return d if d != 1.0 and max(ratio / d, d / ratio) <= DECADE_TOLERANCE else None
+
+
+def _varies(exp: Experiment, c: str) -> bool:
+    """Channel ``c`` is logged and not constant (a constant one is unused: not judged)."""
+    return c in exp and float(np.ptp(exp[c])) > 0.0
 
 
 def _torque_problems(exp: Experiment, flagged: set) -> list[str]:
     """A torque near zero, and a propshaft torque below what any gear and converter give
     from the engine torque (:data:`MIN_OUTPUT_TORQUE_RATIO`): kN*m declared as N*m."""
     probs = []
-    peak = {c: float(np.max(np.abs(exp[c]))) for c in TORQUE_COLUMNS[:2] if c in exp}
+    peak = {c: float(np.max(np.abs(exp[c]))) for c in TORQUE_COLUMNS[:2] if _varies(exp, c)}
     for c, p in peak.items():
         if p < NEAR_ZERO_NM:
             flagged.add(c)
@@ -282,23 +297,48 @@ def _torque_problems(exp: Experiment, flagged: set) -> list[str]:
     return probs
 
 
+#: the turbine/propshaft speed ratio has left the first gear when it is this fraction of
+#: its starting value (a 1-2 upshift takes it to ~0.6; any upshift to <= ~0.8)
+SHIFTED_RATIO_FRACTION = 0.85
+
+
+def _shifted(exp: Experiment) -> bool:
+    """The record reaches the new gear: its speed ratio falls below
+    :data:`SHIFTED_RATIO_FRACTION` of its level in the first tenth of the record (so the
+    on-coming clutch applied inside it; a window that ends before, in the fill or the
+    torque phase, holds no applied on-coming pressure)."""
+    if "turbine_speed_rpm" not in exp or "propshaft_speed_rpm" not in exp:
+        return False
+    n_p = np.asarray(exp["propshaft_speed_rpm"], float)
+    ok = n_p > 100.0
+    if ok.sum() < 10:
+        return False
+    r = np.asarray(exp["turbine_speed_rpm"], float)[ok] / n_p[ok]
+    start = float(np.median(r[: max(1, r.size // 10)]))
+    return bool(start > 0 and np.min(r) < SHIFTED_RATIO_FRACTION * start)
+
+
 def _pressure_problems(exp: Experiment, flagged: set, engine_Nm: float) -> list[str]:
-    """Clutch pressures whose peak could hold no torque (:data:`MIN_APPLIED_PRESSURE_BAR`)
-    or not the engine's (``engine_Nm`` / :data:`MAX_CLUTCH_NM_PER_BAR`), and measured
-    pressures that do not follow their command (MPa declared as bar, hPa as Pa, ...)."""
+    """Applied clutch pressures whose peak could hold no torque
+    (:data:`MIN_APPLIED_PRESSURE_BAR`) or not the engine's (``engine_Nm`` /
+    :data:`MAX_CLUTCH_NM_PER_BAR`), and measured pressures that do not follow their
+    command (MPa declared as bar, hPa as Pa, ...).  The off-going clutch is applied before
+    the command; the on-coming one is judged only when the record reaches the new gear
+    (:func:`_shifted`)."""
     probs = []
     top = {c: float(np.max(exp[c])) for c in PRESSURE_COLUMNS
-           if c in exp and c not in flagged and np.ptp(exp[c]) > 0}  # (constant: unused)
+           if c not in flagged and _varies(exp, c)}
     hold = engine_Nm / MAX_CLUTCH_NM_PER_BAR
     need = max(MIN_APPLIED_PRESSURE_BAR, hold)
     why = (f"to transmit `engine_torque_Nm`'s {engine_Nm:.4g} N*m (>= {hold:.3g} bar at "
            f"{MAX_CLUTCH_NM_PER_BAR:g} N*m per bar)" if hold > MIN_APPLIED_PRESSURE_BAR else
            f"for an applied clutch (>= {MIN_APPLIED_PRESSURE_BAR:g} bar)")
+    shifted = _shifted(exp)
     for c, p in top.items():
-        if 0.0 < p < need:
+        if (c.startswith("offgoing") or shifted) and 0.0 < p < need:
             flagged.add(c)
             probs.append(f"`{c}` peaks at {p:.4g} bar, too low {why}; the sensor is dead, or "
-                         + _rescaled(exp, c, max(10.0, _decade(10.0 / p))))
+                         + _rescaled(exp, c, _decade(10.0 / p) or 10.0))
     for m, c in zip(PRESSURE_COLUMNS[:2], PRESSURE_COLUMNS[2:], strict=True):
         pm, pc = top.get(m), top.get(c)
         if m in flagged or c in flagged or not pm or not pc or pm <= 0 or pc <= 0:
@@ -327,8 +367,9 @@ def plausibility(exp: Experiment, csv: bool = False) -> list[str]:
     as Pa): a torque peak below 1 N*m; a propshaft torque peak below 0.1 x the engine's
     (engine above 20 N*m); a clutch pressure peak below 2 bar or below the engine
     torque / 200 N*m per bar (what no clutch could transmit the engine torque with); a
-    measured pressure peak off its command's by more than a factor 3.  Constant channels
-    (unused) are not judged.
+    measured pressure peak off its command's by more than a factor 5 (a unit is proposed
+    only for a ratio near a power of ten).  Constant channels (unused) are not judged,
+    nor an on-coming pressure in a record that does not reach the new gear.
     """
     probs: list[str] = []
     peak = {c: float(np.max(np.abs(exp[c]))) for c in SPEED_COLUMNS if c in exp}
@@ -379,7 +420,8 @@ def plausibility(exp: Experiment, csv: bool = False) -> list[str]:
         top = float(np.max(x))
         if x[r] < -NEGATIVE_PRESSURE_TOL_BAR and top <= 60.0:  # (else the unit is the cause)
             probs.append(
-                f"`{c}` is {x[r]:.4g} bar at {where(r, csv)}, negative beyond sensor noise; "
+                f"`{c}` is {x[r]:.4g} bar at {where(r, csv)} (t = {exp.time[r]:.6g} s), "
+                "negative beyond sensor noise; "
                 "clutch pressures are gauge pressures >= 0: fix the sensor offset or sign "
                 "(absolute pressure? subtract 1.013 bar)"
             )
