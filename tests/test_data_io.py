@@ -612,8 +612,27 @@ def test_command_located_when_the_file_gives_none(tmp_path, commands):
     # step, which the rise rule's 10 Hz smoothing moves 40 ms early (on plant shifts,
     # whose pressure lags the command, it lands 18-22 ms late)
     assert got.command_time == pytest.approx(0.5, abs=0.011 if commands else 0.05)
-    assert "command_time_source" in got.metadata
+    assert got.metadata["command_time_located"] and "command_time_source" in got.metadata
     assert got.time_from_command[0] == -got.command_time
+
+
+def test_measured_pressure_noise_does_not_place_the_command(tmp_path):
+    """With measured pressures only, noise around a residual pressure near the rise
+    threshold crossed it early: the measured rise is the last one (the review's repro:
+    0.28 bar residual, sigma 0.04 bar, fill at 0.8 s)."""
+    from shiftlab.data import load_shift_file
+
+    exp = synthetic_shift(commands=False, seed=4, t0=-0.8)
+    rng = np.random.default_rng(0)
+    ch = dict(exp.channels)
+    pre = exp.time < 0
+    ch["oncoming_pressure_bar"] = np.where(pre, 0.28 + 0.04 * rng.standard_normal(pre.size),
+                                           ch["oncoming_pressure_bar"])
+    p = _table_without_command_time(tmp_path, Experiment(exp.time, ch, {}, "x"), "noisy.csv",
+                                    clock_offset_s=0.8)
+    with pytest.warns(UserWarning, match="measured"):
+        got = load_shift_file(p, check_plausibility=False)
+    assert got.command_time == pytest.approx(0.8, abs=0.05)
 
 
 def test_command_time_convention_and_sidecar_kept(tmp_path):
@@ -637,9 +656,8 @@ def test_command_time_convention_and_sidecar_kept(tmp_path):
 
 
 def test_record_without_a_fill_keeps_its_time_axis(tmp_path):
-    """No on-coming pressure rise (model-simulated data, a step test): t = 0, silently."""
-    import warnings
-
+    """No on-coming pressure rise (model-simulated data, a step test): t = 0, with a
+    warning that the command then has no samples before it."""
     from shiftlab.data import load_shift_file
 
     exp = synthetic_shift(seed=3)
@@ -647,7 +665,6 @@ def test_record_without_a_fill_keeps_its_time_axis(tmp_path):
     ch["oncoming_pressure_cmd_bar"] = np.zeros(exp.time.size)
     ch["oncoming_pressure_bar"] = np.full(exp.time.size, 0.1)
     p = _table_without_command_time(tmp_path, Experiment(exp.time, ch, {}, "x"), "flat.csv")
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
+    with pytest.warns(UserWarning, match=r"flat\.csv: .*no on-coming fill was found.*t = 0"):
         got = load_shift_file(p, check_plausibility=False)
     assert got.command_time == 0.0 and "command_time_s" not in got.metadata

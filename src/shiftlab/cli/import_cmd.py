@@ -57,7 +57,8 @@ def import_logs(
                                 "found (no gear 1->2 change, no ratio change from 2.39 to "
                                 "1.45); check the channel map or pass --no-segment")
             shifts += found
-        else:
+        else:  # the command placed here is the file's from now on (import warned)
+            log.metadata.pop("command_time_located", None)
             shifts.append(log)
     out = prepare_out(out, force)
     refuse_existing([out / f"{s.name}.{format}" for s in shifts], force)

@@ -127,9 +127,11 @@ def locate_command(exp: Experiment) -> Experiment:
     convention), is returned as it is.  Otherwise a command at t = 0 would leave no samples
     before it (a clock that starts at 0) or lie outside the record: the command is put at
     the on-coming clutch's fill start by :func:`refine_by_pressure` (the rule ``shiftlab
-    import`` uses), recorded as ``command_time_s`` with ``command_time_source``, and a
-    warning says so.  A record with no fill (no on-coming pressure rise: data simulated
-    by a model, a step test) keeps t = 0, as before.
+    import`` uses: the pressure command's first crossing of the fill level, else the start
+    of the measured pressure's last rise), recorded as ``command_time_s`` with
+    ``command_time_source`` (and ``command_time_located``, which ``import`` drops when it
+    writes the file), and a warning says so.  A record with no fill found keeps t = 0, with
+    a warning when that leaves no samples before the command.
     """
     import warnings
 
@@ -138,18 +140,28 @@ def locate_command(exp: Experiment) -> Experiment:
     if "command_time_s" in md or "shift_command_time_s" in md or t[0] < 0.0 <= t[-1]:
         return exp
     src = md.get("source", exp.name)
-    (tc,), found = refine_by_pressure(exp, [t[-1]], lookback_s=np.inf, first=True)
+    col = next((c for c in ("oncoming_pressure_cmd_bar", "oncoming_pressure_bar") if c in exp),
+               None)
+    # the command's first crossing (its fill may dip below the level again); the measured
+    # pressure's last rise (noise around a residual pressure crosses early)
+    (tc,), found = refine_by_pressure(exp, [t[-1]], lookback_s=np.inf,
+                                      first=col == "oncoming_pressure_cmd_bar")
     if not found:
+        if t[0] >= 0.0 and col is not None:
+            warnings.warn(f"{src}: no `command_time_s` in the file, its time axis does not run "
+                          "from before 0, and no on-coming fill was found to place the shift "
+                          "command: it is taken at t = 0, with no samples before it; put "
+                          "`command_time_s` in its sidecar to set it", stacklevel=3)
         return exp
-    col = next(c for c in ("oncoming_pressure_cmd_bar", "oncoming_pressure_bar") if c in exp)
     how = (f"the fill start of `{col}` (its crossing of {FILL_START_BAR:g} bar)"
            if col == "oncoming_pressure_cmd_bar" else
            f"the start of the rise of the measured `{col}`")
-    note = (f"{src}: no `command_time_s` in the file and its time axis does not run from "
-            f"before 0: the shift command is placed at t = {tc:.4f} s, {how}; put "
-            "`command_time_s` in its sidecar to set it")
-    warnings.warn(note, stacklevel=3)
-    meta = {**md, "command_time_s": float(tc), "command_time_source": note}
+    warnings.warn(f"{src}: no `command_time_s` in the file and its time axis does not run "
+                  f"from before 0: the shift command is placed at t = {tc:.4f} s, {how}; put "
+                  "`command_time_s` in its sidecar to set it", stacklevel=3)
+    meta = {**md, "command_time_s": float(tc), "command_time_located": True,
+            "command_time_source": f"{how}, placed by shiftlab (the file gave no command "
+                                   "time)"}
     return Experiment(t, exp.channels, meta, exp.name)
 
 

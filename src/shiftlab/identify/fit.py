@@ -531,8 +531,11 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
     model = problem.model
     names = list(model.param_names)
     warn = list(getattr(problem, "notes", []))  # the data's (e.g. shifts cut short)
-    warn += [e.metadata["command_time_source"] for e in [*problem.experiments, *validate]
-             if "command_time_source" in e.metadata]  # a command placed by the loader
+    warn += [f"{e.name}: its file gives no shift command time; the loader placed it at "
+             f"t = {e.command_time:.4f} s, {e.metadata.get('command_time_source', '')}; put "
+             "`command_time_s` in its sidecar to set it"
+             for e in [*problem.experiments, *validate]
+             if e.metadata.get("command_time_located")]  # (not a file import wrote)
     # --- training metrics
     t0 = time.perf_counter()
     states = v.states(res.x)
