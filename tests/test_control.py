@@ -194,6 +194,12 @@ def test_calibration_engine_torque_is_the_optimum_at_the_shifts_level(result, tm
     text = export_calibration(r, tmp_path)[1].read_text()
     assert "SHIFT12_ENG_TQ: the optimized engine torque of control.json" in text
     assert "SHIFT12_ONC_PRES_CMD:" in text and "32 ms early" in text
+    from shiftlab.control import plant_tune as pt
+
+    r.feedforward = pt.FeedforwardParams(**pt.PRETUNED).to_dict()  # a plant-tuned one
+    text = export_calibration(r, tmp_path / "ff")[1].read_text()
+    assert "raised 93 % at 0.202-0.270 s, sent 50 ms early" in text
+    assert "the feedforward's reduction, 34 %" in text and "model clutch torque" not in text
 
 
 def test_plant_evaluation_keys(result):

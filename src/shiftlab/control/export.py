@@ -12,7 +12,9 @@ the mapping's driver demand, 30 % by default, sent 50 ms early),
 sent 32 ms early against the fill lag; the fill itself kept from the baseline),
 ``offgoing_pressure_cmd_bar`` (kept from the baseline).  The reduction, the pressures and
 their leads are the plant mapping of :func:`shiftlab.control.plant_eval.to_commands`
-(:class:`~shiftlab.control.plant_eval.CommandMapping`); the DCM file states them.
+(:class:`~shiftlab.control.plant_eval.CommandMapping`); for a plant-tuned feedforward all
+four curves are its own phase commands (:func:`shiftlab.control.plant_tune.commands`).
+The DCM file states how each curve was made (:func:`mapping_description`).
 
 **DCM-style text** (``calibration.dcm``), an ASAM CDF/DCM 2.0-like subset::
 
@@ -144,15 +146,25 @@ def mapping_description(result, mapping=None) -> list[str]:
     from .plant_eval import CommandMapping
 
     m = mapping or CommandMapping.from_scales(result.scales)
-    if getattr(result, "feedforward", None):
-        eng = (f"SHIFT12_ENG_TQ: the plant-tuned feedforward's engine-torque request on the "
-               f"reference plant's engine map at {m.throttle_pct:g} % driver demand, sent "
-               f"{1e3 * m.request_lead_s:.0f} ms early")
-    else:
-        eng = ("SHIFT12_ENG_TQ: the optimized engine torque of control.json (profile "
-               f"engine_torque x {float(result.scales.get('torque_Nm', 500.0)):g} N*m), no "
-               "lead")
-    return [eng,
+    ff = getattr(result, "feedforward", None)
+    if ff:  # the phase feedforward's own commands (plant_tune.commands)
+        from .plant_tune import FeedforwardParams
+
+        f = FeedforwardParams.from_dict(ff).applied()
+        return [
+            f"SHIFT12_ENG_TQ: the plant-tuned feedforward's engine-torque request on the "
+            f"reference plant's engine map at {m.throttle_pct:g} % driver demand, raised "
+            f"{100 * f.boost:.0f} % at {f.boost_start_s:.3f}-{f.boost_end_s:.3f} s, sent "
+            f"{1e3 * f.request_lead_s:.0f} ms early",
+            f"SHIFT12_ENG_TQ_REDN: the feedforward's reduction, {100 * f.reduction_depth:.0f} % "
+            f"of the map torque from {f.torque_phase_end_s:.3f} to {f.reduction_end_s:.3f} s",
+            f"SHIFT12_ONC_PRES_CMD: the feedforward's phases on the plant's calibration shape: "
+            f"torque phase {f.torque_phase_start_s:.3f}-{f.torque_phase_end_s:.3f} s to "
+            f"{f.oncoming_tp_end_bar:.2f} bar, inertia phase at {f.inertia_bar:.2f} bar, lock "
+            f"ramp from {f.lock_start_s:.3f} s over {f.lock_ramp_s:.3f} s"]
+    return [("SHIFT12_ENG_TQ: the optimized engine torque of control.json (profile "
+             f"engine_torque x {float(result.scales.get('torque_Nm', 500.0)):g} N*m), no "
+             "lead"),
             f"SHIFT12_ENG_TQ_REDN: fraction of the engine-map torque, sent "
             f"{1e3 * m.reduction_lead_s:.0f} ms early",
             f"SHIFT12_ONC_PRES_CMD: model clutch torque / {m.clutch_gain_Nm_per_bar:g} N*m/bar "
