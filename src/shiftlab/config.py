@@ -153,7 +153,8 @@ class DataOptions:
                 raise ConfigError(
                     f"`units`: `{k} = \"{u}\"` is not a unit shiftlab knows"
                     f"{_units.suggest_unit(str(u))}; "
-                    "known: rpm, rad/s, 1/min, rev/s, N*m, lbf*ft, %, bar, kPa, Pa, psi, MPa")
+                    "known: rpm, rad/s, 1/min, rev/s, N*m, kN*m, lbf*ft, %, bar, mbar, hPa, "
+                    "kPa, Pa, psi, MPa")
         try:  # `config --check` must catch a misspelled target channel or unit too
             self.channel_map_object()
         except DataError as e:

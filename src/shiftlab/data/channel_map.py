@@ -110,6 +110,9 @@ def parse_entry(src: str, v) -> tuple[str, str | None]:
             raise DataError(f"channel map: `{src}`: unknown key `{extra[0]}`"
                             f"{suggest(str(extra[0]), ENTRY_KEYS)}; an entry table takes "
                             "`channel` and optionally `unit`")
+        if "channel" in v and "to" in v and v["channel"] != v["to"]:
+            raise DataError(f"channel map: `{src}`: `channel` and `to` name different "
+                            f"channels ({v['channel']!r}, {v['to']!r}); give one")
         c, u = v.get("channel", v.get("to")), v.get("unit")
     elif isinstance(v, str):
         c, u = v, None

@@ -111,8 +111,8 @@ def _expand_patterns(paths) -> list[Path]:
 
 def identify_files(train, validate=(), out=None, options: IdentifyOptions | None = None,
                    callback=None, force: bool = False, checkpoint: bool = True,
-                   resume=None, backend=None, channel_map=None, rate: float | None = None,
-                   check_plausibility: bool = True) -> FitResult:
+                   resume=None, backend=None, channel_map=None,
+                   check_plausibility: bool = True, rate: float | None = None) -> FitResult:
     """Load shift files, fit, validate; write ``out/result.json`` (+ .npz) if ``out``.
 
     With ``out`` and ``checkpoint``, ``out/checkpoint.{npz,json}`` is written atomically
