@@ -138,6 +138,26 @@ def test_auto_weights_from_files_match_the_problem(problem, shift_dir):
     assert rel(c.initial_states(th), problem.initial_states(th)) < 1e-14
 
 
+def test_vendor_files_are_read_through_the_channel_map(problem, shift_dir, tmp_path, point):
+    """Files with their own channel names and units (what `[data]` describes) build the
+    same cost as shiftlab's own files when the backend gets the channel map."""
+    import pandas as pd
+
+    from shiftlab.data import ChannelMap
+
+    names = {"engine_speed_rpm": "EngSpd", "turbine_speed_rpm": "TurbSpd"}
+    for f in sorted(shift_dir.glob("*.parquet")):
+        df = pd.read_parquet(f).rename(columns=names)
+        df["TurbSpd"] = df["TurbSpd"] * (2 * np.pi / 60)  # logged in rad/s
+        df.to_parquet(tmp_path / f.name)
+    cmap = ChannelMap({"EngSpd": "engine_speed_rpm", "TurbSpd": ("turbine_speed_rpm", "rad/s")})
+    own = LocalBackend().build(problem.model, str(shift_dir / "*.parquet"))
+    vendor = LocalBackend().build(problem.model, str(tmp_path / "*.parquet"),
+                                  channel_map=cmap)
+    assert vendor.names == own.names
+    assert rel(vendor.value_and_grad(*point)[1], own.value_and_grad(*point)[1]) < 1e-12
+
+
 def test_a_missing_shard_is_never_summed(problem, point):
     c = build_like(LocalBackend(), problem, problem.experiments)
 

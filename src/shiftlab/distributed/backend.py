@@ -263,9 +263,18 @@ def auto_Q(var, E: int, T: float, measured, weights=None) -> np.ndarray:
 def build_cost(executor, model, sources, *, measured=None, scales=None, t=None, Q="auto",
                weights=None, R0=0.0, Rbar=0.0, theta_ref=None, y0=None, adjoint=None,
                substeps: int = 1, savgol_window: int = 11, rate=None,
-               check_plausibility: bool = True, n_shards: int = 1) -> EnsembleCost:
-    """Load the shards into ``executor``, agree on grid and weights, build their costs."""
+               check_plausibility: bool = True, channel_map=None,
+               n_shards: int = 1) -> EnsembleCost:
+    """Load the shards into ``executor``, agree on grid and weights, build their costs.
+
+    ``rate``, ``check_plausibility`` and ``channel_map`` (a ChannelMap or its dict) read
+    the files as :func:`shiftlab.data.load_shift_file` does (the keywords of
+    :meth:`shiftlab.config.DataOptions.loader_args`)."""
     from shiftlab.data import Scales
+    from shiftlab.data.load import _as_map
+
+    cmap = _as_map(channel_map)
+    cmap = None if cmap is None else cmap.to_dict()
 
     scales = scales or Scales()
     measured = list(_measured_default(model) if measured is None else measured)
@@ -278,7 +287,8 @@ def build_cost(executor, model, sources, *, measured=None, scales=None, t=None, 
     for i, (a, b) in enumerate(blocks):
         if kind == "paths":
             specs.append(_shard.ShardSpec(i, ins, meas, scales, paths=tuple(items[a:b]),
-                                          rate=rate, check_plausibility=check_plausibility))
+                                          rate=rate, check_plausibility=check_plausibility,
+                                          channel_map=cmap))
         elif kind == "arrays":
             arr = (items.names[a:b], [items.t] * (b - a), list(items.u[a:b]),
                    list(items.y[a:b]))

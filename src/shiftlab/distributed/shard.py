@@ -39,6 +39,7 @@ class ShardSpec:
     paths: tuple = ()
     rate: float | None = None
     check_plausibility: bool = True
+    channel_map: dict | None = None  # ChannelMap.to_dict(): vendor names and units
     arrays: tuple | None = None  # (names, times, u list, y list) for in-memory sources
     skip: tuple = ()  # leading samples each shift drops (the common start; empty: none)
 
@@ -74,7 +75,7 @@ def load_raw(spec: ShardSpec) -> RawShard:
     else:
         from shiftlab.data.load import load_shift_file
 
-        exps = [load_shift_file(p, rate=spec.rate, check_plausibility=spec.check_plausibility)
+        exps = [load_shift_file(p, spec.channel_map, spec.rate, spec.check_plausibility)
                 for p in spec.paths]
         names, times, us, ys = experiment_arrays(exps, spec.input_names, spec.measured,
                                                  spec.scales)
