@@ -179,13 +179,17 @@ def test_command_time_resolution():
     e.metadata.pop("command_time_s")
     assert resolve_command_time(e) == 0.0  # time axis contains 0
     shifted = Experiment(e.time + 10.0, e.channels, {}, "late")
-    assert resolve_command_time(shifted) == pytest.approx(10.0)  # pressure-command rise
+    # the loader's rule (the pressure command's 1 bar crossing, interpolated between the
+    # samples around its step at 10.0 s), within a sample
+    with pytest.warns(UserWarning, match="placed at t = 9.99"):
+        assert resolve_command_time(shifted) == pytest.approx(10.0, abs=0.01)
     assert resolve_command_time(shifted, 10.5) == 10.5
     with pytest.raises(DataError, match="outside the record"):
         resolve_command_time(shifted, 99.0)
-    q = shift_quality(shifted)
-    assert q.command_time_s == pytest.approx(10.0)
-    assert q.shift_time_s == pytest.approx(shift_quality(e).shift_time_s, abs=1e-9)
+    with pytest.warns(UserWarning):
+        q = shift_quality(shifted)
+    assert q.command_time_s == pytest.approx(10.0, abs=0.01)
+    assert q.shift_time_s == pytest.approx(shift_quality(e).shift_time_s, abs=0.01)
 
 
 def test_no_sync_gives_nan_and_a_note():

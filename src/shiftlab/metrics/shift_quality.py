@@ -221,11 +221,17 @@ def detect_command_time(exp: Experiment, threshold_bar: float = 0.5) -> float:
 
 
 def resolve_command_time(exp: Experiment, command_time: float | None = None) -> float:
-    """command_time, else metadata['command_time_s'], else 0 if in range, else detected."""
+    """command_time, else metadata['command_time_s'], else where the loader would place it
+    (:func:`shiftlab.data.segment.locate_command`: 0 on a time axis from before 0, else
+    the fill start), else 0 if in range, else detected."""
+    from shiftlab.data.segment import locate_command
+
     if command_time is not None:
         tc = float(command_time)
     elif "command_time_s" in exp.metadata or "shift_command_time_s" in exp.metadata:
         tc = exp.command_time  # as identification and control read it
+    elif "command_time_s" in (located := locate_command(exp)).metadata:
+        tc = located.command_time  # as a file of this record would be read
     elif exp.time[0] <= 0.0 <= exp.time[-1]:
         tc = 0.0
     else:
