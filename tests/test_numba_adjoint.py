@@ -180,13 +180,13 @@ def test_cache_folder_others_can_write_is_refused(tmp_path, monkeypatch):
 
 
 def test_jax_cache_folder_others_can_write_is_refused(tmp_path):
-    """The JAX compilation cache holds executables: `import shiftlab` refuses a folder
-    others can write (warning, cache off) and uses a private one."""
+    """The JAX compilation cache holds executables: shiftlab's first use of JAX refuses a
+    folder others can write (warning, cache off) and uses a private one."""
     import os
     import subprocess
     import sys
 
-    code = ("import warnings; warnings.simplefilter('always'); import shiftlab, jax; "
+    code = ("import warnings; warnings.simplefilter('always'); import shiftlab.models, jax; "
             "print(repr(jax.config.jax_compilation_cache_dir))")
     d = tmp_path / "shared"
     d.mkdir()

@@ -1,43 +1,20 @@
 """shiftlab: adjoint-based identification and feedforward control of gear shifts.
 
-Importing shiftlab enables float64 in JAX (gradients are checked to 1e-9).
+Importing shiftlab enables float64 in JAX (gradients are checked to 1e-9): at once when
+JAX is already imported, else through ``JAX_ENABLE_X64=1`` in the environment (unless
+set), which JAX reads when it is imported, and which processes started from this one
+inherit.  JAX itself is imported by the first name that computes (``shiftlab._jax``), so
+``import shiftlab`` and ``shiftlab --help`` stay fast.
 """
 
-import jax
+import os as _os
+import sys as _sys
 
-jax.config.update("jax_enable_x64", True)
+if "jax" in _sys.modules:  # the user's JAX came first: configure it now
+    from shiftlab import _jax  # noqa: F401
+else:
+    _os.environ.setdefault("JAX_ENABLE_X64", "1")
 
-
-def _enable_compilation_cache() -> None:
-    """Persistent JIT cache: first calls 6-10x faster in a new process (benchmarks/
-    bench_startup.py).  ``~/.cache/shiftlab/jax`` or ``SHIFTLAB_JAX_CACHE_DIR``, private
-    to this user (:func:`shiftlab.cache.private_cache_dir`; a folder others could write is
-    refused with a warning); ``SHIFTLAB_JAX_CACHE=0`` turns it off; a user's own cache
-    directory wins (the JAX_COMPILATION_CACHE_DIR variable, or
-    ``jax_compilation_cache_dir`` set before the import)."""
-    import os
-
-    from shiftlab.cache import private_cache_dir
-
-    if os.environ.get("JAX_COMPILATION_CACHE_DIR") or jax.config.jax_compilation_cache_dir:
-        return
-    path = private_cache_dir("jax")
-    if path is None:
-        return
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
-
-
-_enable_compilation_cache()
-
-from shiftlab.adjoint import (  # noqa: E402
-    AutoDiff,
-    ContinuousAdjoint,
-    DiscreteAdjoint,
-    OutputErrorCost,
-    check_gradient,
-)
-from shiftlab.data import Experiment, Scales  # noqa: E402
 from shiftlab.errors import (  # noqa: E402
     ConfigError,
     DataError,
@@ -45,7 +22,6 @@ from shiftlab.errors import (  # noqa: E402
     ShiftlabError,
     SimulationError,
 )
-from shiftlab.integrate import SimulationResult, simulate  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -68,6 +44,15 @@ __all__ = [
 ]
 
 _LAZY = {
+    "AutoDiff": "shiftlab.adjoint",
+    "ContinuousAdjoint": "shiftlab.adjoint",
+    "DiscreteAdjoint": "shiftlab.adjoint",
+    "OutputErrorCost": "shiftlab.adjoint",
+    "check_gradient": "shiftlab.adjoint",
+    "Experiment": "shiftlab.data",
+    "Scales": "shiftlab.data",
+    "SimulationResult": "shiftlab.integrate",
+    "simulate": "shiftlab.integrate",
     "IdentificationProblem": "shiftlab.identify",
     "FitResult": "shiftlab.identify",
     "IdentifyOptions": "shiftlab.identify",
@@ -78,7 +63,7 @@ _LAZY = {
     "ControlResult": "shiftlab.control.optimize",
 }
 _SUBMODULES = ("models", "plant", "metrics", "identify", "control", "data", "distributed",
-               "report", "adjoint", "config")
+               "report", "adjoint", "config", "integrate")
 
 
 def __getattr__(name):  # lazy: `import shiftlab` stays fast and cycle-free

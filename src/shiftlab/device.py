@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import functools
 
-import jax
-import jax.numpy as jnp
 import numpy as np
+
+from shiftlab._jax import jax, jnp
 
 #: XLA options for programs compiled once per fit and run a few hundred times (the
 #: Gauss-Newton sensitivity scan): the classic fusion emitters compile about 25 % faster

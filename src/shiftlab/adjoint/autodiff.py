@@ -6,8 +6,7 @@ Used as a peer in benchmarks and as the reverse-mode reference in gradient check
 
 from __future__ import annotations
 
-import jax
-
+from shiftlab._jax import jax
 from shiftlab.adjoint.discrete import value as _value
 from shiftlab.adjoint.terms import CostData, CostSpec
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import partial
 
-import jax
 import numpy as np
 
+from shiftlab._jax import jax
 from shiftlab.adjoint import discrete
 
 

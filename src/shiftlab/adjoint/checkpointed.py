@@ -19,9 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import partial
 
-import jax
-import jax.numpy as jnp
-
+from shiftlab._jax import jax, jnp
 from shiftlab.adjoint.discrete import adjoint_sweep, input_grad, stage_inputs, stage_vjp
 from shiftlab.adjoint.terms import (
     CostData,

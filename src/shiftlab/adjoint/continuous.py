@@ -18,9 +18,7 @@ computed (trapezoid, RK4) J by a discretization error that vanishes as Δt → 0
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
-
+from shiftlab._jax import jax, jnp
 from shiftlab.adjoint.terms import (
     CostData,
     CostSpec,

@@ -13,10 +13,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import partial
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from shiftlab._jax import jax, jnp
 from shiftlab.adjoint import autodiff, continuous, discrete
 from shiftlab.adjoint.terms import CostData, CostSpec, Select, as_weight, trapezoid_weights
 from shiftlab.device import jit_arg, to_device

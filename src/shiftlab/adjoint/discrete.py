@@ -19,9 +19,7 @@ and the θ-contraction at fixed stage points needs no re-simulation.
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
-
+from shiftlab._jax import jax, jnp
 from shiftlab.adjoint.terms import (
     CostData,
     CostSpec,

@@ -19,10 +19,9 @@ from __future__ import annotations
 
 import itertools
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from shiftlab._jax import jax, jnp
 from shiftlab.errors import ModelError
 
 try:  # the public home of Literal moved between JAX versions

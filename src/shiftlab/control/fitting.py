@@ -11,11 +11,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import minimize
 
+from shiftlab._jax import jax, jnp
 from shiftlab.adjoint import OutputErrorCost
 from shiftlab.data import Scales
 from shiftlab.device import jit_arg, to_device

@@ -37,10 +37,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from shiftlab._jax import jax, jnp
 from shiftlab.adjoint import DiscreteAdjoint, TrajectoryCost
 from shiftlab.data import Experiment, Scales
 from shiftlab.device import jit_arg, to_device

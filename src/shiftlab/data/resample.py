@@ -24,8 +24,8 @@ from shiftlab.errors import DataError
 #: channels resampled by previous value
 STEP_CHANNELS = frozenset({"gear"})
 #: channels interpolated linearly, never low-pass filtered (set values, not measurements)
-COMMAND_CHANNELS = frozenset({"offgoing_pressure_cmd_bar", "oncoming_pressure_cmd_bar",
-                              "engine_torque_request_Nm"})
+COMMAND_CHANNELS = ("offgoing_pressure_cmd_bar", "oncoming_pressure_cmd_bar",
+                    "engine_torque_request_Nm")
 #: anti-alias cut-off as a fraction of the target Nyquist frequency
 ANTIALIAS_FRACTION = 0.8
 ANTIALIAS_ORDER = 4

@@ -463,8 +463,7 @@ class DaskBackend:
         self.timeout = timeout
         self.connect_timeout = float(connect_timeout)
         if jax_cache_dir == "auto":  # this process's cache, else the private default
-            import jax
-
+            from shiftlab._jax import jax
             from shiftlab.cache import private_cache_dir
 
             jax_cache_dir = jax.config.jax_compilation_cache_dir or private_cache_dir("jax")

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-import shiftlab  # noqa: F401  (float64 in JAX on the worker)
+from shiftlab import _jax  # noqa: F401  (float64 in JAX on the worker)
 from shiftlab.errors import DataError
 
 #: test hook: a callable run at the start of every iteration task on this worker

@@ -28,9 +28,9 @@ from __future__ import annotations
 import warnings
 from functools import partial
 
-import jax
 import numpy as np
 
+from shiftlab._jax import jax
 from shiftlab.device import jit_arg, jit_fast
 from shiftlab.identify.problem import IdentificationProblem, smooth
 

@@ -30,10 +30,9 @@ from __future__ import annotations
 
 import functools
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from shiftlab._jax import jax, jnp
 from shiftlab.device import jit_arg
 from shiftlab.integrate import forward_states, make_step
 from shiftlab.models.base import Model

@@ -26,10 +26,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import partial
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from shiftlab._jax import jax, jnp
 from shiftlab.adjoint import OutputErrorCost
 from shiftlab.data import Experiment, Scales
 from shiftlab.data.experiment import SIGNAL_SOURCES, common_start

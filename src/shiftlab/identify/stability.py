@@ -23,10 +23,9 @@ condition c < ε adds the residual √(w/N)·(ε − c) (N: number of points), s
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from shiftlab._jax import jax, jnp
 from shiftlab.device import jit_arg, jit_fast, to_device
 
 #: default penalty weight (J is ≈ ½·mean normalized squared error, 0.01-0.1 at a fit).

@@ -11,9 +11,9 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-import jax.numpy as jnp
 import numpy as np
 
+from shiftlab._jax import jnp
 from shiftlab.errors import ModelError, suggest
 
 #: turbine speeds at or below this (normalized) make a simulation invalid (N_f/N_t)

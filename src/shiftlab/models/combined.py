@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 
+from shiftlab._jax import jnp
 from shiftlab.models.base import Model
 from shiftlab.models.torque_converter import NOMINAL_TC, torque_converter_rhs
 from shiftlab.models.transmission import NOMINAL_TR, transmission_rhs

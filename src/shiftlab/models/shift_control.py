@@ -12,9 +12,9 @@ serves a jerk cost).
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 
+from shiftlab._jax import jnp
 from shiftlab.errors import ModelError
 from shiftlab.models.base import Model
 from shiftlab.models.combined import Combined

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 
+from shiftlab._jax import jnp
 from shiftlab.models.base import Model
 
 
