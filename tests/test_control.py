@@ -405,6 +405,14 @@ def test_calibration_keeps_the_vehicles_logged_pressures(tmp_path, shift):
                                   to_commands(res).offgoing_pressure_cmd_bar)
 
 
+def test_calibration_reduction_uses_the_configured_map_row(tmp_path, shift):
+    """`[control] engine_map_throttle_pct` (the shift's driver demand) is the map row of
+    the exported reduction too; the export used 30 % whatever the config said."""
+    veh = _vehicle_shift(shift)
+    _optimize_files(tmp_path, veh, "hi", "plant_robust = false\nengine_map_throttle_pct = 60\n")
+    assert "map at 60 % driver demand" in (tmp_path / "hi" / "calibration.dcm").read_text()
+
+
 def test_calibration_without_logged_commands_keeps_the_plant_nominal(tmp_path, shift):
     from shiftlab.data import Experiment
     from shiftlab.errors import DataError

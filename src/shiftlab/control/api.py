@@ -82,7 +82,12 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
             + (f" (removed the earlier run's {', '.join(stale)})" if stale else "")
             + "; try fewer iterations ([control] max_iter), a fit with [identify] "
             "stability = \"all\", or [control] plant_robust = true")
-    files += export_calibration(res, out)
+    from .plant_eval import CommandMapping
+
+    # the reduction column is a fraction of the engine map's row of this shift's driver
+    # demand ([control] engine_map_throttle_pct, the row the optimization's bounds used)
+    files += export_calibration(res, out, CommandMapping.from_scales(
+        res.scales, throttle_pct=opts.engine_map_throttle_pct))
     from .plots import save_figures
 
     files += save_figures(res, exp, out)  # Figs. 4-5, for the report

@@ -165,7 +165,8 @@ def mapping_description(result, mapping=None) -> list[str]:
     return [("SHIFT12_ENG_TQ: the optimized engine torque of control.json (profile "
              f"engine_torque x {float(result.scales.get('torque_Nm', 500.0)):g} N*m), no "
              "lead"),
-            f"SHIFT12_ENG_TQ_REDN: fraction of the engine-map torque, sent "
+            f"SHIFT12_ENG_TQ_REDN: fraction of the engine-map torque (the reference "
+            f"plant's map at {m.throttle_pct:g} % driver demand), sent "
             f"{1e3 * m.reduction_lead_s:.0f} ms early",
             f"SHIFT12_ONC_PRES_CMD: model clutch torque / {m.clutch_gain_Nm_per_bar:g} N*m/bar "
             f"+ {m.return_spring_bar:g} bar, sent {1e3 * m.oncoming_lead_s:.0f} ms early, "
