@@ -202,6 +202,36 @@ def test_calibration_engine_torque_is_the_optimum_at_the_shifts_level(result, tm
     assert "the feedforward's reduction, 34 %" in text and "model clutch torque" not in text
 
 
+def test_model_optimum_hands_back_after_its_window(result):
+    """A model optimum's commands return to the baseline calibration over HANDBACK_S after
+    its window; they held the window's last values to the end of the record (a 26 %
+    reduction kept through the next gear).  The table ends there, its engine torque back
+    at the unreduced level."""
+    from shiftlab.control.plant_eval import HANDBACK_S, baseline_commands
+
+    r = ControlResult.from_dict(result.to_dict())
+    t = np.asarray(r.time)
+    pre = float(np.mean(np.asarray(r.profiles["engine_torque"])[t < 0]))
+    r.profiles["engine_torque"] = np.where(t > 0.3, 0.4 * pre, pre)  # cut to the end
+    c = to_commands(r)
+    t_end = float(t[-1])
+    late = c.time >= t_end + HANDBACK_S
+    base = baseline_commands(r).at(c.time[late])
+    np.testing.assert_allclose(c.torque_reduction[late], base["torque_reduction"])
+    np.testing.assert_allclose(c.oncoming_pressure_cmd_bar[late],
+                               base["oncoming_pressure_cmd_bar"])
+    tab = calibration_table(r)
+    tau = tab["time_since_shift_command_s"].to_numpy()
+    assert tau[-1] == pytest.approx(t_end + HANDBACK_S)
+    eng = tab["engine_torque_Nm"].to_numpy()
+    T = r.scales["torque_Nm"]
+    assert eng[tau <= t_end][-1] == pytest.approx(0.4 * pre * T, rel=1e-6)
+    r_end = float(np.interp(t_end, tau, tab["engine_torque_reduction"]))
+    assert r_end > 0.1 and tab["engine_torque_reduction"].iloc[-1] == pytest.approx(
+        base["torque_reduction"][-1])  # the map-level torque at the window's end speed:
+    assert eng[-1] == pytest.approx(0.4 * pre * T / (1 - r_end), rel=1e-6)
+
+
 def test_plant_evaluation_keys(result):
     ev = evaluate_result(result, n_shifts=2, seed=1)
     for lab in ("baseline", "optimized"):
@@ -397,8 +427,10 @@ def test_calibration_keeps_the_vehicles_logged_pressures(tmp_path, shift):
     base = baseline_commands(res)  # what evaluate replays: the logged calibration
     np.testing.assert_array_equal(base.offgoing_pressure_cmd_bar,
                                   veh["offgoing_pressure_cmd_bar"])
-    np.testing.assert_array_equal(base.engine_torque_request_Nm,
-                                  veh["engine_torque_request_Nm"])
+    after = veh.time_from_command >= 0  # before the command: the driver's map (NaN)
+    np.testing.assert_array_equal(base.engine_torque_request_Nm[after],
+                                  veh["engine_torque_request_Nm"][after])
+    assert np.all(np.isnan(base.engine_torque_request_Nm[~after]))
     again = ControlResult.load(tmp_path / "veh" / "control.json")  # the JSON keeps it
     assert again.baseline_source == res.baseline_source
     np.testing.assert_array_equal(to_commands(again).offgoing_pressure_cmd_bar,

@@ -137,6 +137,10 @@ def logged_baseline(exp, path) -> tuple[dict, str]:
             bad = int(np.argmax(~np.isfinite(req)))
             raise DataError(f"{path}: `engine_torque_request_Nm` is not finite at row {bad}; "
                             "fill the dropout or drop the channel")
+        if req is not None:  # before the command: the driver's map at the plant's own
+            # speed, as the optimized commands have it (a logged absolute request there
+            # put the two runs at different operating points before the shift)
+            req = np.where(exp.time_from_command < 0.0, np.nan, req)
         try:
             c = Commands(exp.time_from_command, p[COMMAND_CHANNELS[0]],
                          p[COMMAND_CHANNELS[1]], req, None)

@@ -56,20 +56,31 @@ def calibration_table(result, mapping=None):
     """pandas DataFrame of the calibration (columns above) on the command grid τ ≥ 0."""
     import pandas as pd
 
-    from .plant_eval import to_commands
+    from .plant_eval import HANDBACK_S, handback, to_commands
 
     c = to_commands(result, mapping)
-    tau = c.time[c.time >= 0]
+    ff = getattr(result, "feedforward", None)
+    t = np.asarray(result.time, float)
+    t_end = float(t[-1])
+    keep = c.time >= 0
+    if not ff:  # a model optimum's table ends where its commands are the baseline's again
+        keep &= c.time <= t_end + HANDBACK_S + 1e-9
+    tau = c.time[keep]
     at = c.at(tau)
+    red = at["torque_reduction"]
     T = float(result.scales.get("torque_Nm", 500.0))
-    if getattr(result, "feedforward", None):  # plant-tuned feedforward: its request
-        eng = at["engine_torque_request_Nm"]
+    if ff:  # plant-tuned feedforward: its request, less its reduction
+        eng = at["engine_torque_request_Nm"] * (1.0 - red)
     else:  # the optimum's engine torque (a raised one maps to a request on the plant's
-        # map at its driver demand, which is not this shift's level: control.json's is)
-        eng = np.interp(tau, result.time, result.profiles["engine_torque"]) * T
+        # map at its driver demand, which is not this shift's level: control.json's is);
+        # after the window it rises with the reduction's hand-back
+        eng = np.interp(tau, t, result.profiles["engine_torque"]) * T
+        r_end = float(np.interp(t_end, tau, red))
+        w = handback(tau, t_end)
+        eng = eng * ((1.0 - w) + w * (1.0 - red) / max(1.0 - r_end, 1e-9))
     return pd.DataFrame({
         "time_since_shift_command_s": tau, "engine_torque_Nm": eng,
-        "engine_torque_reduction": at["torque_reduction"],
+        "engine_torque_reduction": red,
         "oncoming_pressure_cmd_bar": at["oncoming_pressure_cmd_bar"],
         "offgoing_pressure_cmd_bar": at["offgoing_pressure_cmd_bar"],
     })
@@ -143,7 +154,7 @@ def export_calibration(result, folder, mapping=None) -> tuple[Path, Path]:
 
 def mapping_description(result, mapping=None) -> list[str]:
     """How the table's columns were made from the result, one line each (DCM comments)."""
-    from .plant_eval import CommandMapping
+    from .plant_eval import HANDBACK_S, CommandMapping
 
     m = mapping or CommandMapping.from_scales(result.scales)
     ff = getattr(result, "feedforward", None)
@@ -152,19 +163,23 @@ def mapping_description(result, mapping=None) -> list[str]:
 
         f = FeedforwardParams.from_dict(ff).applied()
         return [
-            f"SHIFT12_ENG_TQ: the plant-tuned feedforward's engine-torque request on the "
+            f"SHIFT12_ENG_TQ: the plant-tuned feedforward's engine torque: its request on the "
             f"reference plant's engine map at {m.throttle_pct:g} % driver demand, raised "
             f"{100 * f.boost:.0f} % at {f.boost_start_s:.3f}-{f.boost_end_s:.3f} s, sent "
-            f"{1e3 * f.request_lead_s:.0f} ms early",
+            f"{1e3 * f.request_lead_s:.0f} ms early, less SHIFT12_ENG_TQ_REDN's reduction: "
+            "use it or SHIFT12_ENG_TQ_REDN, not both",
             f"SHIFT12_ENG_TQ_REDN: the feedforward's reduction, {100 * f.reduction_depth:.0f} % "
             f"of the map torque from {f.torque_phase_end_s:.3f} to {f.reduction_end_s:.3f} s",
             f"SHIFT12_ONC_PRES_CMD: the feedforward's phases on the plant's calibration shape: "
             f"torque phase {f.torque_phase_start_s:.3f}-{f.torque_phase_end_s:.3f} s to "
             f"{f.oncoming_tp_end_bar:.2f} bar, inertia phase at {f.inertia_bar:.2f} bar, lock "
             f"ramp from {f.lock_start_s:.3f} s over {f.lock_ramp_s:.3f} s"]
+    t_end = float(np.asarray(result.time, float)[-1])
     return [("SHIFT12_ENG_TQ: the optimized engine torque of control.json (profile "
              f"engine_torque x {float(result.scales.get('torque_Nm', 500.0)):g} N*m), no "
-             "lead"),
+             "lead; it includes the reduction: use it or SHIFT12_ENG_TQ_REDN, not both"),
+            (f"the optimized window ends at {t_end:g} s; over {HANDBACK_S:g} s after it the "
+             "curves return to the baseline calibration, where the table ends"),
             f"SHIFT12_ENG_TQ_REDN: fraction of the engine-map torque (the reference "
             f"plant's map at {m.throttle_pct:g} % driver demand), sent "
             f"{1e3 * m.reduction_lead_s:.0f} ms early",

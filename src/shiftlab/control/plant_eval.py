@@ -130,16 +130,19 @@ def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
     p = result.profiles
     t = np.asarray(result.time, float)
     pos = t >= 0
+    t_end = float(t[-1])
     # on-coming pressure
     fill_end = float(result.knots.get("oncoming_clutch", [0.15])[0]) if result.knots else 0.15
+    back = base.time > t_end + HANDBACK_S
     tau = np.unique(np.concatenate([base.time[base.time <= fill_end], t[pos & (t > fill_end)],
-                                    [base.time[-1]]]))
+                                    [t_end + HANDBACK_S], base.time[back], [base.time[-1]]]))
+    w = handback(tau, t_end)
     p_des = p["oncoming_clutch"] * m.torque_scale_Nm / m.clutch_gain_Nm_per_bar \
         + m.return_spring_bar
     p_on = np.interp(tau + m.oncoming_lead_s, t, p_des)
     b = base.at(tau)
     on = np.where(tau <= fill_end, b["oncoming_pressure_cmd_bar"], p_on)
-    on = np.clip(on, 0.0, m.line_pressure_bar)
+    on = (1.0 - w) * np.clip(on, 0.0, m.line_pressure_bar) + w * b["oncoming_pressure_cmd_bar"]
     # engine torque -> reduction of the map torque
     yf = p["engine_torque"]
     pre = t < 0
@@ -163,6 +166,7 @@ def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
     target = yf / (yf_pre * mr)
     red = np.clip(1.0 - np.interp(tau + m.reduction_lead_s, t, target), 0.0, m.max_reduction)
     red[tau <= 0] = 0.0
+    red = (1.0 - w) * red + w * b["torque_reduction"]
     off = b["offgoing_pressure_cmd_bar"]
     thr = m.throttle_pct if throttle_pct is None else throttle_pct
     raised = _raised_request(m, tau, t, rpm, target, params, thr)
@@ -175,6 +179,16 @@ def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
 
 #: a profile counts as raising the engine torque above the map from this factor on
 RAISE_THRESHOLD = 1.01
+#: after the optimized window a model optimum's commands return to the baseline
+#: calibration's over this time [s] (they held the window's last values to the end of the
+#: record: a 26 % torque reduction kept through the next gear)
+HANDBACK_S = 0.2
+
+
+def handback(tau, t_end: float) -> np.ndarray:
+    """Weight of the baseline calibration at times ``tau`` [s]: 0 in the optimized window
+    (to ``t_end``), rising linearly to 1 over :data:`HANDBACK_S`."""
+    return np.clip((np.asarray(tau, float) - t_end) / HANDBACK_S, 0.0, 1.0)
 
 
 def _raised_request(m: CommandMapping, tau, t, rpm, target, params, throttle_pct):
@@ -189,6 +203,7 @@ def _raised_request(m: CommandMapping, tau, t, rpm, target, params, throttle_pct
 
     gain = np.maximum(np.interp(tau + m.request_lead_s, t, target), 1.0)
     gain[tau <= 0] = 1.0
+    gain = 1.0 + (gain - 1.0) * (1.0 - handback(tau, float(t[-1])))  # after the window
     if not np.any(gain > RAISE_THRESHOLD):
         return None
     tpre, nepre = pre_shift_engine_speed(params)
