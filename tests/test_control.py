@@ -232,6 +232,35 @@ def test_model_optimum_hands_back_after_its_window(result):
     assert eng[-1] == pytest.approx(0.4 * pre * T / (1 - r_end), rel=1e-6)
 
 
+def test_evaluation_runs_at_the_shifts_operating_point(result):
+    """A profile optimized on a 20 % throttle shift is evaluated on plant variations at
+    20 % (they were always at the plant's 30 %: an 85 N*m shift judged on a 175 N*m
+    plant); near the defaults the defaults stay (the documented numbers)."""
+    from shiftlab.control.plant_eval import operating_point
+    from shiftlab.data import Experiment
+    from shiftlab.errors import DataError
+    from shiftlab.plant import PlantParams, ensemble
+
+    r = ControlResult.from_dict(result.to_dict())
+    lo = ensemble(1, seed=3, params=PlantParams(throttle_pct=20.0))[0]
+    bare = Experiment(lo.time, lo.channels, {k: v for k, v in lo.metadata.items()
+                                             if k != "plant"}, "vehicle")
+    op = operating_point(bare)  # no plant metadata: the engine map's equivalent row
+    assert op["throttle_pct"] == pytest.approx(20.0, abs=1.0) and "engine-map" in op["source"]
+    r.operating_point = op
+    ev = evaluate_result(r, n_shifts=2, seed=1)
+    assert ev["operating_point"] == op
+    ev30 = evaluate_result(result, n_shifts=2, seed=1)
+    assert ev["baseline"]["mean"]["torque_dip_Nm"] < 0.8 * ev30["baseline"]["mean"][
+        "torque_dip_Nm"]  # a lighter load: a smaller dip
+    r.operating_point = {"throttle_pct": 30.5, "source": "x"}  # within the variation
+    near = evaluate_result(r, n_shifts=2, seed=1)
+    assert near["baseline"]["mean"] == ev30["baseline"]["mean"]
+    r.status = "invalid_model_trajectory"  # a failed optimization: nothing to evaluate
+    with pytest.raises(DataError, match="no commands to evaluate"):
+        evaluate_result(r, n_shifts=2, seed=1)
+
+
 def test_plant_evaluation_keys(result):
     ev = evaluate_result(result, n_shifts=2, seed=1)
     for lab in ("baseline", "optimized"):

@@ -125,14 +125,22 @@ def evaluate(
             typer.echo(f"{k:18s} baseline {fmt(b):>9s}  optimized {fmt(o):>9s}  "
                        f"({fmt(c)} %)")
         typer.echo(f"baseline: {ev['baseline_calibration']}")
+        op = ev["operating_point"]
+        typer.echo(f"plant variations at {op['throttle_pct']:.3g} % throttle"
+                   + (f", shift at {op['shift_speed_kmh']:.3g} km/h"
+                      if "shift_speed_kmh" in op else "") + f" ({op['source']})")
         if worse:
+            why = ("a plant-tuned feedforward was tuned at the plant's default operating "
+                   "point" if res.feedforward else
+                   "a model-based optimum need not transfer")
             typer.echo(f"warning: the optimized profile is worse than the baseline on the "
-                       f"plant in {', '.join(worse)} (mean over {shifts} variations); a "
-                       "model-based optimum need not transfer: see docs/control_results.md")
+                       f"plant in {', '.join(worse)} (mean over {shifts} variations); "
+                       f"{why}: see docs/control_results.md")
         typer.echo(f"wrote {out / 'evaluation.json'} and {out / 'plant_comparison.png'}")
 
     emit({"metrics": summary, "worse": worse, "baseline": ev["baseline_calibration"],
-          "file": str(out / "evaluation.json")}, json_out, human)
+          "operating_point": ev["operating_point"], "file": str(out / "evaluation.json")},
+         json_out, human)
 
 
 def register(app: typer.Typer) -> None:

@@ -67,6 +67,9 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
                 for p, f in zip(paths, fits, strict=True)]
     res.shift_source = str(shift_path)
     res.baseline_commands, res.baseline_source = baseline
+    from .plant_eval import operating_point
+
+    res.operating_point = operating_point(exp)  # where evaluate's plant runs
     out = Path(out)
     files = list(res.save(out))
     if res.status == "invalid_model_trajectory" and not res.feedforward:

@@ -196,6 +196,10 @@ class ControlResult:
     baseline_commands: dict = field(default_factory=dict)
     #: where ``baseline_commands`` came from ("" = the plant's nominal calibration)
     baseline_source: str = ""
+    #: the optimized shift's operating point on the reference plant (``throttle_pct``,
+    #: ``shift_speed_kmh``, ``source``), around which ``evaluate`` draws its variations
+    #: (:func:`shiftlab.control.plant_eval.operating_point`; {}: the plant's defaults)
+    operating_point: dict = field(default_factory=dict)
 
     def invalid_reason(self) -> str:
         """Why the model trajectory is invalid, from ``message`` (its own clause, without
@@ -221,6 +225,7 @@ class ControlResult:
             "state_names": list(self.state_names), "model_options": dict(self.model_options),
             "fits": list(self.fits), "baseline_commands": dict(self.baseline_commands),
             "baseline_source": self.baseline_source,
+            "operating_point": dict(self.operating_point),
         }
         return d
 
@@ -262,7 +267,8 @@ class ControlResult:
                    model_options=dict(d.get("model_options") or {}),
                    fits=list(d.get("fits") or []),
                    baseline_commands=dict(d.get("baseline_commands") or {}),
-                   baseline_source=str(d.get("baseline_source") or ""))
+                   baseline_source=str(d.get("baseline_source") or ""),
+                   operating_point=dict(d.get("operating_point") or {}))
 
     def save(self, folder) -> tuple[Path, Path]:
         """Write ``control.json`` and ``control.csv`` into ``folder``.

@@ -225,9 +225,51 @@ def _metrics(traj, rate=1000.0):
     return q
 
 
+#: the lowest driver throttle [%] at which the reference plant holds 1st gear steadily
+MIN_THROTTLE_PCT = 12.0
+#: an operating point this close to the plant's defaults is evaluated at the defaults
+#: (within the plant's own shift-to-shift variation: throttle +-1 %, shift speed +-1 km/h)
+OPERATING_POINT_TOLERANCE = {"throttle_pct": 2.0, "shift_speed_kmh": 2.0}
+
+
+def operating_point(exp) -> dict:
+    """The reference plant's operating point for a logged shift, for ``evaluate``: its
+    driver throttle [%] and shift speed [km/h].  A shift the plant made gives its own
+    (its metadata); any other gives the throttle whose engine-map torque at the shift's
+    pre-command engine speed is its pre-command engine torque, and its vehicle speed at
+    the command where logged.  {} when the shift has no samples before the command."""
+    from scipy.optimize import brentq
+
+    from shiftlab.plant.tables import engine_torque
+
+    plant = exp.metadata.get("plant")
+    if isinstance(plant, dict) and "throttle_pct" in plant:
+        return {"throttle_pct": float(plant["throttle_pct"]),
+                "shift_speed_kmh": float(plant.get("shift_speed_kmh", 30.0)),
+                "source": "the shift's plant metadata"}
+    tau = exp.time_from_command
+    pre = tau < 0
+    if not pre.any():
+        return {}
+    ne = float(np.median(exp["engine_speed_rpm"][pre]))
+    T = float(np.median(exp["engine_torque_Nm"][pre]))
+    lo, hi = MIN_THROTTLE_PCT, 100.0
+    f = lambda x: float(engine_torque(ne, x)) - T  # noqa: E731
+    thr = lo if f(lo) >= 0 else hi if f(hi) <= 0 else brentq(f, lo, hi, xtol=1e-6)
+    out = {"throttle_pct": float(thr),
+           "source": f"the reference plant's engine-map row for the shift's {T:.0f} N*m at "
+                     f"{ne:.0f} rpm before the command"
+                     + (f" (clipped to {thr:g} %)" if thr in (lo, hi) else "")}
+    if "vehicle_speed_kmh" in exp:
+        out["shift_speed_kmh"] = float(np.interp(0.0, tau, exp["vehicle_speed_kmh"]))
+    return out
+
+
 def evaluate_commands(commands_by_label: dict, n_shifts: int = 20, seed: int = 0,
-                      keep_trajectories: bool = False, sim_kw: dict | None = None) -> dict:
-    """Run each command set on the same ``n_shifts`` plant variations (draw_params).
+                      keep_trajectories: bool = False, sim_kw: dict | None = None,
+                      nominal=None) -> dict:
+    """Run each command set on the same ``n_shifts`` plant variations (draw_params around
+    ``nominal``, a PlantParams; None: the plant's defaults).
 
     A value of ``commands_by_label`` is a Commands or a callable ``params -> Commands``.
 
@@ -241,7 +283,8 @@ def evaluate_commands(commands_by_label: dict, n_shifts: int = 20, seed: int = 0
     if n_shifts < 1:
         raise DataError(f"--shifts must be >= 1, got {n_shifts}")
     kw = {"t_before": 0.3, "t_after": 1.2, "dt": 2e-4, **(sim_kw or {})}
-    params = [draw_params(np.random.default_rng([int(seed), i, 0])) for i in range(n_shifts)]
+    params = [draw_params(np.random.default_rng([int(seed), i, 0]), nominal)
+              for i in range(n_shifts)]
     out = {}
     for label, cmds in commands_by_label.items():
         per, qs, trajs = [], [], []
@@ -279,14 +322,32 @@ def evaluate_result(result, n_shifts: int = 20, seed: int = 0,
                     mapping: CommandMapping | None = None, keep_trajectories=False) -> dict:
     """{"baseline": ..., "optimized": ..., "change_pct": {metric: %}} on the plant; the
     baseline is the calibration the optimized commands keep (:func:`baseline_commands`)
-    with the engine map's torque."""
+    with the engine map's torque.  The variations are drawn around the optimized shift's
+    operating point (``result.operating_point``: throttle and shift speed; the plant's
+    defaults for a result without one), recorded as ``operating_point``."""
+    from shiftlab.plant import PlantParams
+
+    if result.status == "invalid_model_trajectory" and not getattr(result, "feedforward",
+                                                                    None):
+        raise DataError(f"{result.invalid_reason()}: there are no commands to evaluate; "
+                        "re-run `shiftlab optimize` (fewer iterations, another fit, or "
+                        "[control] plant_robust = true)")
 
     def optimized(p):  # per variation: its driver throttle and pre-shift speed (the
         # ECU's map lookup) - matters whenever the commands carry a torque request
         return to_commands(result, mapping, throttle_pct=p.throttle_pct, params=p)
 
+    op = dict(getattr(result, "operating_point", None) or {})
+    d = PlantParams()
+    keys = {k: float(op[k]) for k, tol in OPERATING_POINT_TOLERANCE.items()
+            if k in op and abs(float(op[k]) - getattr(d, k)) > tol}  # (within: the defaults)
+    nominal = PlantParams(**keys) if keys else None
     ev = evaluate_commands({"baseline": baseline_commands(result), "optimized": optimized},
-                           n_shifts, seed, keep_trajectories)
+                           n_shifts, seed, keep_trajectories, nominal=nominal)
+    ev["operating_point"] = op or {"throttle_pct": PlantParams().throttle_pct,
+                                   "shift_speed_kmh": PlantParams().shift_speed_kmh,
+                                   "source": "the plant's defaults (no operating point "
+                                             "recorded)"}
     ev["change_pct"] = change_pct(ev["baseline"]["mean"], ev["optimized"]["mean"])
     ev["baseline_calibration"] = baseline_description(result)
     return ev
