@@ -261,6 +261,18 @@ def test_evaluation_runs_at_the_shifts_operating_point(result):
         evaluate_result(r, n_shifts=2, seed=1)
 
 
+def test_a_shift_cut_before_lock_is_refused(shift):
+    """An optimum on a record that ends mid-shift stops mid-shift (a cut at 0.5 s exported
+    4.6 bar held to the end, +162 % peak jerk on the plant): refused by name."""
+    from shiftlab.errors import DataError
+
+    cut = shift.slice(float(shift.time[0]), 0.5)
+    with pytest.raises(DataError, match=r"not complete: its record ends 0\.5 s after the "
+                                        r"command.*--after"):
+        ShiftControlProblem(Combined().nominal_theta(), cut,
+                            ControlOptions(plant_robust=False))
+
+
 def test_plant_evaluation_keys(result):
     ev = evaluate_result(result, n_shifts=2, seed=1)
     for lab in ("baseline", "optimized"):

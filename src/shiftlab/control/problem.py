@@ -362,14 +362,38 @@ def _tau(exp: Experiment) -> np.ndarray:
 
 
 def measured_sync(exp: Experiment, ratio2: float = 1.450, tol: float = 0.02) -> float:
-    """Time [s] after the command from which N_t/N_p stays within ``tol`` of R2."""
+    """Time [s] after the command from which N_t/N_p stays within ``tol`` of R2 (the end
+    of the record when it never settles there: see :func:`check_complete`)."""
     t = _tau(exp)
-    r = exp["turbine_speed_rpm"] / np.maximum(exp["propshaft_speed_rpm"], 1.0)
-    inb = np.abs(r / ratio2 - 1) < tol
+    inb = _in_second_gear(exp, ratio2, tol)
     if not inb[-1]:
         return float(t[-1])
     out = np.flatnonzero(~inb)
     return float(t[out[-1] + 1]) if out.size else float(t[0])
+
+
+def _in_second_gear(exp: Experiment, ratio2: float = 1.450, tol: float = 0.02) -> np.ndarray:
+    r = exp["turbine_speed_rpm"] / np.maximum(exp["propshaft_speed_rpm"], 1.0)
+    return np.abs(r / ratio2 - 1) < tol
+
+
+#: a shift to optimize on must stay synchronized this long before its record ends [s]
+MIN_LOCKED_S = 0.05
+
+
+def check_complete(exp: Experiment, ratio2: float = 1.450, tol: float = 0.02) -> None:
+    """Refuse a shift whose record ends before the on-coming clutch has synchronized: its
+    optimum would stop mid-shift (a shift cut at 0.5 s exported 4.6 bar held to the end,
+    and the plant's peak jerk rose 162 %)."""
+    t = _tau(exp)
+    inb = _in_second_gear(exp, ratio2, tol)
+    locked = t[-1] - measured_sync(exp, ratio2, tol) if inb[-1] else -1.0
+    if locked < MIN_LOCKED_S:
+        raise DataError(
+            f"{exp.metadata.get('source', exp.name)}: the shift is not complete: its record "
+            f"ends {t[-1]:.3g} s after the command, before the turbine/propshaft speed ratio "
+            f"settles at the 2nd gear's {ratio2:g} (the on-coming clutch's lock); optimize "
+            "needs the whole shift: cut a longer window (`shiftlab import --after`)")
 
 
 # --- the problem ----------------------------------------------------------------------
@@ -425,6 +449,8 @@ class ShiftControlProblem:
         yf = self.measured_inputs[:, :, 0]
         self.yf_pre = float(np.mean(yf[:, pre])) if pre.any() else float(yf[:, 0].mean())
         self.fill_end = min(measured_fill_end(s, sc) for s in shifts)
+        for s in shifts:
+            check_complete(s)
         self.sync = float(np.mean([measured_sync(s) for s in shifts]))
         # windows and knots
         t_end = self.tau[-1] if opt.window_end_s is None else opt.window_end_s
