@@ -83,8 +83,11 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
             f"({res.invalid_reason()}); "
             "control.json is kept for diagnosis, no calibration was written"
             + (f" (removed the earlier run's {', '.join(stale)})" if stale else "")
-            + "; try fewer iterations ([control] max_iter), a fit with [identify] "
-            "stability = \"all\", or [control] plant_robust = true")
+            + "; try fewer iterations ([control] max_iter), "
+            + ("another fit (more shifts, or [identify] offgoing = \"load_share\")"
+               if all((f.get("stability") or {}).get("mode") == "all" for f in fits) else
+               "a fit with [identify] stability = \"all\"")
+            + ", or [control] plant_robust = true")
     from .plant_eval import CommandMapping
 
     # the reduction column is a fraction of the engine map's row of this shift's driver

@@ -393,7 +393,8 @@ def check_complete(exp: Experiment, ratio2: float = 1.450, tol: float = 0.02) ->
             f"{exp.metadata.get('source', exp.name)}: the shift is not complete: its record "
             f"ends {t[-1]:.3g} s after the command, before the turbine/propshaft speed ratio "
             f"settles at the 2nd gear's {ratio2:g} (the on-coming clutch's lock); optimize "
-            "needs the whole shift: cut a longer window (`shiftlab import --after`)")
+            "needs the whole shift: cut a longer window (`shiftlab import --after`; "
+            "for the plant, `shiftlab.plant.ensemble(..., sim_kw={\"t_after\": 1.5})`)")
 
 
 # --- the problem ----------------------------------------------------------------------
