@@ -88,10 +88,35 @@ def test_whole_pipeline_through_the_cli(tmp_path):
     assert r.exit_code != 0 and "--force" in r.output and "Traceback" not in r.output
 
 
+def test_a_failed_command_leaves_no_empty_out_folder(tmp_path):
+    """The walkthrough's failed optimize runs left empty --out folders behind; a folder
+    that already existed, or holds what the run wrote, stays."""
+    new = tmp_path / "a" / "ctrl"
+    r = run("optimize", "--fit", tmp_path / "missing.json", "--shift", tmp_path / "x.csv",
+            "--out", new, ok=False)
+    assert r.exit_code == 1 and "Traceback" not in r.output
+    assert not new.exists()
+    old = tmp_path / "kept"
+    old.mkdir()
+    run("optimize", "--fit", tmp_path / "missing.json", "--shift", tmp_path / "x.csv",
+        "--out", old, ok=False)
+    assert old.is_dir()
+    r = run("report", tmp_path / "x.csv", ok=False)  # a file is not a run folder
+    (tmp_path / "x.csv").write_text("time_s\n0\n")
+    r = run("report", tmp_path / "x.csv", ok=False)
+    assert "is a file; pass the --out folder" in r.output
+
+
 def test_config_example_validates_and_bad_config_is_one_line(tmp_path):
     r = run("config", "--example")
     f = tmp_path / "ex.toml"
     f.write_text(r.stdout)
+    run("config", "--check", f)
+    # the [data] examples are commented out (a demo's config.toml must not map a user's
+    # channel by an example); uncommented they are valid
+    assert "\n# channel_map = {" in r.stdout and "\nchannel_map" not in r.stdout
+    f.write_text(r.stdout.replace("\n# channel_map =", "\nchannel_map =")
+                 .replace("\n# units =", "\nunits ="))
     run("config", "--check", f)
     bad = tmp_path / "bad.toml"
     bad.write_text("[identify]\noptimiser = 'cg'\n")

@@ -290,10 +290,12 @@ EXAMPLE_VALUES = {
 
 
 def example_config() -> str:
-    """A commented TOML file with every section and key at its default value."""
+    """A commented TOML file with every section and key at its default value (the
+    channel map and units are examples, commented out)."""
     import textwrap
 
-    lines = ["# shiftlab run configuration (every key shown at its default).",
+    lines = ["# shiftlab run configuration (every key shown at its default; the [data]",
+             "# channel_map and units lines are commented-out examples for your names).",
              "# Use with: shiftlab identify/optimize/demo ... --config this.toml", ""]
     for name, cls in _section_classes().items():
         doc = " ".join((cls.__doc__ or "").split())
@@ -301,8 +303,12 @@ def example_config() -> str:
         lines.append(f"[{name}]")
         default = cls()
         for f in dataclasses.fields(cls):
-            v = EXAMPLE_VALUES.get(name, {}).get(f.name, getattr(default, f.name))
-            if v is None:
+            v = getattr(default, f.name)
+            example = EXAMPLE_VALUES.get(name, {}).get(f.name)
+            if example is not None:  # an example, not a default: a user's file must
+                # not read TransInputShaftSpeed as rad/s because the demo wrote it
+                lines.append(f"# {f.name} = {_toml_value(example)}")
+            elif v is None:
                 lines.append(f"# {f.name} = ...")
             else:
                 lines.append(f"{f.name} = {_toml_value(v)}")

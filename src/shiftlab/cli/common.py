@@ -30,6 +30,34 @@ def handle_errors(fn):
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        _CREATED.clear()
+        try:
+            return fn(*args, **kwargs)
+        except typer.Exit:
+            raise
+        except BaseException:
+            _remove_empty_created()  # a failed command leaves no empty --out folder
+            raise
+
+    return _one_line_errors(wrapper)
+
+
+def _remove_empty_created() -> None:
+    for d in reversed(_CREATED):
+        try:
+            d.rmdir()  # only an empty folder goes
+        except OSError:
+            pass
+    _CREATED.clear()
+
+
+#: folders :func:`prepare_out` created in this command (removed again if it fails empty)
+_CREATED: list[Path] = []
+
+
+def _one_line_errors(fn):
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
         except typer.Exit:
@@ -62,6 +90,8 @@ def prepare_out(out: Path, force: bool, names=()) -> Path:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ShiftlabError(f"{out}: exists and is not a folder; choose another --out")
+    if not out.exists():
+        _CREATED.append(out)
     out.mkdir(parents=True, exist_ok=True)
     if not force:
         for n in names:

@@ -118,6 +118,9 @@ def _label(path: Path, run: Path) -> str:
 def write_report(run_dir, out: Path | None = None, title: str = "shiftlab report") -> Path:
     """Write ``run_dir/report.html`` (or ``out``) and return its path."""
     run = Path(run_dir)
+    if run.is_file():
+        raise DataError(f"{run}: is a file; pass the --out folder of a shiftlab run (e.g. "
+                        f"{run.parent})")
     if not run.is_dir():
         raise DataError(f"{run}: no such run folder; pass the --out folder of a shiftlab run")
     parts = [f"<h1>{html.escape(title)}</h1><p class=small>run folder: "
