@@ -97,7 +97,8 @@ def _mismatch(saved: dict, now: dict) -> str:
                 f"{', '.join(sorted(nf)) or '-'}")
     changed = [k for k in sf if sf[k] != nf[k]]
     if changed:
-        return f"input file {', '.join(changed)} changed since"
+        return (f"input file {', '.join(changed)} is not the one the run started with (a "
+                "different file of that name, or edited since)")
     return "the options (config / flags) differ"
 
 
