@@ -127,7 +127,7 @@ def test_checkpoint_refuses_foreign_or_corrupt(tmp_path, tmp_path_factory):
     a.write_text("1\n")
     ck = Checkpoint(tmp_path, fingerprint("identify", [a], {"model": "x"}))
     ck.save(3, np.zeros(2))
-    with pytest.raises(CheckpointError, match="a.csv changed"):
+    with pytest.raises(CheckpointError, match=r"a\.csv is not the one the run started with"):
         a.write_text("2\n")
         Checkpoint(tmp_path, fingerprint("identify", [a], {"model": "x"})).load()
     with pytest.raises(CheckpointError, match="options"):
@@ -230,7 +230,7 @@ def test_sigkill_then_resume_gives_the_same_theta(shift, tmp_path):
     assert r.exit_code == 1 and "Traceback" not in r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "belongs to another run" in lines[0], r.stderr
-    assert f"input file {shift.name} changed" in lines[0]
+    assert f"input file {shift.name} is not the one the run started with" in lines[0]
 
     r = subprocess.run(_cmd(*args, "--resume", b, "--json"), capture_output=True,
                        text=True, timeout=400, env=env)
