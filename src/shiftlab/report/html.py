@@ -47,10 +47,13 @@ def table(rows: list[dict], columns: list[str] | None = None) -> str:
     return f"<table><tr>{head}</tr>{body}</table>"
 
 
-def _img(path: Path) -> str:
+def _img(path: Path, run: Path | None = None) -> str:
+    """The figure inline, captioned with its path in the run folder (two steps' figures
+    of one name, e.g. convergence.png, stay apart)."""
     b64 = base64.b64encode(path.read_bytes()).decode()
+    cap = str(path.relative_to(run)) if run is not None else path.name
     return (f'<figure><img alt="{html.escape(path.stem)}" src="data:image/png;base64,{b64}">'
-            f"<figcaption class=small>{html.escape(path.name)}</figcaption></figure>")
+            f"<figcaption class=small>{html.escape(cap)}</figcaption></figure>")
 
 
 def _load(path: Path) -> dict:
@@ -148,7 +151,7 @@ def write_report(run_dir, out: Path | None = None, title: str = "shiftlab report
     pngs = sorted(run.rglob("*.png"))
     if pngs:
         parts.append("<h2>Figures</h2>")
-        parts += [_img(p) for p in pngs]
+        parts += [_img(p, run) for p in pngs]
     if len(parts) == 1:
         raise DataError(f"{run}: nothing to report (no result.json, control.json, "
                         "evaluation.json or figures); run `shiftlab demo` or a step first")
