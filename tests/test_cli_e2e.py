@@ -95,14 +95,15 @@ def test_a_failed_command_leaves_no_empty_out_folder(tmp_path):
     r = run("optimize", "--fit", tmp_path / "missing.json", "--shift", tmp_path / "x.csv",
             "--out", new, ok=False)
     assert r.exit_code == 1 and "Traceback" not in r.output
-    assert not new.exists()
+    assert not new.exists() and not new.parent.exists()  # nor the parent it made
     old = tmp_path / "kept"
     old.mkdir()
     run("optimize", "--fit", tmp_path / "missing.json", "--shift", tmp_path / "x.csv",
         "--out", old, ok=False)
     assert old.is_dir()
-    r = run("report", tmp_path / "x.csv", ok=False)  # a file is not a run folder
-    (tmp_path / "x.csv").write_text("time_s\n0\n")
+    r = run("report", tmp_path / "x.csv", ok=False)  # missing: not a run folder
+    assert r.exit_code == 1 and "no such run folder" in r.output
+    (tmp_path / "x.csv").write_text("time_s\n0\n")  # a file is not a run folder
     r = run("report", tmp_path / "x.csv", ok=False)
     assert "is a file; pass the --out folder" in r.output
 

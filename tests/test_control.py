@@ -160,7 +160,7 @@ def test_engine_torque_raise_maps_to_a_capped_request(result):
     r.profiles["engine_torque"] = yf2
     c = to_commands(r)
     req = c.engine_torque_request_Nm
-    assert req is not None and np.all(req[c.time >= 0] <= engine_torque(6000.0, 100.0) + 1e-9)
+    assert req is not None and np.nanmax(req[c.time >= 0]) <= engine_torque(6000.0, 100.0)
     before = c.time < 0  # the driver's map, looked up by the plant as in the baseline
     assert before.sum() > 10 and np.all(np.isnan(req[before]))
     ne0 = np.interp(0.0, *pt.pre_shift_engine_speed())  # at the command: the map there
@@ -187,7 +187,8 @@ def test_calibration_engine_torque_is_the_optimum_at_the_shifts_level(result, tm
         r.profiles["engine_torque"] = yf
         tab = calibration_table(r)
         tau = tab["time_since_shift_command_s"].to_numpy()
-        np.testing.assert_allclose(tab["engine_torque_Nm"], np.interp(tau, t, yf) * T,
+        win = tau <= t[-1]  # (after the window: the hand-back)
+        np.testing.assert_allclose(tab["engine_torque_Nm"][win], np.interp(tau[win], t, yf) * T,
                                    rtol=1e-12)
     from shiftlab.control.export import export_calibration
 
@@ -232,6 +233,56 @@ def test_model_optimum_hands_back_after_its_window(result):
     assert eng[-1] == pytest.approx(0.4 * pre * T / (1 - r_end), rel=1e-6)
 
 
+def test_table_and_evaluation_map_with_the_recorded_map_row(result):
+    """The table's reduction and the commands evaluate runs use one mapping (the recorded
+    engine-map row): the export used the configured row, evaluate the 30 % one."""
+    from shiftlab.control.plant_eval import CommandMapping
+
+    r = ControlResult.from_dict(result.to_dict())
+    t = np.asarray(r.time)
+    pre = float(np.mean(np.asarray(r.profiles["engine_torque"])[t < 0]))
+    r.profiles["engine_torque"] = np.where(t > 0.3, 0.6 * pre, pre)  # a cut: a reduction
+    thirty = ControlResult.from_dict(r.to_dict())
+    r.command_mapping = {"throttle_pct": 60.0}
+    back = ControlResult.from_dict(r.to_dict())
+    assert CommandMapping.for_result(back).throttle_pct == 60.0
+    tab = calibration_table(back)
+    tau = tab["time_since_shift_command_s"].to_numpy()
+    np.testing.assert_allclose(tab["engine_torque_reduction"],
+                               to_commands(back).at(tau)["torque_reduction"])
+    red30 = to_commands(thirty).at(tau)["torque_reduction"]
+    assert np.max(np.abs(tab["engine_torque_reduction"] - red30)) > 1e-3
+
+
+def test_a_raise_hands_back_too(result):
+    """A raised engine torque returns to the map after the window in the table and in the
+    commands (the table held the raised torque; the request stayed absolute to the end)."""
+    from shiftlab.control.plant_eval import HANDBACK_S
+
+    r = ControlResult.from_dict(result.to_dict())
+    t = np.asarray(r.time)
+    pre = float(np.mean(np.asarray(r.profiles["engine_torque"])[t < 0]))
+    r.profiles["engine_torque"] = np.where(t > 0.15, 1.6 * pre, pre)  # raised to the end
+    c = to_commands(r)
+    req = c.engine_torque_request_Nm
+    assert np.all(np.isnan(req[c.time >= t[-1] + HANDBACK_S]))  # the driver's map again
+    assert np.all(np.isfinite(req[(c.time > 0) & (c.time <= t[-1])]))
+    tab = calibration_table(r)
+    eng = tab["engine_torque_Nm"].to_numpy()
+    assert eng[-1] < 0.8 * eng[tab["time_since_shift_command_s"].to_numpy() <= t[-1]][-1]
+
+
+def test_window_end_is_the_last_knot(result):
+    from shiftlab.control.plant_eval import window_end
+
+    r = ControlResult.from_dict(result.to_dict())
+    assert window_end(r) == pytest.approx(float(np.asarray(r.time)[-1]))
+    r.knots = {k: np.asarray(v)[np.asarray(v) <= 0.6] for k, v in r.knots.items()}
+    assert window_end(r) <= 0.6
+    tab = calibration_table(r)
+    assert tab["time_since_shift_command_s"].iloc[-1] <= 0.8 + 1e-9
+
+
 def test_evaluation_runs_at_the_shifts_operating_point(result):
     """A profile optimized on a 20 % throttle shift is evaluated on plant variations at
     20 % (they were always at the plant's 30 %: an 85 N*m shift judged on a 175 N*m
@@ -249,13 +300,16 @@ def test_evaluation_runs_at_the_shifts_operating_point(result):
     assert op["throttle_pct"] == pytest.approx(20.0, abs=1.0) and "engine-map" in op["source"]
     r.operating_point = op
     ev = evaluate_result(r, n_shifts=2, seed=1)
-    assert ev["operating_point"] == op
+    assert ev["operating_point"]["recorded"] == op
+    assert ev["operating_point"]["throttle_pct"] == op["throttle_pct"]
     ev30 = evaluate_result(result, n_shifts=2, seed=1)
     assert ev["baseline"]["mean"]["torque_dip_Nm"] < 0.8 * ev30["baseline"]["mean"][
         "torque_dip_Nm"]  # a lighter load: a smaller dip
     r.operating_point = {"throttle_pct": 30.5, "source": "x"}  # within the variation
     near = evaluate_result(r, n_shifts=2, seed=1)
     assert near["baseline"]["mean"] == ev30["baseline"]["mean"]
+    assert near["operating_point"]["throttle_pct"] == 30.0  # what was run, and why
+    assert "within the plant's own variation" in near["operating_point"]["source"]
     r.status = "invalid_model_trajectory"  # a failed optimization: nothing to evaluate
     with pytest.raises(DataError, match="no commands to evaluate"):
         evaluate_result(r, n_shifts=2, seed=1)
@@ -525,9 +579,12 @@ def test_calibration_without_logged_commands_keeps_the_plant_nominal(tmp_path, s
         logged_baseline(half, "half.csv")
     drop = _vehicle_shift(shift)  # a logged request with a dropout: not "the map" there
     drop.channels["engine_torque_request_Nm"] = drop["engine_torque_request_Nm"].copy()
-    drop.channels["engine_torque_request_Nm"][7] = np.nan
-    with pytest.raises(DataError, match=r"drop\.csv: `engine_torque_request_Nm` is not finite "
-                                        r"at row 7"):
+    drop.channels["engine_torque_request_Nm"][7] = np.nan  # before the command: not replayed
+    logged_baseline(drop, "drop.csv")
+    k = int(np.flatnonzero(drop.time_from_command >= 0)[5])
+    drop.channels["engine_torque_request_Nm"][k] = np.nan
+    with pytest.raises(DataError, match=rf"drop\.csv: `engine_torque_request_Nm` is not "
+                                        rf"finite at row {k}"):
         logged_baseline(drop, "drop.csv")
 
 

@@ -63,7 +63,8 @@ _LAZY = {
     "ControlResult": "shiftlab.control.optimize",
 }
 _SUBMODULES = ("models", "plant", "metrics", "identify", "control", "data", "distributed",
-               "report", "adjoint", "config", "integrate")
+               "report", "adjoint", "config", "integrate", "device", "cache", "atomic",
+               "checkpoint", "pipeline", "cli")
 
 
 def __getattr__(name):  # lazy: `import shiftlab` stays fast and cycle-free

@@ -90,9 +90,9 @@ def prepare_out(out: Path, force: bool, names=()) -> Path:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ShiftlabError(f"{out}: exists and is not a folder; choose another --out")
-    if not out.exists():
-        _CREATED.append(out)
+    made = [d for d in (out, *out.parents) if not d.exists()]  # (innermost first)
     out.mkdir(parents=True, exist_ok=True)
+    _CREATED.extend(reversed(made))  # removed innermost first, each only if empty
     if not force:
         for n in names:
             if (out / n).exists():

@@ -128,9 +128,8 @@ def evaluate(
                        f"({fmt(c)} %)")
         typer.echo(f"baseline: {ev['baseline_calibration']}")
         op = ev["operating_point"]
-        typer.echo(f"plant variations at {op['throttle_pct']:.3g} % throttle"
-                   + (f", shift at {op['shift_speed_kmh']:.3g} km/h"
-                      if "shift_speed_kmh" in op else "") + f" ({op['source']})")
+        typer.echo(f"plant variations at {op['throttle_pct']:.3g} % throttle, shift at "
+                   f"{op['shift_speed_kmh']:.3g} km/h ({op['source']})")
         if worse:
             why = ("a plant-tuned feedforward was tuned at the plant's default operating "
                    "point" if res.feedforward else

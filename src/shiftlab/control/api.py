@@ -70,6 +70,10 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
     from .plant_eval import operating_point
 
     res.operating_point = operating_point(exp)  # where evaluate's plant runs
+    # the reduction is a fraction of the engine map's row of this shift's driver demand
+    # ([control] engine_map_throttle_pct, the row the optimization's bounds used): the
+    # export and evaluate map with it
+    res.command_mapping = {"throttle_pct": float(opts.engine_map_throttle_pct)}
     out = Path(out)
     files = list(res.save(out))
     if res.status == "invalid_model_trajectory" and not res.feedforward:
@@ -88,12 +92,7 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
                if all((f.get("stability") or {}).get("mode") == "all" for f in fits) else
                "a fit with [identify] stability = \"all\"")
             + ", or [control] plant_robust = true")
-    from .plant_eval import CommandMapping
-
-    # the reduction column is a fraction of the engine map's row of this shift's driver
-    # demand ([control] engine_map_throttle_pct, the row the optimization's bounds used)
-    files += export_calibration(res, out, CommandMapping.from_scales(
-        res.scales, throttle_pct=opts.engine_map_throttle_pct))
+    files += export_calibration(res, out)
     from .plots import save_figures
 
     files += save_figures(res, exp, out)  # Figs. 4-5, for the report
@@ -139,8 +138,9 @@ def logged_baseline(exp, path) -> tuple[dict, str]:
                                 "pressure command is >= 0: fix the channel's offset or sign")
             p[ch] = np.maximum(a, 0.0)  # a small offset below 0 commands no pressure
         req = exp["engine_torque_request_Nm"] if "engine_torque_request_Nm" in exp else None
-        if req is not None and not np.all(np.isfinite(req)):  # (NaN would mean "the map")
-            bad = int(np.argmax(~np.isfinite(req)))
+        after = exp.time_from_command >= 0.0  # (before the command it is not replayed)
+        if req is not None and not np.all(np.isfinite(req[after])):  # (NaN: "the map")
+            bad = int(np.flatnonzero(after)[np.argmax(~np.isfinite(req[after]))])
             raise DataError(f"{path}: `engine_torque_request_Nm` is not finite at row {bad}; "
                             "fill the dropout or drop the channel")
         if req is not None:  # before the command: the driver's map at the plant's own

@@ -3,16 +3,20 @@
 Two formats, both on the axis "time since shift command" [s] (τ ≥ 0 only):
 
 **CSV** (``calibration.csv``): columns ``time_since_shift_command_s``,
-``engine_torque_Nm`` (a model optimum: its optimized engine torque, control.json's
-``engine_torque`` profile times the torque scale, at the shift's own level and time, no
-lead; a plant-tuned feedforward: its engine-torque request on the reference plant's map at
-the mapping's driver demand, 30 % by default, sent 50 ms early),
-``engine_torque_reduction`` (fraction 0..1 of the map torque, sent 25 ms early),
-``oncoming_pressure_cmd_bar`` (the model's clutch torque / clutch gain + return spring,
-sent 32 ms early against the fill lag; the fill itself kept from the baseline),
-``offgoing_pressure_cmd_bar`` (kept from the baseline).  The reduction, the pressures and
-their leads are the plant mapping of :func:`shiftlab.control.plant_eval.to_commands`
-(:class:`~shiftlab.control.plant_eval.CommandMapping`); for a plant-tuned feedforward all
+``engine_torque_Nm`` (the engine torque target, the reduction included: a model optimum's
+is control.json's ``engine_torque`` profile times the torque scale, at the shift's own
+level and time, no lead; a plant-tuned feedforward's is its request on the reference
+plant's engine map at the mapping's driver demand, sent 50 ms early, times one minus its
+reduction), ``engine_torque_reduction`` (fraction 0..1 of the map torque at the engine
+map's row of ``CommandMapping.throttle_pct``, sent 25 ms early; a controller takes this
+or the torque target, not both), ``oncoming_pressure_cmd_bar`` (the model's clutch
+torque / clutch gain + return spring, sent 32 ms early against the fill lag; the fill
+itself kept from the baseline), ``offgoing_pressure_cmd_bar`` (kept from the baseline).
+A model optimum's table ends :data:`~shiftlab.control.plant_eval.HANDBACK_S` after its
+optimized window, over which the curves return to the baseline calibration.  The
+reduction, the pressures and their leads are the plant mapping of
+:func:`shiftlab.control.plant_eval.to_commands` (the result's
+:class:`~shiftlab.control.plant_eval.CommandMapping`); for a plant-tuned feedforward all
 four curves are its own phase commands (:func:`shiftlab.control.plant_tune.commands`).
 The DCM file states how each curve was made (:func:`mapping_description`).
 
@@ -56,14 +60,21 @@ def calibration_table(result, mapping=None):
     """pandas DataFrame of the calibration (columns above) on the command grid τ ≥ 0."""
     import pandas as pd
 
-    from .plant_eval import HANDBACK_S, handback, to_commands
+    from .plant_eval import (
+        HANDBACK_S,
+        CommandMapping,
+        handback,
+        map_target,
+        to_commands,
+        window_end,
+    )
 
-    c = to_commands(result, mapping)
+    m = mapping or CommandMapping.for_result(result)
+    c = to_commands(result, m)
     ff = getattr(result, "feedforward", None)
-    t = np.asarray(result.time, float)
-    t_end = float(t[-1])
     keep = c.time >= 0
     if not ff:  # a model optimum's table ends where its commands are the baseline's again
+        t_end = window_end(result)
         keep &= c.time <= t_end + HANDBACK_S + 1e-9
     tau = c.time[keep]
     at = c.at(tau)
@@ -73,11 +84,15 @@ def calibration_table(result, mapping=None):
         eng = at["engine_torque_request_Nm"] * (1.0 - red)
     else:  # the optimum's engine torque (a raised one maps to a request on the plant's
         # map at its driver demand, which is not this shift's level: control.json's is);
-        # after the window it rises with the reduction's hand-back
+        # after the window it goes with the commands' scale of the map torque back to the
+        # baseline's: torque = (map torque at the window's end) x scale
+        t, _, target = map_target(result, m)
         eng = np.interp(tau, t, result.profiles["engine_torque"]) * T
-        r_end = float(np.interp(t_end, tau, red))
+        s_end = max(float(np.interp(t_end, t, target)), 1.0 - m.max_reduction)
         w = handback(tau, t_end)
-        eng = eng * ((1.0 - w) + w * (1.0 - red) / max(1.0 - r_end, 1e-9))
+        scale = (1.0 - w) * s_end + w * (1.0 - red)
+        eng = np.where(w > 0, float(np.interp(t_end, t, result.profiles["engine_torque"]))
+                       * T / s_end * scale, eng)
     return pd.DataFrame({
         "time_since_shift_command_s": tau, "engine_torque_Nm": eng,
         "engine_torque_reduction": red,
@@ -154,9 +169,9 @@ def export_calibration(result, folder, mapping=None) -> tuple[Path, Path]:
 
 def mapping_description(result, mapping=None) -> list[str]:
     """How the table's columns were made from the result, one line each (DCM comments)."""
-    from .plant_eval import HANDBACK_S, CommandMapping
+    from .plant_eval import HANDBACK_S, CommandMapping, window_end
 
-    m = mapping or CommandMapping.from_scales(result.scales)
+    m = mapping or CommandMapping.for_result(result)
     ff = getattr(result, "feedforward", None)
     if ff:  # the phase feedforward's own commands (plant_tune.commands)
         from .plant_tune import FeedforwardParams
@@ -174,7 +189,7 @@ def mapping_description(result, mapping=None) -> list[str]:
             f"torque phase {f.torque_phase_start_s:.3f}-{f.torque_phase_end_s:.3f} s to "
             f"{f.oncoming_tp_end_bar:.2f} bar, inertia phase at {f.inertia_bar:.2f} bar, lock "
             f"ramp from {f.lock_start_s:.3f} s over {f.lock_ramp_s:.3f} s"]
-    t_end = float(np.asarray(result.time, float)[-1])
+    t_end = window_end(result)
     return [("SHIFT12_ENG_TQ: the optimized engine torque of control.json (profile "
              f"engine_torque x {float(result.scales.get('torque_Nm', 500.0)):g} N*m), no "
              "lead; it includes the reduction: use it or SHIFT12_ENG_TQ_REDN, not both"),

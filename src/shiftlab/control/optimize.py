@@ -200,6 +200,10 @@ class ControlResult:
     #: ``shift_speed_kmh``, ``source``), around which ``evaluate`` draws its variations
     #: (:func:`shiftlab.control.plant_eval.operating_point`; {}: the plant's defaults)
     operating_point: dict = field(default_factory=dict)
+    #: the settings of :class:`~shiftlab.control.plant_eval.CommandMapping` that
+    #: ``optimize`` exported with (``throttle_pct``: the engine map's row), which
+    #: ``evaluate`` and a re-export use too ({}: the defaults)
+    command_mapping: dict = field(default_factory=dict)
 
     def invalid_reason(self) -> str:
         """Why the model trajectory is invalid, from ``message`` (its own clause, without
@@ -226,6 +230,7 @@ class ControlResult:
             "fits": list(self.fits), "baseline_commands": dict(self.baseline_commands),
             "baseline_source": self.baseline_source,
             "operating_point": dict(self.operating_point),
+            "command_mapping": dict(self.command_mapping),
         }
         return d
 
@@ -268,7 +273,8 @@ class ControlResult:
                    fits=list(d.get("fits") or []),
                    baseline_commands=dict(d.get("baseline_commands") or {}),
                    baseline_source=str(d.get("baseline_source") or ""),
-                   operating_point=dict(d.get("operating_point") or {}))
+                   operating_point=dict(d.get("operating_point") or {}),
+                   command_mapping=dict(d.get("command_mapping") or {}))
 
     def save(self, folder) -> tuple[Path, Path]:
         """Write ``control.json`` and ``control.csv`` into ``folder``.

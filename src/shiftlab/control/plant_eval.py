@@ -79,6 +79,14 @@ class CommandMapping:
                    clutch_gain_Nm_per_bar=float(scales.get("clutch_gain_Nm_per_bar", 45.0)),
                    speed_scale_rpm=float(scales.get("speed_rpm", 5000.0)), **kw)
 
+    @classmethod
+    def for_result(cls, result, **kw) -> CommandMapping:
+        """The mapping of a ControlResult: its scales and the settings ``optimize`` used
+        (``result.command_mapping``, e.g. the engine map's row), so the exported table and
+        ``evaluate``'s commands are the same."""
+        rec = dict(getattr(result, "command_mapping", None) or {})
+        return cls.from_scales(result.scales, **{**rec, **kw})
+
 
 def baseline_commands(result):
     """The calibration a result's commands start from and keep (fill, off-going
@@ -115,9 +123,8 @@ def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
     is present.
     """
     from shiftlab.plant import Commands
-    from shiftlab.plant.tables import engine_torque
 
-    m = mapping or CommandMapping.from_scales(result.scales)
+    m = mapping or CommandMapping.for_result(result)
     ff = getattr(result, "feedforward", None)
     if ff and not model_mapping:
         from .plant_tune import FeedforwardParams, commands
@@ -128,14 +135,15 @@ def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
         raise DataError(f"to_commands: {result.invalid_reason()}")
     base = baseline or baseline_commands(result)
     p = result.profiles
-    t = np.asarray(result.time, float)
+    t, rpm, target = map_target(result, m)
     pos = t >= 0
-    t_end = float(t[-1])
+    t_end = window_end(result)
     # on-coming pressure
     fill_end = float(result.knots.get("oncoming_clutch", [0.15])[0]) if result.knots else 0.15
-    back = base.time > t_end + HANDBACK_S
-    tau = np.unique(np.concatenate([base.time[base.time <= fill_end], t[pos & (t > fill_end)],
-                                    [t_end + HANDBACK_S], base.time[back], [base.time[-1]]]))
+    tau = np.unique(np.concatenate([base.time[base.time <= fill_end],
+                                    t[pos & (t > fill_end) & (t <= t_end)],
+                                    [t_end, t_end + HANDBACK_S], base.time[base.time > t_end],
+                                    [base.time[-1]]]))
     w = handback(tau, t_end)
     p_des = p["oncoming_clutch"] * m.torque_scale_Nm / m.clutch_gain_Nm_per_bar \
         + m.return_spring_bar
@@ -144,6 +152,36 @@ def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
     on = np.where(tau <= fill_end, b["oncoming_pressure_cmd_bar"], p_on)
     on = (1.0 - w) * np.clip(on, 0.0, m.line_pressure_bar) + w * b["oncoming_pressure_cmd_bar"]
     # engine torque -> reduction of the map torque
+    red = np.clip(1.0 - np.interp(tau + m.reduction_lead_s, t, target), 0.0, m.max_reduction)
+    red[tau <= 0] = 0.0
+    red = (1.0 - w) * red + w * b["torque_reduction"]
+    off = b["offgoing_pressure_cmd_bar"]
+    thr = m.throttle_pct if throttle_pct is None else throttle_pct
+    raised = _raised_request(m, tau, t, rpm, target, params, thr, t_end)
+    if raised is None:
+        return Commands.from_arrays(tau, off, on, None, red)
+    ta, req = raised  # its grid adds the pre-shift samples (values held there, as before)
+    return Commands.from_arrays(ta, np.interp(ta, tau, off), np.interp(ta, tau, on), req,
+                                np.interp(ta, tau, red))
+
+
+def window_end(result) -> float:
+    """Where a model optimum's optimized window ends [s after the command]: its last knot
+    (``[control] window_end_s``; the record's end by default)."""
+    t_last = float(np.asarray(result.time, float)[-1])
+    knots = [np.max(np.asarray(k, float)) for k in (result.knots or {}).values()
+             if np.size(k)]
+    return min(max(knots), t_last) if knots else t_last
+
+
+def map_target(result, m: CommandMapping):
+    """(t [s], model engine speed [rpm], target) of a model optimum: target = the
+    optimized engine torque over the engine map's torque at the model's engine speed,
+    relative to the pre-command level (1: the map; < 1 a reduction, > 1 a raise)."""
+    from shiftlab.plant.tables import engine_torque
+
+    p = result.profiles
+    t = np.asarray(result.time, float)
     yf = p["engine_torque"]
     pre = t < 0
     yf_pre = float(np.mean(yf[pre])) if pre.any() else float(yf[0])
@@ -163,18 +201,7 @@ def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
     rpm = np.asarray(nf) * m.speed_scale_rpm
     rpm_pre = float(np.mean(rpm[pre])) if pre.any() else float(rpm[0])
     mr = engine_torque(rpm, m.throttle_pct) / engine_torque(rpm_pre, m.throttle_pct)
-    target = yf / (yf_pre * mr)
-    red = np.clip(1.0 - np.interp(tau + m.reduction_lead_s, t, target), 0.0, m.max_reduction)
-    red[tau <= 0] = 0.0
-    red = (1.0 - w) * red + w * b["torque_reduction"]
-    off = b["offgoing_pressure_cmd_bar"]
-    thr = m.throttle_pct if throttle_pct is None else throttle_pct
-    raised = _raised_request(m, tau, t, rpm, target, params, thr)
-    if raised is None:
-        return Commands.from_arrays(tau, off, on, None, red)
-    ta, req = raised  # its grid adds the pre-shift samples (values held there, as before)
-    return Commands.from_arrays(ta, np.interp(ta, tau, off), np.interp(ta, tau, on), req,
-                                np.interp(ta, tau, red))
+    return t, rpm, yf / (yf_pre * mr)
 
 
 #: a profile counts as raising the engine torque above the map from this factor on
@@ -191,7 +218,8 @@ def handback(tau, t_end: float) -> np.ndarray:
     return np.clip((np.asarray(tau, float) - t_end) / HANDBACK_S, 0.0, 1.0)
 
 
-def _raised_request(m: CommandMapping, tau, t, rpm, target, params, throttle_pct):
+def _raised_request(m: CommandMapping, tau, t, rpm, target, params, throttle_pct,
+                    t_end: float):
     """(grid [s], engine-torque request [N*m]) where the profile raises the torque above
     the map, or None.  A torque *increase* (fill-in) cannot come from a spark-retard reduction: the
     request is map(N_e) × target, capped at full load, sent ``request_lead_s`` early;
@@ -203,7 +231,7 @@ def _raised_request(m: CommandMapping, tau, t, rpm, target, params, throttle_pct
 
     gain = np.maximum(np.interp(tau + m.request_lead_s, t, target), 1.0)
     gain[tau <= 0] = 1.0
-    gain = 1.0 + (gain - 1.0) * (1.0 - handback(tau, float(t[-1])))  # after the window
+    gain = 1.0 + (gain - 1.0) * (1.0 - handback(tau, t_end))  # after the window: back
     if not np.any(gain > RAISE_THRESHOLD):
         return None
     tpre, nepre = pre_shift_engine_speed(params)
@@ -216,6 +244,7 @@ def _raised_request(m: CommandMapping, tau, t, rpm, target, params, throttle_pct
     req = np.minimum(engine_torque(ne, throttle_pct) * gain,
                      engine_torque(ne, m.full_load_throttle_pct))
     req[ta < 0] = np.nan  # before the command: the driver's map, as the baseline's
+    req[handback(ta, t_end) >= 1.0] = np.nan  # and once handed back
     return ta, req
 
 
@@ -227,6 +256,9 @@ def _metrics(traj, rate=1000.0):
 
 #: the lowest driver throttle [%] at which the reference plant holds 1st gear steadily
 MIN_THROTTLE_PCT = 12.0
+#: shift speeds [km/h] the reference plant's 1-2 upshift runs at (its 1st-gear start and
+#: engine-speed range)
+SHIFT_SPEED_RANGE_KMH = (15.0, 50.0)
 #: an operating point this close to the plant's defaults is evaluated at the defaults
 #: (within the plant's own shift-to-shift variation: throttle +-1 %, shift speed +-1 km/h)
 OPERATING_POINT_TOLERANCE = {"throttle_pct": 2.0, "shift_speed_kmh": 2.0}
@@ -261,7 +293,11 @@ def operating_point(exp) -> dict:
                      f"{ne:.0f} rpm before the command"
                      + (f" (clipped to {thr:g} %)" if thr in (lo, hi) else "")}
     if "vehicle_speed_kmh" in exp:
-        out["shift_speed_kmh"] = float(np.interp(0.0, tau, exp["vehicle_speed_kmh"]))
+        v = float(np.interp(0.0, tau, exp["vehicle_speed_kmh"]))
+        lo, hi = SHIFT_SPEED_RANGE_KMH
+        out["shift_speed_kmh"] = min(max(v, lo), hi)
+        if not lo <= v <= hi:
+            out["source"] += f"; shift speed {v:.3g} km/h clipped to {out['shift_speed_kmh']:g}"
     return out
 
 
@@ -344,10 +380,13 @@ def evaluate_result(result, n_shifts: int = 20, seed: int = 0,
     nominal = PlantParams(**keys) if keys else None
     ev = evaluate_commands({"baseline": baseline_commands(result), "optimized": optimized},
                            n_shifts, seed, keep_trajectories, nominal=nominal)
-    ev["operating_point"] = op or {"throttle_pct": PlantParams().throttle_pct,
-                                   "shift_speed_kmh": PlantParams().shift_speed_kmh,
-                                   "source": "the plant's defaults (no operating point "
-                                             "recorded)"}
+    used = nominal or d  # what the variations were drawn around, and why
+    ev["operating_point"] = {
+        "throttle_pct": used.throttle_pct, "shift_speed_kmh": used.shift_speed_kmh,
+        "source": (op.get("source", "recorded") + ("" if keys else "; within the plant's own "
+                                                   "variation of its defaults: those")
+                   if op else "the plant's defaults (no operating point recorded)"),
+        "recorded": op}
     ev["change_pct"] = change_pct(ev["baseline"]["mean"], ev["optimized"]["mean"])
     ev["baseline_calibration"] = baseline_description(result)
     return ev

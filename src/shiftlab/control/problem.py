@@ -387,8 +387,8 @@ def check_complete(exp: Experiment, ratio2: float = 1.450, tol: float = 0.02) ->
     and the plant's peak jerk rose 162 %)."""
     t = _tau(exp)
     inb = _in_second_gear(exp, ratio2, tol)
-    locked = t[-1] - measured_sync(exp, ratio2, tol) if inb[-1] else -1.0
-    if locked < MIN_LOCKED_S:
+    tail = t >= t[-1] - MIN_LOCKED_S  # most of the last 50 ms in the band (one noisy
+    if np.mean(inb[tail]) < 0.8:  # sample at the end does not make a shift incomplete)
         raise DataError(
             f"{exp.metadata.get('source', exp.name)}: the shift is not complete: its record "
             f"ends {t[-1]:.3g} s after the command, before the turbine/propshaft speed ratio "
