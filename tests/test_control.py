@@ -327,6 +327,25 @@ def test_a_shift_cut_before_lock_is_refused(shift):
                             ControlOptions(plant_robust=False))
 
 
+def test_resume_at_the_iteration_limit_runs_no_more(problem):
+    """A run resumed from a checkpoint at its last iteration is that iterate (it ran one
+    more: "201 iterations" with max_iter 200)."""
+    saved = []
+
+    class Keep:
+        def save(self, it, x, state):
+            saved.append((it, np.array(x), dict(state)))
+
+    r1 = optimize_control(problem, max_iter=3, checkpoint=Keep())
+    it, x, state = saved[-1]
+    assert it == 3
+    r2 = optimize_control(problem, max_iter=3,
+                          resume={"iteration": it, "x": x, "state": state})
+    assert r2.iterations == 3 and r2.status == "max_iter"
+    assert r2.cost_final == pytest.approx(r1.cost_final, rel=1e-12)
+    assert r2.cost_history == r1.cost_history
+
+
 def test_plant_evaluation_keys(result):
     ev = evaluate_result(result, n_shifts=2, seed=1)
     for lab in ("baseline", "optimized"):

@@ -390,16 +390,21 @@ def optimize_control(problem: ShiftControlProblem, x0=None, optimizer: str | Non
         if checkpoint is not None:
             checkpoint.save(it0 + it, x, {"history": hist_now, "optimizer": optimizer})
 
-    left = max(max_iter - it0, 1)
+    left = max_iter - it0
     if checkpoint is not None and resume is None:
         hist_now.append(float(fg(xs)[0]))
         checkpoint.save(0, xs, {"history": hist_now, "optimizer": optimizer})
-    if optimizer == "lbfgsb":
-        r = lbfgsb(fg, xs, problem.bounds(), left, tol, on_iterate=on_iterate)
-    elif optimizer == "linemin":
-        r = line_minimization(fg, xs, problem.bounds(), left, tol, on_iterate=on_iterate)
-    else:
+    if optimizer not in ("lbfgsb", "linemin"):
         raise DataError(f"unknown optimizer {optimizer!r}; use 'lbfgsb' or 'linemin'")
+    if left <= 0:  # resumed at the limit: the checkpoint's iterate is the result (one
+        # more iteration made a 201-iteration run of max_iter 200)
+        Jx = float(fg(xs)[0])
+        r = dict(x=xs, fun=Jx, nit=0, nfev=1, success=True, history=[Jx],
+                 message="maximum number of iterations reached (resumed at the limit)")
+    elif optimizer == "lbfgsb":
+        r = lbfgsb(fg, xs, problem.bounds(), left, tol, on_iterate=on_iterate)
+    else:
+        r = line_minimization(fg, xs, problem.bounds(), left, tol, on_iterate=on_iterate)
     if hist0:  # resumed: the whole run's history and iteration count
         r["history"] = hist0 + list(r["history"][1:])
         r["nit"] += it0
