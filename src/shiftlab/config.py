@@ -152,9 +152,8 @@ class DataOptions:
             if not isinstance(u, str) or not _units.is_known(u):
                 raise ConfigError(
                     f"`units`: `{k} = \"{u}\"` is not a unit shiftlab knows"
-                    f"{_units.suggest_unit(str(u))}; "
-                    "known: rpm, rad/s, 1/min, rev/s, N*m, kN*m, lbf*ft, %, bar, mbar, hPa, "
-                    "kPa, Pa, psi, MPa")
+                    f"{_units.suggest_unit(str(u))}; known: "
+                    + ", ".join(_units.SPELLED_UNITS))
         try:  # `config --check` must catch a misspelled target channel or unit too
             self.channel_map_object()
         except DataError as e:

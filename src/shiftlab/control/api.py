@@ -76,7 +76,7 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
     res.command_mapping = {"throttle_pct": float(opts.engine_map_throttle_pct)}
     out = Path(out)
     files = list(res.save(out))
-    if res.status == "invalid_model_trajectory" and not res.feedforward:
+    if not res.has_commands:
         # the profiles drive the model out of its valid region: no commands to export,
         # and none of an earlier run in this folder left to be taken for this one's
         stale = [f.name for f in (out / n for n in EXPORTS) if f.is_file()]

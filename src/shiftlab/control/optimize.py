@@ -205,6 +205,13 @@ class ControlResult:
     #: ``evaluate`` and a re-export use too ({}: the defaults)
     command_mapping: dict = field(default_factory=dict)
 
+    @property
+    def has_commands(self) -> bool:
+        """Whether there are plant commands to export and evaluate: not when the profiles
+        drove the model out of its valid region, unless a plant-tuned feedforward (whose
+        commands are its own) replaces them."""
+        return self.status != "invalid_model_trajectory" or bool(self.feedforward)
+
     def invalid_reason(self) -> str:
         """Why the model trajectory is invalid, from ``message`` (its own clause, without
         the optimizer's outcome before it)."""

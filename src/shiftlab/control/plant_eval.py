@@ -363,8 +363,7 @@ def evaluate_result(result, n_shifts: int = 20, seed: int = 0,
     defaults for a result without one), recorded as ``operating_point``."""
     from shiftlab.plant import PlantParams
 
-    if result.status == "invalid_model_trajectory" and not getattr(result, "feedforward",
-                                                                    None):
+    if not result.has_commands:
         raise DataError(f"{result.invalid_reason()}: there are no commands to evaluate; "
                         "re-run `shiftlab optimize` (fewer iterations, another fit, or "
                         "[control] plant_robust = true)")

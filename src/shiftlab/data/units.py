@@ -127,8 +127,9 @@ def _prefix_factor(unit: str, known: str) -> tuple[str, float] | None:
 
 
 #: the usual spelling of the units messages name (a subset of the known ones)
-SPELLED_UNITS = ("rpm", "rad/s", "rev/s", "N*m", "kN*m", "lbf*ft", "bar", "hPa", "mbar",
-                 "kPa", "MPa", "Pa", "psi", "s", "ms", "us", "km/h", "m/s", "mph")
+SPELLED_UNITS = ("rpm", "rad/s", "1/min", "rev/s", "N*m", "kN*m", "lbf*ft", "%", "bar",
+                 "hPa", "mbar", "kPa", "MPa", "Pa", "psi", "s", "ms", "us", "km/h", "m/s",
+                 "mph")
 
 
 def unit_with_factor(dimension: str, factor: float) -> str | None:
