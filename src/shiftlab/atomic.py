@@ -54,7 +54,7 @@ def restore_nonfinite(d, paths, values) -> None:
     ``paths`` as :func:`json_safe` found them (lists of keys and indices, or those as JSON
     text), ``values`` floats or their text ("inf", "-inf", "nan")."""
     for p, v in zip(paths, values, strict=True):
-        path = json.loads(str(p)) if isinstance(p, str) or not isinstance(p, list) else p
+        path = p if isinstance(p, list) else json.loads(str(p))
         o = d
         try:
             for k in path[:-1]:
@@ -65,9 +65,9 @@ def restore_nonfinite(d, paths, values) -> None:
             continue
 
 
-def json_text(payload, **kw) -> str:
+def json_text(payload) -> str:
     """``payload`` as strict JSON text (:func:`json_safe`), indented."""
-    return json.dumps(json_safe(payload), indent=2, default=_jsonable, allow_nan=False, **kw)
+    return json.dumps(json_safe(payload), indent=2, default=_jsonable, allow_nan=False)
 
 
 def _umask() -> int:

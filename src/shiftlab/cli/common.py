@@ -26,7 +26,8 @@ def fail(message: str, code: int = 1):
 
 
 def handle_errors(fn):
-    """Turn ShiftlabError (and other expected failures) into one line + exit code 1/2."""
+    """Turn ShiftlabError (and other expected failures) into one line + exit code 1/2;
+    a failed command leaves no empty --out folder behind (:func:`prepare_out`)."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -35,11 +36,26 @@ def handle_errors(fn):
             return fn(*args, **kwargs)
         except typer.Exit:
             raise
-        except BaseException:
-            _remove_empty_created()  # a failed command leaves no empty --out folder
-            raise
+        except BaseException as e:
+            _remove_empty_created()
+            _fail_with(e)
 
-    return _one_line_errors(wrapper)
+    return wrapper
+
+
+def _fail_with(e: BaseException):
+    """One line and exit code for an expected failure; anything else is raised."""
+    if isinstance(e, ShiftlabError):
+        fail(str(e).splitlines()[0] if str(e) else type(e).__name__)
+    if isinstance(e, (FileNotFoundError, IsADirectoryError, PermissionError)):
+        fail(f"{e.filename or e}: {e.strerror or e}; check the path")
+    if isinstance(e, KeyboardInterrupt):
+        fail("interrupted", 130)
+    if isinstance(e, Exception) and not os.environ.get("SHIFTLAB_DEBUG"):
+        # last resort: still one line, no traceback
+        fail(f"internal error ({type(e).__name__}: {e}); rerun with SHIFTLAB_DEBUG=1 "
+             "for a traceback and report it", 2)
+    raise e
 
 
 def _remove_empty_created() -> None:
@@ -53,28 +69,6 @@ def _remove_empty_created() -> None:
 
 #: folders :func:`prepare_out` created in this command (removed again if it fails empty)
 _CREATED: list[Path] = []
-
-
-def _one_line_errors(fn):
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except typer.Exit:
-            raise
-        except ShiftlabError as e:
-            fail(str(e).splitlines()[0] if str(e) else type(e).__name__)
-        except (FileNotFoundError, IsADirectoryError, PermissionError) as e:
-            fail(f"{e.filename or e}: {e.strerror or e}; check the path")
-        except KeyboardInterrupt:
-            fail("interrupted", 130)
-        except Exception as e:  # noqa: BLE001 - last resort: still one line, no traceback
-            if os.environ.get("SHIFTLAB_DEBUG"):
-                raise
-            fail(f"internal error ({type(e).__name__}: {e}); rerun with SHIFTLAB_DEBUG=1 "
-                 "for a traceback and report it", 2)
-
-    return wrapper
 
 
 def emit(payload: dict, as_json: bool, human=None):
