@@ -190,7 +190,7 @@ def ours_cases(warm: bool = True):
                         J=_data_cost(prob, r), trace=trace, it=r.iterations, truth=th,
                         note=f"max rel err {e_ours:.1e}"))
     else:
-        out.append(dict(wall=w))
+        out.append(dict(wall=w, trace=trace))
     # 2. Fig. 2: TorqueConverter, 10 plant shifts, plain θ (no per-shift nuisance gain:
     #    SciPy fits the same cost);  3. Fig. 3: Combined, one plant shift (stability-
     #    constrained, the default)
@@ -206,7 +206,7 @@ def ours_cases(warm: bool = True):
         r = _ours(prob, t0, trace)
         w = time.perf_counter() - t0
         if not warm:
-            out.append(dict(wall=w))
+            out.append(dict(wall=w, trace=trace))
             continue
         t1 = time.perf_counter()
         _ours(prob, t1)
@@ -219,28 +219,57 @@ def ours_cases(warm: bool = True):
     return out
 
 
+def _child_walls(env, n_runs=1):
+    """[(first-fit wall, its (t, J) trace)] per case from the last of ``n_runs`` fresh
+    processes run with ``env`` (None when a child fails)."""
+    from bench_core import run_child
+
+    walls = None
+    for _ in range(n_runs):
+        walls = run_child([__file__, "--ours-only"], env=env, timeout=1800)
+        if isinstance(walls, dict) and "error" in walls:
+            print(f"child failed: {walls['error']}", file=sys.stderr)
+            return None
+    return walls
+
+
 def _cache_walls(n_runs=2):
     """First-fit walls in fresh processes sharing one persistent compilation cache: the
     last run is a user's second session (compiled programs loaded from disk)."""
     import tempfile
 
-    from bench_core import run_child
-
     with tempfile.TemporaryDirectory() as d:
-        env = {**os.environ, "SHIFTLAB_JAX_CACHE": "1", "SHIFTLAB_JAX_CACHE_DIR": d}
-        walls = None
-        for _ in range(n_runs):
-            walls = run_child([__file__, "--ours-only"], env=env, timeout=1800)
-            if isinstance(walls, dict) and "error" in walls:
-                print(f"cache column: child failed: {walls['error']}", file=sys.stderr)
+        return _child_walls({**os.environ, "SHIFTLAB_JAX_CACHE": "1",
+                             "SHIFTLAB_JAX_CACHE_DIR": d}, n_runs)
+
+
+def _precompile_walls(rounds=3):
+    """Cold first fits in fresh processes, compiles started ahead (the default) and not
+    (SHIFTLAB_PRECOMPILE=0), alternated ``rounds`` times: per case the medians
+    (wall on, wall off, to-J on, to-J off) with J the given case's SciPy J (set later)."""
+    runs = {"1": [], "0": []}
+    for _ in range(rounds):
+        for flag in ("1", "0"):
+            w = _child_walls({**os.environ, "SHIFTLAB_JAX_CACHE": "0",
+                              "SHIFTLAB_PRECOMPILE": flag})
+            if w is None:
                 return None
-    return walls
+            runs[flag].append(w)
+    return runs
+
+
+def _median_to(runs, k, J):
+    """Median over runs of case k's first-fit wall and of its time to reach J."""
+    walls = [r[k]["wall"] for r in runs]
+    reach = [next((t for t, Jt in r[k]["trace"] if Jt <= J), np.nan) for r in runs]
+    return float(np.median(walls)), float(np.median(reach))
 
 
 def main(quick=False, budget_s=None):
     budget_s = budget_s or (60.0 if quick else 600.0)
     cases = ours_cases()
     cached = _cache_walls()
+    pre = _precompile_walls()
     rows = []
     for k, c in enumerate(cases, 1):
         sp = scipy_fit(c["prob"], c["rhs"], c["th0"], c["q0"], c["J"], budget_s,
@@ -249,7 +278,7 @@ def main(quick=False, budget_s=None):
               if "truth" in c else "")
         # shiftlab's time (from the case's start, JIT included) to SciPy's final cost
         reach = next((t for t, J in c["trace"] if J <= sp[1]), None)
-        rows.append((c, sp, ns, reach, None if cached is None else cached[k - 1]))
+        rows.append((c, sp, ns, reach, None if cached is None else cached[k - 1]["wall"]))
     print(f"SciPy budget {budget_s:.0f} s per case; shiftlab JIT cold (compile cache off)")
     print("shiftlab s: first fit in this process (every JIT compile included); warm: the "
           "same fit again (compiled); cache: first fit in a new process whose persistent "
@@ -270,6 +299,17 @@ def main(quick=False, budget_s=None):
         print(f"{c['case']:36s} {c['wall']:10.2f} {c['warm']:7.2f} {cs} {c['J']:10.3g} | "
               f"{ws:8.1f} {Js:10.3g} {nf:6d} {how:>9s} | {gt}{ws / c['wall']:5.1f}x "
               f"{gt}{ws / c['warm']:5.0f}x {cr} {rr:>10s}  {c['note']}; {ns}")
+    if pre is not None:
+        print("\ncompiles started ahead on compile threads (the default) vs not "
+              "(SHIFTLAB_PRECOMPILE=0): cold first fits in fresh processes, the two "
+              f"alternated {len(pre['1'])} times, medians; to-SciPy-J as above")
+        print(f"{'case':36s} {'on s':>6s} {'off s':>6s} {'off/on':>6s} | {'on to-J':>7s} "
+              f"{'off to-J':>8s} {'off/on':>6s} | {'ratio on':>8s} {'ratio off':>9s}")
+        for k, (c, (ws, Js, *_), *_r) in enumerate(rows):
+            w1, r1 = _median_to(pre["1"], k, Js)
+            w0, r0 = _median_to(pre["0"], k, Js)
+            print(f"{c['case']:36s} {w1:6.2f} {w0:6.2f} {w0 / w1:6.2f} | {r1:7.2f} "
+                  f"{r0:8.2f} {r0 / r1:6.2f} | {ws / r1:7.0f}x {ws / r0:8.0f}x")
     return rows
 
 
@@ -362,7 +402,7 @@ if __name__ == "__main__":
     elif "--ours-only" in sys.argv:  # child of _cache_walls
         import json
 
-        print(json.dumps([c["wall"] for c in ours_cases(warm=False)]))
+        print(json.dumps(ours_cases(warm=False)))
     else:
         b = sys.argv[sys.argv.index("--budget") + 1] if "--budget" in sys.argv else None
         main("--quick" in sys.argv, float(b) if b else None)

@@ -13,7 +13,7 @@ from functools import partial
 import numpy as np
 
 from shiftlab._jax import jax, jnp
-from shiftlab.device import jit_arg
+from shiftlab.device import Program, jit_arg
 from shiftlab.errors import DataError, SimulationError
 
 
@@ -118,7 +118,7 @@ def forward_stages(stage_step, theta, q0, u, h, unroll: int = 1):
     return jax.lax.scan(body, q0, (ut[:-1], ut[1:], h), unroll=unroll)
 
 
-@partial(jax.jit, static_argnums=(0, 1))
+@partial(Program, fast_compile=False, static_argnums=(0, 1))
 def _simulate_jit(model, substeps, theta, q0, u, h):
     q = forward_states(make_step(model.rhs, substeps), theta, q0, u, h)
     ok = model.valid(q)  # (E, K)
@@ -199,6 +199,23 @@ def as_batch(model, q0, u, K: int):
     return q0, u, batched
 
 
+def _simulate_args(model, theta, q0, t, u, substeps):
+    """(the arguments of ``_simulate_jit``, batched?) for :func:`simulate`."""
+    theta = jit_arg(theta)
+    if theta.shape != (model.n_params,):
+        raise DataError(f"`theta` must have {model.n_params} values for {model.name}, "
+                        f"got shape {tuple(theta.shape)}")
+    q0, u, batched = as_batch(model, q0, u, t.size)
+    return (model, int(substeps), theta, q0, u, jit_arg(np.diff(t))), batched
+
+
+def precompile_simulation(model, q0, t, u, substeps: int = 1, after=()):
+    """Start compiling :func:`simulate`'s program for these shapes on a compile thread
+    (:meth:`shiftlab.device.Program.precompile`; θ's values do not matter)."""
+    args, _ = _simulate_args(model, np.zeros(model.n_params), q0, check_grid(t), u, substeps)
+    return _simulate_jit.precompile(*args, after=after)
+
+
 def simulate(model, theta, q0, t, u, substeps: int = 1) -> SimulationResult:
     """Simulate ``model`` with RK4 on the sample grid ``t`` [s].
 
@@ -206,12 +223,8 @@ def simulate(model, theta, q0, t, u, substeps: int = 1) -> SimulationResult:
     order.  Returns a :class:`SimulationResult` whose ``states`` are (K, n) or (E, K, n).
     """
     t = check_grid(t)
-    theta = jit_arg(theta)
-    if theta.shape != (model.n_params,):
-        raise DataError(f"`theta` must have {model.n_params} values for {model.name}, "
-                        f"got shape {tuple(theta.shape)}")
-    q0, u, batched = as_batch(model, q0, u, t.size)
-    q, ok = _simulate_jit(model, int(substeps), theta, q0, u, jit_arg(np.diff(t)))
+    args, batched = _simulate_args(model, theta, q0, t, u, substeps)
+    q, ok = _simulate_jit(*args)
     q, ok = np.asarray(q), np.asarray(ok)
     valid = ok.all(axis=1)
     first = np.where(valid, -1, np.argmin(ok, axis=1))

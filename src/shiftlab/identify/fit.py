@@ -16,7 +16,12 @@ from shiftlab.identify.optimizers import (
     make_optimizer,
     resolve_geodesic,
 )
-from shiftlab.identify.problem import IdentificationProblem, output_jacobian, sensitivities
+from shiftlab.identify.problem import (
+    IdentificationProblem,
+    output_jacobian,
+    precompile_fit,
+    sensitivities,
+)
 from shiftlab.identify.result import FitResult
 
 Q0_SCALE = 0.05  # normalized-state scale of the q0 variables (5 % of full scale)
@@ -477,6 +482,8 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
                                    gtol=d.gtol, ftol=d.ftol)
     t0 = time.perf_counter()
     gn = isinstance(optimizer, GaussNewton)
+    if gn:  # its programs compile while the start is computed (a canonical torque
+        precompile_fit(problem, optimizer.geodesic)  # path's problem has the same ones)
     if theta0 is None:
         th0, init_info = start_point(problem, init, via_residuals=gn)
     else:

@@ -740,6 +740,35 @@ def _sensitivity_program(model, substeps, meas_idx):
 _SENS_CACHE: dict = {}
 
 
+def _sensitivity_programs(problem: IdentificationProblem):
+    key = (problem.model, problem.substeps, tuple(problem.meas_idx))
+    if key not in _SENS_CACHE:
+        _SENS_CACHE[key] = _sensitivity_program(*key)
+    return _SENS_CACHE[key]
+
+
+def precompile_fit(problem: IdentificationProblem, geodesic: bool = True) -> None:
+    """Start compiling the programs a Gauss-Newton fit of ``problem`` runs on compile
+    threads (:meth:`shiftlab.device.Program.precompile`) while the fit computes its
+    start; each program's first call waits for its compile.  First those the start's
+    check and the first step need (the forward sensitivities, the stability penalty's
+    Jacobian), then, after them, what ``geodesic`` steps' probe needs from the second
+    step on (the simulation, the penalty's rows; compiled side by side with the first,
+    they slowed them).  Cold fits on this 2-core CPU: benchmarks/bench_identify.py."""
+    from shiftlab.integrate import precompile_simulation
+
+    E, n, p = problem.n_experiments, problem.model.n_states, problem.model.n_params
+    theta, q0 = np.zeros(p), np.zeros((E, n))
+    pen = problem.stability_penalty()
+    first = [_sensitivity_programs(problem).precompile(theta, q0, *problem.device_inputs),
+             pen.precompile() if pen is not None else None]
+    if geodesic:
+        precompile_simulation(problem.model, q0, problem.t, problem.u, problem.substeps,
+                              after=first)
+        if pen is not None:
+            pen.precompile(rows=True, after=first)
+
+
 def sensitivities(problem: IdentificationProblem, theta, q0):
     """(states (E,K,n), valid (E,), ∂ŷ/∂θ (E,K,m,p), ∂ŷ/∂q0 (E,K,m,n)) by forward
     sensitivities: the simulation and its exact derivatives in one compiled program.
@@ -748,10 +777,8 @@ def sensitivities(problem: IdentificationProblem, theta, q0):
     ``valid[e]`` says whether shift e stayed valid.  The q0 Jacobian is per shift (each
     shift's outputs depend only on its own q0).
     """
-    key = (problem.model, problem.substeps, tuple(problem.meas_idx))
-    if key not in _SENS_CACHE:
-        _SENS_CACHE[key] = _sensitivity_program(*key)
-    qs, ok, jt, jq = _SENS_CACHE[key](jit_arg(theta), jit_arg(q0), *problem.device_inputs)
+    program = _sensitivity_programs(problem)
+    qs, ok, jt, jq = program(jit_arg(theta), jit_arg(q0), *problem.device_inputs)
     return np.asarray(qs), np.asarray(ok), np.asarray(jt), np.asarray(jq)
 
 

@@ -181,6 +181,13 @@ class StabilityPenalty:
         self._res, self._res_and_jac = _PENALTY_PROGRAMS[key]
         self._point_jac = point_jacobians(model)
 
+    def precompile(self, rows: bool = False, after=()):
+        """Start compiling :meth:`residuals`' program (``rows``: :meth:`residual_rows`')
+        on a compile thread (:meth:`shiftlab.device.Program.precompile`)."""
+        program = self._res if rows else self._res_and_jac
+        return program.precompile(np.zeros(self.model.n_params), self.states, self.inputs,
+                                  self._sw, after=after)
+
     def residuals(self, theta):
         """(r, ∂r/∂θ): residual rows (½‖r‖² is the penalty) and their Jacobian."""
         th = jit_arg(theta)
