@@ -217,9 +217,11 @@ def read_table(path) -> tuple[pd.DataFrame, bool]:
 
 
 def read_experiment(path, check_plausibility: bool = True) -> Experiment:
-    """Read one canonical shift file (CSV or Parquet, with its optional sidecar).
+    """Read one canonical shift file (CSV or Parquet, with its optional sidecar), as it is.
 
-    Validates the table (see module docstring) and, unless ``check_plausibility=False``,
+    The low-level reader: no channel map, no resampling, and a file without
+    ``command_time_s`` keeps its clock (:func:`shiftlab.data.load_shift_file` places the
+    command at the fill start then, with a warning).  Validates the table (see module docstring) and, unless ``check_plausibility=False``,
     the physical plausibility of the channels (:func:`shiftlab.data.validate.plausibility`).
     """
     path = Path(path)
