@@ -1,35 +1,80 @@
 """shiftlab.device.Program: compiles started ahead on a compile thread."""
 
+from __future__ import annotations
+
+import contextlib
+import threading
+import warnings
+
 import numpy as np
 import pytest
 
 from shiftlab import device
-from shiftlab.device import Program
+from shiftlab.device import Program, cancel_on_error
 
 
-def _counting(fun):
-    traces = []
+@contextlib.contextmanager
+def backend_compiles():
+    """Yields a list of (program name, thread name) of every XLA compile meanwhile."""
+    from jax import monitoring
 
-    def f(*args):
-        traces.append(1)  # runs once per trace
-        return fun(*args)
+    if not hasattr(monitoring, "unregister_event_duration_listener"):
+        pytest.skip("this jax cannot unregister a monitoring listener")
+    seen = []
 
-    return f, traces
+    def listen(event, secs, fun_name=None, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            seen.append((fun_name, threading.current_thread().name))
+
+    monitoring.register_event_duration_secs_listener(listen)
+    try:
+        yield seen
+    finally:
+        monitoring.unregister_event_duration_listener(listen)
 
 
-def test_precompiled_program_is_not_traced_again():
-    f, traces = _counting(lambda x, a: x * a + 1.0)
-    prog = Program(f)
-    fut = prog.precompile(np.zeros(3), 2.0)
-    assert prog.precompile(np.zeros(3), 5.0) is None  # same signature: started already
-    y = prog(np.ones(3), 2.0)  # waits for the background compile, then uses it
-    assert fut.done() and fut.exception() is None
+needs_precompile = pytest.mark.skipif(not device.PRECOMPILE,
+                                      reason="SHIFTLAB_PRECOMPILE=0 turns compiles ahead off")
+
+
+def _on_compile_thread(thread: str) -> bool:
+    return thread.startswith("shiftlab-compile")
+
+
+@needs_precompile
+def test_precompiled_program_compiles_once_on_a_compile_thread():
+    def scaled(x, a):
+        return x * a + 1.0
+
+    prog = Program(scaled)
+    with backend_compiles() as seen:
+        fut = prog.precompile(np.zeros(3), 2.0)
+        assert prog.precompile(np.zeros(3), 5.0) is None  # same signature: started already
+        y = prog(np.ones(3), 2.0)  # waits for the background compile, then uses it
+        assert fut.done() and fut.exception() is None
+        ours = [t for f, t in seen if f == "jit(scaled)"]
+        assert len(ours) == 1 and _on_compile_thread(ours[0]), seen
+        prog(np.ones(4), 2.0)  # another shape: compiled by the call itself
+        ours = [t for f, t in seen if f == "jit(scaled)"]
     np.testing.assert_allclose(y, 3.0)
-    assert len(traces) == 1
-    prog(np.ones(4), 2.0)  # another shape: a compile of its own
-    assert len(traces) == 2
+    assert len(ours) == 2 and ours[1] == threading.current_thread().name
 
 
+def test_signature_tells_apart_what_jit_compiles_apart():
+    import jax.numpy as jnp
+
+    prog = Program(lambda m, x, tree: x, static_argnums=0)
+    sig = prog._signature
+    x = np.zeros(2)
+    assert sig(("a", x, (1.0,)), {}) == sig(("a", np.ones(2), (3.0,)), {})  # values: same
+    assert sig(("a", x, (1.0,)), {}) != sig(("b", x, (1.0,)), {})  # a static value
+    assert sig(("a", x, (1.0,)), {}) != sig(("a", x, (1.0, 2.0)), {})  # tree structure
+    assert sig(("a", x, 1.0), {}) != sig(("a", x, np.float64(1.0)), {})  # weak vs strong
+    assert sig(("a", jnp.asarray(1.0), 1), {}) != sig(("a", jnp.float64(1.0), 1), {})
+    assert sig(("a", x.astype(np.float32), 1), {}) != sig(("a", x, 1), {})  # dtype
+
+
+@needs_precompile
 def test_precompile_waits_for_what_it_comes_after():
     order = []
     first = Program(lambda x: (order.append("first"), x + 1)[1])
@@ -40,6 +85,7 @@ def test_precompile_waits_for_what_it_comes_after():
     assert order == ["first", "second"]
 
 
+@needs_precompile
 def test_failed_background_compile_raises_at_the_call():
     prog = Program(lambda x: x @ x)  # (2, 3) @ (2, 3): a shape error while tracing
     fut = prog.precompile(np.zeros((2, 3)))
@@ -48,55 +94,76 @@ def test_failed_background_compile_raises_at_the_call():
         prog(np.zeros((2, 3)))
 
 
+@needs_precompile
+def test_an_error_cancels_the_compiles_not_started():
+    gate = threading.Event()
+    blocker = Program(lambda x: x + 1)
+    queued = Program(lambda x: x * 2)
+    f0 = device._compile_pool().submit(gate.wait)  # occupy the compile threads
+    f1 = device._compile_pool().submit(gate.wait)
+    fut = queued.precompile(np.zeros(2))
+    with pytest.raises(KeyboardInterrupt), cancel_on_error([fut, None]):
+        raise KeyboardInterrupt
+    gate.set()
+    f0.result(), f1.result()
+    assert fut.cancelled()
+    assert queued.precompile(np.zeros(2)) is not None  # cancelled: may start again
+    np.testing.assert_allclose(queued(np.ones(2)), 2.0)
+    del blocker
+
+
 def test_precompile_off_is_a_no_op(monkeypatch):
     monkeypatch.setattr(device, "PRECOMPILE", False)
     device._compile_pool.cache_clear()
     try:
-        f, traces = _counting(lambda x: x + 1.0)
-        prog = Program(f)
+        prog = Program(lambda x: x + 1.0)
         assert prog.precompile(np.zeros(2)) is None
-        assert traces == []
         np.testing.assert_allclose(prog(np.zeros(2)), 1.0)
     finally:
         monkeypatch.undo()
         device._compile_pool.cache_clear()
 
 
-def test_fit_precompiles_what_it_runs():
-    """A Gauss-Newton fit's programs compile ahead: the sensitivity scan is traced once,
-    on a compile thread, and the fit's own calls find it (no second trace)."""
-    import threading
-    import warnings
-
+@needs_precompile
+def test_combined_fit_compiles_its_programs_ahead(monkeypatch):
+    """A Combined fit (geodesic steps, stability penalty, the start's torque-path refit)
+    compiles its sensitivity scan, stability Jacobian and rows and simulation on compile
+    threads, each once, none on the main thread, and every one of them is used."""
     from shiftlab import plant
+    from shiftlab.data import Experiment
     from shiftlab.identify import IdentificationProblem, fit
-    from shiftlab.identify import problem as P
-    from shiftlab.models import TorqueConverter
+    from shiftlab.identify import problem as problem_mod
+    from shiftlab.identify import stability as stability_mod
+    from shiftlab.models import Combined
 
-    prob = IdentificationProblem(TorqueConverter(), plant.ensemble(2, seed=4), nuisance=())
-    key = (prob.model, prob.substeps, tuple(prob.meas_idx))
-    P._SENS_CACHE.pop(key, None)
-    threads = []
-    real = P._sensitivity_program
+    monkeypatch.setattr(problem_mod, "_SENS_CACHE", {})
+    monkeypatch.setattr(stability_mod, "_PENALTY_PROGRAMS", {})
+    shift = plant.ensemble(1, seed=4)[0]
+    t = shift.time[::2][:53]  # 50 Hz, a grid no other test uses
+    exp = Experiment(t, {k: np.interp(t, shift.time, v) for k, v in shift.channels.items()},
+                     name="ahead")
+    started, called = [], []
+    real_pre, real_call = Program.precompile, Program.__call__
 
-    def spy(*k):
-        prog = real(*k)
-        inner = prog._fun
+    def pre(self, *a, **kw):
+        fut = real_pre(self, *a, **kw)
+        if fut is not None:
+            started.append((getattr(self, "__name__", "?"), self._signature(a, {})))
+        return fut
 
-        def traced(*a):
-            threads.append(threading.current_thread().name)
-            return inner(*a)
+    def call(self, *a, **kw):
+        called.append((getattr(self, "__name__", "?"), self._signature(a, kw)))
+        return real_call(self, *a, **kw)
 
-        prog._fun = traced
-        return prog
-
-    P._sensitivity_program = spy
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            r = fit(prob, covariance=False)
-    finally:
-        P._sensitivity_program = real
-        P._SENS_CACHE.pop(key, None)
+    monkeypatch.setattr(Program, "precompile", pre)
+    monkeypatch.setattr(Program, "__call__", call)
+    with backend_compiles() as seen, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = fit(IdentificationProblem(Combined(), [exp]), covariance=False)
     assert np.isfinite(r.cost)
-    assert len(threads) == 1 and threads[0].startswith("shiftlab-compile")
+    names = {"sensitivity_scan", "res_and_jac", "residuals", "_simulate_jit"}
+    assert {n for n, _ in started} == names
+    assert set(started) <= set(called)  # nothing compiled for nothing
+    ahead = [(f, th) for f, th in seen if f.removeprefix("jit(").rstrip(")") in names]
+    assert sorted(f for f, _ in ahead) == sorted(f"jit({n})" for n in names), seen
+    assert all(_on_compile_thread(th) for _, th in ahead), ahead

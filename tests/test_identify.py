@@ -12,6 +12,7 @@ import shiftlab
 from helpers import initial_states, lowered_programs, shift_inputs
 from shiftlab.data import Experiment, Scales
 from shiftlab.data.experiment import SIGNAL_SOURCES
+from shiftlab.device import _fast_options
 from shiftlab.identify import (
     LBFGSB,
     FitResult,
@@ -473,6 +474,7 @@ def test_gauss_newton_fit_lowers_few_programs_and_none_on_new_values():
 
     data = [experiments(0), experiments(1)]
     other = model_experiments(m, m.nominal_theta(), E=2, t=np.arange(171) * 0.013)[0]
+    _fast_options()  # its one-time probe of the XLA options (run alone, this test's first)
     with lowered_programs() as lowered, warnings.catch_warnings():
         warnings.simplefilter("ignore")
         fit(IdentificationProblem(m, data[0], nuisance=()), covariance=False)

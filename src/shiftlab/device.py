@@ -10,6 +10,7 @@ arguments, against ~85 µs by ``jax.device_put``; measured on this 2-core CPU).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 from concurrent.futures import ThreadPoolExecutor, wait
@@ -43,19 +44,23 @@ class Program:
     the first use: importing compiles nothing).  :meth:`precompile` lowers and compiles
     for given arguments' shapes on a compile thread (XLA releases the GIL while it
     compiles, so a fit's programs compile side by side and next to its own start-up
-    work); a call waits for the pending compiles first, then finds the compiled program
-    in jit's cache.  A failed background compile is left to the call, which compiles
-    again and raises its own error.
+    work); a call with those shapes waits for that compile, then finds the program in
+    jit's cache.  A failed background compile is left to the call, which compiles again
+    and raises its own error.  A Program is called at the top level (not inside another
+    jit).  Compile threads see JAX's global settings, not a thread's own (a call inside
+    ``jax.default_matmul_precision(...)`` or the like compiles its own program).
     """
 
     def __init__(self, fun, *, fast_compile: bool = True, **jit_kw):
         functools.update_wrapper(self, fun)
         self._fun, self._fast, self._jit_kw = fun, fast_compile, jit_kw
         self._jitted = None
-        self._pending: list = []  # futures of compiles started ahead
-        self._started: set = set()  # their argument signatures
+        self._pending: dict = {}  # argument signature -> future of a compile started ahead
+        self._started: set = set()  # signatures compiled ahead (once each)
         st = jit_kw.get("static_argnums", ())
-        self._static = {st} if isinstance(st, int) else set(st)
+        self._static = (st,) if isinstance(st, int) else tuple(st)
+        names = jit_kw.get("static_argnames", ())
+        self._static_names = (names,) if isinstance(names, str) else tuple(names)
 
     def jitted(self):
         """The underlying ``jax.jit`` object (created at the first use)."""
@@ -70,7 +75,7 @@ class Program:
         ones' values) on a compile thread, once the compiles ``after`` (futures) are done;
         -> its future (None: off by :data:`PRECOMPILE`, or started before)."""
         pool = _compile_pool()
-        key = _signature(args, kw, self._static)
+        key = self._signature(args, kw)
         if pool is None or key in self._started:  # (a nested fit asks again: compiling)
             return None
         self._started.add(key)
@@ -80,28 +85,42 @@ class Program:
             wait([f for f in after if f is not None])
             jitted.lower(*args, **kw).compile()
 
-        fut = pool.submit(compile_)
-        self._pending.append(fut)
+        fut = self._pending[key] = pool.submit(compile_)
+        fut.add_done_callback(lambda f: f.cancelled() and self._forget(key))
         return fut
 
+    def _forget(self, key) -> None:
+        """A cancelled compile: a later precompile of these shapes starts it again."""
+        self._started.discard(key)
+        self._pending.pop(key, None)
+
     def __call__(self, *args, **kw):
-        while self._pending:  # a compile started ahead: let it finish (errors: ours)
-            fut = self._pending.pop()
-            try:
-                fut.result()
-            except Exception:  # noqa: BLE001 - the call below compiles and raises
-                pass
+        if self._pending:  # a compile of these shapes started ahead: let it finish
+            fut = self._pending.pop(self._signature(args, kw), None)
+            if fut is not None:
+                try:
+                    fut.result()
+                except Exception:  # noqa: BLE001 - the call below compiles and raises
+                    pass
         return self.jitted()(*args, **kw)
 
+    def _signature(self, args, kw) -> tuple:
+        """A compile's key: the static arguments' values; the others' tree structure and
+        each leaf's shape, dtype and weak type (a Python scalar's type)."""
+        n = len(args)
+        static = {i % n for i in self._static if -n <= i < n}
+        dyn = [a for i, a in enumerate(args) if i not in static]
+        dyn_kw = {k: v for k, v in kw.items() if k not in self._static_names}
+        leaves, tree = jax.tree_util.tree_flatten((dyn, dyn_kw))
+        return (tuple(args[i] for i in sorted(static)),
+                tuple((k, kw[k]) for k in sorted(kw) if k in self._static_names),
+                tree, tuple(map(_leaf_signature, leaves)))
 
-def _signature(args, kw, static=()) -> tuple:
-    """A compile's key: the static arguments' values, the others' shapes and dtypes (a
-    Python scalar's type)."""
-    def sig(a):
-        return (np.shape(a), str(a.dtype)) if hasattr(a, "dtype") else type(a).__name__
 
-    return (tuple(a if i in static else sig(a) for i, a in enumerate(args)),
-            tuple((k, sig(v)) for k, v in sorted(kw.items())))
+def _leaf_signature(a):
+    if hasattr(a, "dtype") and hasattr(a, "shape"):
+        return tuple(a.shape), str(a.dtype), bool(getattr(a, "weak_type", False))
+    return type(a).__name__
 
 
 def jit_fast(fun, **jit_kw) -> Program:
@@ -112,8 +131,17 @@ def jit_fast(fun, **jit_kw) -> Program:
 
 #: background compiles (:meth:`Program.precompile`); SHIFTLAB_PRECOMPILE=0 turns them off
 PRECOMPILE = os.environ.get("SHIFTLAB_PRECOMPILE", "1") != "0"
-#: compile threads: XLA compiles one program on one core
-COMPILE_THREADS = max(1, min(2, os.cpu_count() or 1))
+
+
+def _usable_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))  # the cores this process may run on
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+#: compile threads: XLA compiles one program on about one core
+COMPILE_THREADS = max(1, min(2, _usable_cores()))
 
 
 @functools.cache
@@ -122,6 +150,24 @@ def _compile_pool():
     if not PRECOMPILE:
         return None
     return ThreadPoolExecutor(COMPILE_THREADS, thread_name_prefix="shiftlab-compile")
+
+
+if hasattr(os, "register_at_fork"):  # a forked child has none of the pool's threads
+    os.register_at_fork(after_in_child=_compile_pool.cache_clear)
+
+
+@contextlib.contextmanager
+def cancel_on_error(futures):
+    """On an exception (KeyboardInterrupt included) cancel the compiles in ``futures``
+    that have not started, so that the process need not wait for them (a compile thread
+    finishes its queue before the interpreter exits)."""
+    futures = [f for f in futures if f is not None]
+    try:
+        yield futures
+    except BaseException:
+        for f in futures:
+            f.cancel()
+        raise
 
 
 def to_device(x, dtype=jnp.float64) -> jax.Array:

@@ -221,8 +221,9 @@ def read_experiment(path, check_plausibility: bool = True) -> Experiment:
 
     The low-level reader: no channel map, no resampling, and a file without
     ``command_time_s`` keeps its clock (:func:`shiftlab.data.load_shift_file` places the
-    command at the fill start then, with a warning).  Validates the table (see module docstring) and, unless ``check_plausibility=False``,
-    the physical plausibility of the channels (:func:`shiftlab.data.validate.plausibility`).
+    command at the fill start then, with a warning).  Validates the table (see module
+    docstring) and, unless ``check_plausibility=False``, the physical plausibility of the
+    channels (:func:`shiftlab.data.validate.plausibility`).
     """
     path = Path(path)
     df, csv = read_table(path)

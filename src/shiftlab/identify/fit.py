@@ -7,6 +7,7 @@ import warnings
 
 import numpy as np
 
+from shiftlab.device import cancel_on_error
 from shiftlab.errors import ConfigError
 from shiftlab.identify.metrics import channel_metrics, fit_text
 from shiftlab.identify.optimizers import (
@@ -480,60 +481,62 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
         d = IdentifyOptions()
         optimizer = make_optimizer(d.optimizer, geodesic=geodesic, max_iter=d.max_iter,
                                    gtol=d.gtol, ftol=d.ftol)
-    t0 = time.perf_counter()
     gn = isinstance(optimizer, GaussNewton)
-    if gn:  # its programs compile while the start is computed (a canonical torque
-        precompile_fit(problem, optimizer.geodesic)  # path's problem has the same ones)
-    if theta0 is None:
-        th0, init_info = start_point(problem, init, via_residuals=gn)
-    else:
-        th0, init_info = np.asarray(theta0, float), {"method": "given"}
-        if init == "equation-error-free":
-            th0, init_info = start_point(problem, "equation-error", theta0, via_residuals=gn)
-    if problem.torque_path == "canonical":
-        th0, q0, problem, init_info = _canonical_start(problem, th0, q0, init_info)
-    timings["init_s"] = time.perf_counter() - t0
-    q0s = problem.initial_states(th0) if q0 is None else np.asarray(q0, float)
-    if q0 is not None and problem.follow_idx:
-        what = [w for w, on in (
-            ("its unmeasured states by the first-sample rule", bool(problem.rule_idx)),
-            ("its gains by the pre-window calibration", problem.gains_follow)) if on]
-        how = ("nuisance_fit='joint' and estimate_q0='unmeasured'" if problem.gains_follow
-               else "estimate_q0='unmeasured'")
-        warnings.warn(f"the given q0 is replaced at every θ ({' and '.join(what)}); pass "
-                      f"{how} to start from (and estimate) them", stacklevel=2)
-    ref = problem.theta_ref if problem.theta_ref is not None else th0
-    Rbar = problem.Rbar
-    if np.ndim(Rbar) == 0:
-        Rbar = float(Rbar) * np.diag(1.0 / theta_scale(th0) ** 2)
-    cost = problem.cost(theta_ref=ref, Rbar=Rbar)
-    v = Variables(problem, th0, q0s, cost)
-    z0 = v.pack(th0, q0s)
-    # Gauss-Newton's gradient is Jᵀr from the Jacobian it forms anyway; the line-search
-    # optimizers use the adjoint
-    fun, fun_grad = (v.residual_fun, v.residual_fun_grad) if gn else (v.fun, v.fun_grad)
-    t0 = time.perf_counter()
-    J0 = fun_grad(z0)[0]  # compiles the forward and the gradient's program once
-    # (a Gauss-Newton fit from the equation-error start compiled its one program while
-    # checking the start: its compile time is in init_s, and jit_s is ~0)
-    timings["jit_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    res: OptimizeResult = optimizer.minimize(fun, fun_grad, z0, bounds=v.bounds(),
-                                             callback=callback, residuals=v.residuals,
-                                             residual_vector=v.residual_vector)
-    hist_c, hist_g = list(res.cost_history), list(res.grad_norm_history)
-    if polish and res.status != Status.INVALID_START and not gn:
-        r2 = GaussNewton(max_iter=30, gtol=getattr(optimizer, "gtol", 1e-9),
-                         geodesic=geodesic).minimize(
-            v.residual_fun, v.residual_fun_grad, res.x, bounds=v.bounds(),
-            residuals=v.residuals, residual_vector=v.residual_vector)
-        if np.isfinite(r2.fun) and r2.fun <= res.fun:
-            hist_c += r2.cost_history[1:]
-            hist_g += r2.grad_norm_history[1:]
-            res = OptimizeResult(r2.x, r2.fun, r2.jac, res.nit + r2.nit, res.nfev + r2.nfev,
-                                 res.ngev + r2.ngev, r2.status,
-                                 f"{res.message}; polished by Gauss-Newton: {r2.message}")
-    timings["optimize_s"] = time.perf_counter() - t0
+    # a Gauss-Newton fit's programs compile while its start is computed (a canonical
+    # torque path's problem has the same ones); a failure cancels those not started
+    pending = precompile_fit(problem, optimizer.geodesic) if gn else []
+    with cancel_on_error(pending):
+        t0 = time.perf_counter()
+        if theta0 is None:
+            th0, init_info = start_point(problem, init, via_residuals=gn)
+        else:
+            th0, init_info = np.asarray(theta0, float), {"method": "given"}
+            if init == "equation-error-free":
+                th0, init_info = start_point(problem, "equation-error", theta0, via_residuals=gn)
+        if problem.torque_path == "canonical":
+            th0, q0, problem, init_info = _canonical_start(problem, th0, q0, init_info)
+        timings["init_s"] = time.perf_counter() - t0
+        q0s = problem.initial_states(th0) if q0 is None else np.asarray(q0, float)
+        if q0 is not None and problem.follow_idx:
+            what = [w for w, on in (
+                ("its unmeasured states by the first-sample rule", bool(problem.rule_idx)),
+                ("its gains by the pre-window calibration", problem.gains_follow)) if on]
+            how = ("nuisance_fit='joint' and estimate_q0='unmeasured'" if problem.gains_follow
+                   else "estimate_q0='unmeasured'")
+            warnings.warn(f"the given q0 is replaced at every θ ({' and '.join(what)}); pass "
+                          f"{how} to start from (and estimate) them", stacklevel=2)
+        ref = problem.theta_ref if problem.theta_ref is not None else th0
+        Rbar = problem.Rbar
+        if np.ndim(Rbar) == 0:
+            Rbar = float(Rbar) * np.diag(1.0 / theta_scale(th0) ** 2)
+        cost = problem.cost(theta_ref=ref, Rbar=Rbar)
+        v = Variables(problem, th0, q0s, cost)
+        z0 = v.pack(th0, q0s)
+        # Gauss-Newton's gradient is Jᵀr from the Jacobian it forms anyway; the line-search
+        # optimizers use the adjoint
+        fun, fun_grad = (v.residual_fun, v.residual_fun_grad) if gn else (v.fun, v.fun_grad)
+        t0 = time.perf_counter()
+        J0 = fun_grad(z0)[0]  # compiles the forward and the gradient's program once
+        # (a Gauss-Newton fit from the equation-error start compiled its one program while
+        # checking the start: its compile time is in init_s, and jit_s is ~0)
+        timings["jit_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        res: OptimizeResult = optimizer.minimize(fun, fun_grad, z0, bounds=v.bounds(),
+                                                 callback=callback, residuals=v.residuals,
+                                                 residual_vector=v.residual_vector)
+        hist_c, hist_g = list(res.cost_history), list(res.grad_norm_history)
+        if polish and res.status != Status.INVALID_START and not gn:
+            r2 = GaussNewton(max_iter=30, gtol=getattr(optimizer, "gtol", 1e-9),
+                             geodesic=geodesic).minimize(
+                v.residual_fun, v.residual_fun_grad, res.x, bounds=v.bounds(),
+                residuals=v.residuals, residual_vector=v.residual_vector)
+            if np.isfinite(r2.fun) and r2.fun <= res.fun:
+                hist_c += r2.cost_history[1:]
+                hist_g += r2.grad_norm_history[1:]
+                res = OptimizeResult(r2.x, r2.fun, r2.jac, res.nit + r2.nit, res.nfev + r2.nfev,
+                                     res.ngev + r2.ngev, r2.status,
+                                     f"{res.message}; polished by Gauss-Newton: {r2.message}")
+        timings["optimize_s"] = time.perf_counter() - t0
     theta, q0 = v.unpack(res.x)
     model = problem.model
     names = list(model.param_names)

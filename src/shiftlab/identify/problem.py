@@ -747,26 +747,29 @@ def _sensitivity_programs(problem: IdentificationProblem):
     return _SENS_CACHE[key]
 
 
-def precompile_fit(problem: IdentificationProblem, geodesic: bool = True) -> None:
+def precompile_fit(problem: IdentificationProblem, geodesic: bool = True) -> list:
     """Start compiling the programs a Gauss-Newton fit of ``problem`` runs on compile
     threads (:meth:`shiftlab.device.Program.precompile`) while the fit computes its
     start; each program's first call waits for its compile.  First those the start's
-    check and the first step need (the forward sensitivities, the stability penalty's
-    Jacobian), then, after them, what ``geodesic`` steps' probe needs from the second
-    step on (the simulation, the penalty's rows; compiled side by side with the first,
-    they slowed them).  Cold fits on this 2-core CPU: benchmarks/bench_identify.py."""
+    check and every step need (the forward sensitivities, the stability penalty's
+    Jacobian), then, after them, what the probe of ``geodesic`` steps needs (the
+    simulation, the penalty's rows; compiled side by side with the first, they slowed
+    them).  -> the compiles' futures.  Cold fits: benchmarks/bench_identify.py."""
     from shiftlab.integrate import precompile_simulation
 
     E, n, p = problem.n_experiments, problem.model.n_states, problem.model.n_params
     theta, q0 = np.zeros(p), np.zeros((E, n))
-    pen = problem.stability_penalty()
-    first = [_sensitivity_programs(problem).precompile(theta, q0, *problem.device_inputs),
-             pen.precompile() if pen is not None else None]
+    first = [_sensitivity_programs(problem).precompile(theta, q0, *problem.device_inputs)]
+    pen = problem.stability_penalty()  # (its blocks may need a small compile of their own)
+    if pen is not None:
+        first.append(pen.precompile())
+    later = []
     if geodesic:
-        precompile_simulation(problem.model, q0, problem.t, problem.u, problem.substeps,
-                              after=first)
+        later.append(precompile_simulation(problem.model, q0, problem.t, problem.u,
+                                           problem.substeps, after=first))
         if pen is not None:
-            pen.precompile(rows=True, after=first)
+            later.append(pen.precompile(rows=True, after=first))
+    return first + later
 
 
 def sensitivities(problem: IdentificationProblem, theta, q0):
