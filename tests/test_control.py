@@ -874,3 +874,74 @@ def test_cli_optimize_several_fits_is_the_robust_mean(tmp_path, shift):
     assert fingerprint("optimize", fits) != fingerprint("optimize", fits[::-1])
     assert fingerprint("optimize", fits[:1])["files"] == {"result.json": fingerprint(
         "optimize", fits[:1])["files"]["result.json"]}  # one fit: keyed as before
+
+
+def test_plot_outputs_labels_and_efficiency_note(result, shift):
+    """Fig. 5: every row has a y label with its unit, the legend says which lines are the
+    model and which the logged shift, the title names the shift, and an efficiency above 1
+    gets its η = 1 line, shading and a note on what it means (not left unexplained)."""
+    import matplotlib.pyplot as plt
+
+    from shiftlab.control import plots
+
+    mo = plots.measured_outputs(result, shift)
+    assert mo.shape == (result.time.size, 5)
+    r = ControlResult.from_dict(result.to_dict())
+    r.outputs = r.outputs.copy()
+    r.outputs[-10:, 4] = 1.3  # an η above 1 at the end of the window
+    fig = plots.plot_outputs(r, mo, shift)
+    ax = fig.axes[:5]
+    assert all("[" in a.get_ylabel() and "]" in a.get_ylabel() for a in ax)
+    assert {t.get_text() for t in ax[0].get_legend().get_texts()} == {
+        "measured (the logged shift)", "setpoint", "initial guess (model)",
+        "optimized (model)"}
+    assert shift.name in fig._suptitle.get_text()
+    assert any(abs(ln.get_ydata()[0] - 1.0) < 1e-12 for ln in ax[4].lines)  # the η = 1 line
+    assert len(ax[4].patches) >= 1  # the shaded η > 1 span
+    note = " ".join(t.get_text() for t in fig.texts)
+    assert "η > 1" in note and "kinetic energy" in note and "1.30" in note
+    plt.close(fig)
+    r.outputs[:, 4] = 0.8  # nothing above 1 anywhere: no note
+    r.initial_outputs = np.minimum(r.initial_outputs, 0.9)
+    fig = plots.plot_outputs(r)
+    assert "η > 1" not in " ".join(t.get_text() for t in fig.texts)
+    assert not fig.axes[4].patches
+    plt.close(fig)
+
+
+def test_plot_inputs_legend_says_what_was_measured(result, shift):
+    """Fig. 4's dots are not all measurements: the rate is a derivative and the clutch
+    torque is pressure times gain; the legends say so, the title names the shift."""
+    import matplotlib.pyplot as plt
+
+    from shiftlab.control import plots
+
+    fig = plots.plot_inputs(result, shift)
+    labels = [[t.get_text() for t in a.get_legend().get_texts()] for a in fig.axes]
+    assert labels[0][0] == "measured" and labels[1][0] == "d/dt of measured"
+    assert labels[2][0].startswith("measured pressure × 45")
+    assert all(lab[1:] == ["initial guess", "optimized"] for lab in labels)
+    assert shift.name in fig._suptitle.get_text()
+    assert fig.axes[-1].get_xlabel() == "time since shift command [s]"
+    plt.close(fig)
+
+
+def test_plot_plant_comparison_draws_the_shared_start_once():
+    """Before the commands differ the baseline and optimized runs are one line; it is
+    drawn (and named in the legend) once in grey instead of two blended ones."""
+    import matplotlib.pyplot as plt
+
+    from shiftlab.control import plots
+    from shiftlab.plant import Commands, simulate_shift
+
+    base = simulate_shift(t_before=0.1, t_after=0.6, dt=5e-4)
+    c = Commands.nominal()
+    later = Commands(time=c.time, offgoing_pressure_cmd_bar=c.offgoing_pressure_cmd_bar,
+                     oncoming_pressure_cmd_bar=c.oncoming_pressure_cmd_bar * np.where(
+                         c.time > 0.3, 1.2, 1.0), torque_reduction=c.torque_reduction)
+    other = simulate_shift(commands=later, t_before=0.1, t_after=0.6, dt=5e-4)
+    fig = plots.plot_plant_comparison([base], [other])
+    texts = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert texts == ["both (baseline = optimized)", "baseline", "optimized"]
+    assert "one plant shift" in fig._suptitle.get_text()
+    plt.close(fig)
