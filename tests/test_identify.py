@@ -849,3 +849,27 @@ def test_cli_identify_expands_a_quoted_glob(tmp_path):
     bad = run("identify", "--train", str(d / "*.parquet"), "--out", tmp_path / "no",
               ok=False)
     assert bad.exit_code == 1 and "*.parquet: pattern matches no files" in bad.output
+
+
+def test_figures_name_the_model_and_what_the_numbers_are(tc_clean):
+    """The convergence figure says which model and how many shifts (a run writes one per
+    model, side by side in the report), states its outcome once, and labels both axes;
+    Fig. 3's legend says its % is an NRMSE fit."""
+    import matplotlib.pyplot as plt
+
+    from shiftlab.identify import plots
+
+    m, th, exps, _ = tc_clean
+    r = fit(IdentificationProblem(m, exps, estimate_q0="all"), theta0=perturbed(th),
+            optimizer=GaussNewton(max_iter=3), covariance=False)
+    fig = plots.convergence(r)
+    title = fig._suptitle.get_text()
+    assert title.startswith(f"{r.model} model, 18 parameters, 3 training shifts")
+    assert title.count(r.status) == 1
+    assert all(a.get_xlabel() == "iteration" and a.get_ylabel() for a in fig.axes)
+    plt.close(fig)
+    fig = plots.fig3(r, exps[0])
+    labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert labels[0] == "measured" and labels[1].startswith("model (NRMSE fit ")
+    assert fig.axes[-1].get_xlabel() == "time from shift command [s]"
+    plt.close(fig)

@@ -13,13 +13,20 @@ _LABEL = {"engine_speed": "engine speed", "turbine_speed": "turbine speed",
           "oncoming_clutch": "on-coming clutch"}
 
 
+def _fit_label(f) -> str:
+    """"NRMSE fit 97.2 %" (or "diverged") for a legend: the % alone does not say what."""
+    text = fit_text(f)
+    return text if text == "diverged" else f"NRMSE fit {text}"
+
+
 def _phys(name, x, scales):
     return Experiment.denormalize(name, x, scales)
 
 
 def fig2(result, train_exp: Experiment, val_exp: Experiment, scales=None, train_index=0):
-    """Paper Fig. 2: inputs of one training (dotted) and the validation shift (solid);
-    model vs measurement for identification (4th panel) and validation (5th panel)."""
+    """Paper Fig. 2: inputs of one training (grey, dotted) and the validation shift (black,
+    solid); model vs measurement for identification (4th panel) and validation (5th
+    panel), coloured by channel (engine speed C0, turbine speed C1)."""
     import matplotlib.pyplot as plt
 
     from shiftlab.data import Scales
@@ -31,7 +38,7 @@ def fig2(result, train_exp: Experiment, val_exp: Experiment, scales=None, train_
         ax[i].plot(train_exp.time_from_command, _phys(n, train_exp.signal(n, sc), sc), ":",
                    color="C7", label=f"training input ({train_exp.name})")
         ax[i].plot(val_exp.time_from_command, _phys(n, val_exp.signal(n, sc), sc), "-",
-                   color="C0", label=f"validation input ({val_exp.name})")
+                   color="k", lw=1.0, label=f"validation input ({val_exp.name})")
         unit = "N·m" if "torque" in n else "rpm"
         ax[i].set_ylabel(f"{_LABEL[n]} [{unit}]")
     ax[0].legend(fontsize=7, loc="best")
@@ -47,7 +54,7 @@ def fig2(result, train_exp: Experiment, val_exp: Experiment, scales=None, train_
                    color=f"C{c}", label=f"{_LABEL[n]} measured")
             f = result.fit[split][exp.name][n]
             a.plot(tau[:m], _phys(n, states[:m, si], sc), "-", color=f"C{c}",
-                   label=f"model ({fit_text(f)})")
+                   label=f"model ({_fit_label(f)})")
         a.set_ylabel("speed [rpm]")
         a.set_title(f"{title}: {exp.name}", fontsize=9)
         a.legend(fontsize=7, ncol=2, loc="best")
@@ -78,35 +85,48 @@ def fig3(result, exp: Experiment, scales=None, index=0, split="train", states=No
         a.plot(tau, _phys(n, exp.signal(n, sc), sc), ".", ms=2.5, color="C7",
                label="measured")
         f = result.fit.get(split, {}).get(exp.name, {}).get(n)
-        lab = "model" + (f" ({fit_text(f)})" if f is not None else "")
+        lab = "model" + (f" ({_fit_label(f)})" if f is not None else "")
         a.plot(tau[:k], _phys(n, st[:k, si], sc), "-", color="C3", label=lab)
         unit = "N·m" if "torque" in n else "rpm"
         a.set_ylabel(f"{_LABEL[n]} [{unit}]")
         a.legend(fontsize=7, loc="best")
     ax[-1].set_xlabel("time from shift command [s]")
-    n_all, n_free = len(result.theta), len(result.free)
-    count = (f"{n_all} parameters" if n_free == n_all
-             else f"{n_all} parameters ({n_free} free)")
-    fig.suptitle(f"{result.model} model{result.structure_label()}, {count}, "
+    fig.suptitle(f"{result.model} model{result.structure_label()}, {_count(result)}, "
                  f"{split}: {exp.name}")
     return fig
 
 
-def convergence(result):
-    """Cost and gradient-norm histories (log scale)."""
-    import matplotlib.pyplot as plt
+def _count(result) -> str:
+    """"38 parameters (32 free)" ("18 parameters" when all are free)."""
+    n_all, n_free = len(result.theta), len(result.free)
+    return f"{n_all} parameters" if n_free == n_all else f"{n_all} parameters ({n_free} free)"
 
-    fig, ax = plt.subplots(1, 2, figsize=(9, 3), constrained_layout=True)
-    ax[0].semilogy(result.cost_history)
-    ax[0].set_title("cost J")
-    ax[1].semilogy(result.grad_norm_history)
-    ax[1].set_title("gradient norm |dJ/dz| (z: scaled θ and q0)")
-    for a in ax:
-        a.set_xlabel("iteration")
+
+def convergence(result):
+    """Cost and gradient-norm histories (log scale); the title names the model and the
+    number of training shifts, and the optimizer's outcome."""
     import textwrap
 
-    fig.suptitle("\n".join(textwrap.wrap(f"{result.status}: {result.message}", 120)[:2]),
-                 fontsize=9)
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.2), constrained_layout=True)
+    ax[0].semilogy(result.cost_history)
+    ax[0].set_title("cost J", fontsize=10)
+    ax[0].set_ylabel("J (normalized signals) [-]")
+    ax[1].semilogy(result.grad_norm_history)
+    ax[1].set_title("gradient norm |dJ/dz| (z: scaled θ and q0)", fontsize=10)
+    ax[1].set_ylabel("|dJ/dz| [-]")
+    for a in ax:
+        a.set_xlabel("iteration")
+        a.grid(alpha=0.3)
+    n_train = len(getattr(result, "train", ()) or ())
+    head = (f"{result.model} model{result.structure_label()}, {_count(result)}"
+            + (f", {n_train} training shift{'s' if n_train != 1 else ''}" if n_train else ""))
+    msg = str(result.message)
+    # "converged: converged (...)": the status once
+    outcome = msg if msg.split(" ", 1)[0].rstrip(":(").lower() == str(result.status).lower() \
+        else f"{result.status}: {msg}"
+    fig.suptitle("\n".join([head, *textwrap.wrap(outcome, 120)[:2]]), fontsize=9)
     return fig
 
 
