@@ -233,3 +233,18 @@ def test_plot_experiment_subset_and_errors():
         plot_experiment(e, channels=["turbine_sped_rpm"])
     with pytest.raises(DataError, match="labels"):
         plot_experiment([e, e], labels=["only one"])
+
+
+def test_plot_experiment_ensemble_axis_and_styles():
+    """An ensemble (more than 4 shifts) is drawn solid throughout: its legend has one entry
+    per channel, so line styles cycling per shift would be unexplained; the time axis
+    says it is time from the shift command (what is plotted), for one shift too."""
+    exps = [synthetic_shift(noise=0.5, seed=i, name=f"s{i}") for i in range(5)]
+    fig = plot_experiment(exps)
+    assert {ln.get_linestyle() for a in fig.axes for ln in a.lines} == {"-"}
+    assert fig.axes[-1].get_xlabel() == "time from shift command [s]"
+    assert [t.get_text() for t in fig.axes[0].get_legend().get_texts()] == [
+        "engine_speed_rpm", "turbine_speed_rpm", "propshaft_speed_rpm"]
+    fig = plot_experiment(exps[:2])  # up to 4: one style each, named in the legend
+    assert {ln.get_linestyle() for ln in fig.axes[0].lines} == {"-", ":"}
+    assert "engine_speed_rpm (s1)" in [t.get_text() for t in fig.axes[0].get_legend().get_texts()]

@@ -37,7 +37,7 @@ def run_demo(out, config: RunConfig | None = None,
     from shiftlab.data import write_experiment
     from shiftlab.identify import plots as identify_plots
     from shiftlab.identify.api import identify_experiments
-    from shiftlab.report.figures import plot_experiment, save_figures
+    from shiftlab.report.figures import save_figures
     from shiftlab.report.html import write_report
 
     cfg = config or load_config(None)
@@ -80,7 +80,8 @@ def run_demo(out, config: RunConfig | None = None,
                  "propshaft_torque_Nm_start": float(e["propshaft_torque_Nm"][0])}
                 for i, e in enumerate(shifts)]
         write_json_atomic(out / "data_summary.json", {"shifts": rows, "seed": demo.seed})
-        save_figures([("data_ensemble.png", lambda: plot_experiment(shifts[:10]))], out)
+        save_figures([("data_ensemble.png", lambda: _data_figure(shifts[:10], n, demo.seed))],
+                     out)
 
     # 2. identification: torque converter on the ensemble (paper Fig. 2) ----------------
     with timed("identify torque converter (18 parameters, ensemble)"):
@@ -132,6 +133,17 @@ def run_demo(out, config: RunConfig | None = None,
     write_json_atomic(out / "summary.json",
                       json.loads(json.dumps(summary, default=lambda o: np.asarray(o).tolist())))
     return summary
+
+
+def _data_figure(shown, n: int, seed: int):
+    """data_ensemble.png: the first shifts of the demo's plant ensemble, titled with what
+    they are (the panel title alone said "10 experiments")."""
+    from shiftlab.report.figures import plot_experiment
+
+    fig = plot_experiment(shown)
+    fig.suptitle(f"Demo data: truth-plant power-on 1-2 upshifts, {len(shown)} of {n} "
+                 f"(seed {seed}; with sensor noise, {1.0 / shown[0].dt:.0f} Hz)", fontsize=10)
+    return fig
 
 
 def _figures_evaluation(res, folder: Path):

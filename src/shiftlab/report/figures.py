@@ -40,8 +40,9 @@ def plot_experiment(exp_or_list, channels=None, ax=None, labels=None, styles=Non
     only those with something to show.  ``channels``: subset to plot (default: every
     canonical channel present).  ``ax``: a sequence of Axes, one per panel, to draw into.
     ``labels``: one legend label per experiment (default: names).  ``styles``: one dict
-    of line keyword arguments per experiment (default: solid, dotted, dashed, ...);
-    colours identify channels, line styles experiments.
+    of line keyword arguments per experiment (default: solid, dotted, dashed, ... for up
+    to 4 experiments, named in the legend; all solid for more); colours identify
+    channels, line styles experiments.  Time axis: time from the shift command.
     """
     exps = [exp_or_list] if isinstance(exp_or_list, Experiment) else list(exp_or_list)
     if not exps:
@@ -56,8 +57,10 @@ def plot_experiment(exp_or_list, channels=None, ax=None, labels=None, styles=Non
                 exps[0][c]  # raises DataError naming the channel with a suggestion
     if labels is None:
         labels = [e.name for e in exps]
-    if styles is None:
-        styles = [{"linestyle": _LINESTYLES[i % len(_LINESTYLES)]} for i in range(len(exps))]
+    if styles is None:  # up to 4 experiments told apart by line style (in the legend);
+        # more share one (their legend is per channel, a style would be unexplained)
+        styles = [{"linestyle": _LINESTYLES[i % len(_LINESTYLES)] if len(exps) <= 4 else "-"}
+                  for i in range(len(exps))]
     if len(labels) != len(exps) or len(styles) != len(exps):
         raise DataError(
             f"plot_experiment: {len(exps)} experiments but {len(labels)} labels and "
@@ -92,7 +95,7 @@ def plot_experiment(exp_or_list, channels=None, ax=None, labels=None, styles=Non
         a.set_ylabel(PANELS[p][1] if p < len(PANELS) else "value")
         a.grid(True, alpha=0.3)
         a.legend(fontsize="x-small", loc="best")
-    axes[-1].set_xlabel("time [s]")
+    axes[-1].set_xlabel("time from shift command [s]")
     if len(exps) > 4:
         axes[0].set_title(f"{len(exps)} experiments ({labels[0]} … {labels[-1]})",
                           fontsize="small")
