@@ -2,7 +2,8 @@
 
 Reads what the run wrote (``config.toml``, ``data_summary.json``, ``*/result.json``,
 ``*/control.json``, ``*/evaluation.json`` and every PNG figure) and writes
-``DIR/report.html`` with the figures embedded (base64), so the file can be mailed as is.
+``DIR/report.html`` with the figures embedded (base64), so the file can be mailed as is;
+each figure follows the section of the step that wrote it (the folder of its result).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ h1{border-bottom:2px solid #345;padding-bottom:.2em}h2{color:#345;margin-top:1.6
 table{border-collapse:collapse;margin:.6em 0;font-size:.9em}
 th,td{border:1px solid #ccc;padding:3px 8px;text-align:right}
 th{background:#eef2f6}td:first-child,th:first-child{text-align:left}
+table.metrics td:nth-child(2){text-align:left;color:#555}
 img{max-width:100%;border:1px solid #ddd;margin:.4em 0}
 pre{background:#f6f8fa;padding:.8em;overflow-x:auto;font-size:.85em}
 .warn{color:#a40}.ok{color:#070}.small{color:#666;font-size:.85em}
@@ -76,14 +78,20 @@ def _fit_section(name: str, res: dict) -> str:
             out.append(f"<p>NRMSE fit [%] — {split}</p>" + table(rows))
     theta = res.get("theta") or {}
     ci = res.get("confidence_intervals") or res.get("ci") or {}
+    free = res.get("free")
     if theta:
         rows = []
         for k, v in theta.items():
             r = {"parameter": k, "value": v}
-            if isinstance(ci, dict) and k in ci and isinstance(ci[k], (list, tuple)):
-                r["95% CI low"], r["95% CI high"] = ci[k][0], ci[k][1]
+            if isinstance(free, list) and k not in free:  # held at its value, not fitted
+                r["95% CI low"] = r["95% CI high"] = "fixed"
+            elif isinstance(ci, dict) and k in ci and isinstance(ci[k], (list, tuple)):
+                r["95% CI low"], r["95% CI high"] = (
+                    "unbounded" if c is None else c for c in ci[k][:2])  # null: not finite
             rows.append(r)
-        out.append("<details><summary>parameters</summary>" + table(rows) + "</details>")
+        out.append("<details><summary>parameters (95 % CI: Gauss-Newton; fixed: not "
+                   "fitted; unbounded: a flat direction of the cost)</summary>"
+                   + table(rows) + "</details>")
     for w in res.get("warnings") or []:
         out.append(f"<p class=warn>{html.escape(str(w))}</p>")
     return "\n".join(out)
@@ -94,21 +102,64 @@ def _control_section(name: str, res: dict) -> str:
     row = {k: res.get(k) for k in keys}
     if res.get("cost_initial") and res.get("cost_final") is not None:  # null: not finite
         row["J_final / J_initial"] = res["cost_final"] / res["cost_initial"]
-    return f"<h3>{html.escape(name)}</h3>" + table([row])
+    out = f"<h3>{html.escape(name)}</h3><p>on the identified model (eq. (12))</p>" + table([row])
+    pt = res.get("plant_tune") or {}
+    if res.get("feedforward") and pt:  # Figs. 4-5 below are not what the table holds
+        out += ("<p>" + html.escape(
+            f"plant-robust feedforward (start {pt.get('start')}): mean cost over "
+            f"{pt.get('shifts')} plant variations {_fmt(pt.get('cost_initial'))} → "
+            f"{_fmt(pt.get('cost_final'))}. The calibration table and the plant evaluation "
+            "are this feedforward; Figs. 4-5 show the model optimum it started from.")
+            + "</p>")
+    return out
+
+
+#: what each plant metric is, with its unit (:mod:`shiftlab.metrics.shift_quality`)
+METRIC_MEANING = {
+    "shift_time_s": "shift command to synchronisation [s]",
+    "fill_time_s": "command to on-coming fill end (torque-phase start) [s]",
+    "torque_phase_s": "fill end to off-going release [s]",
+    "inertia_phase_s": "off-going release to synchronisation [s]",
+    "torque_dip_Nm": "pre-shift propshaft torque minus its torque-phase minimum [N·m]",
+    "overshoot_Nm": "propshaft torque peak after sync above its post-shift level [N·m]",
+    "peak_jerk_m_s3": "peak |jerk| of the vehicle over the shift [m/s³]",
+    "rms_jerk_m_s3": "RMS jerk of the vehicle over the shift [m/s³]",
+    "vdv_m_s175": "vibration dose value, ISO 2631-1 Wd-weighted [m/s^1.75]",
+    "clutch_energy_J": "energy dissipated in both clutches [J]",
+    "flare": "shifts with a flare: turbine speed above R1 × propshaft speed + 50 rpm "
+             "before sync [% of shifts]",
+    "tie_up": "shifts with a tie-up: propshaft torque below R2 × turbine torque − margin "
+              "in the torque phase [% of shifts]",
+}
+#: yes/no metrics: their mean is the share of shifts, shown in %, changed in points
+SHARE_METRICS = ("flare", "tie_up")
 
 
 def _evaluation_section(name: str, ev: dict) -> str:
     b, o = (ev.get("baseline") or {}).get("mean") or {}, (ev.get("optimized") or {}).get(
         "mean") or {}
     rows = []
+    num = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)  # noqa: E731
     for k in b:
         bv, ov = b.get(k), o.get(k)
-        r = {"metric": k, "baseline": bv, "optimized": ov}
-        if isinstance(bv, (int, float)) and isinstance(ov, (int, float)) and bv:
-            r["change %"] = 100.0 * (ov - bv) / abs(bv)
+        r = {"metric": k, "meaning": METRIC_MEANING.get(k, ""), "baseline": bv, "optimized": ov}
+        if k in SHARE_METRICS and num(bv) and num(ov):  # a share: %, change in points
+            r["baseline"], r["optimized"] = f"{100 * bv:.0f} %", f"{100 * ov:.0f} %"
+            r["change"] = f"{100 * (ov - bv):+.0f} points"
+        elif num(bv) and num(ov) and bv:
+            r["change"] = f"{100.0 * (ov - bv) / abs(bv):+.1f} %"
         rows.append(r)
     n = len((ev.get("baseline") or {}).get("per_shift") or [])
-    return (f"<h3>{html.escape(name)}</h3><p>mean over {n} plant shifts</p>" + table(rows))
+    what = f"mean over {n} plant shifts (lower is better throughout)"
+    op = ev.get("operating_point") or {}
+    if op.get("throttle_pct") is not None and op.get("shift_speed_kmh") is not None:
+        what += (f"; variations around {op['throttle_pct']:.3g} % throttle, shift at "
+                 f"{op['shift_speed_kmh']:.3g} km/h")
+    if ev.get("baseline_calibration"):
+        what += f"; baseline: {ev['baseline_calibration']}"
+    return (f"<h3>{html.escape(name)}</h3><p>{html.escape(what)}</p>"
+            + table(rows, ["metric", "meaning", "baseline", "optimized", "change"]).replace(
+                "<table>", "<table class=metrics>", 1))
 
 
 def _label(path: Path, run: Path) -> str:
@@ -131,27 +182,37 @@ def write_report(run_dir, out: Path | None = None, title: str = "shiftlab report
     cfg = run / "config.toml"
     if cfg.exists():
         parts.append("<h2>Configuration</h2><pre>" + html.escape(cfg.read_text()) + "</pre>")
+    used: set[Path] = set()
+
+    def figures_of(folder: Path) -> list[str]:
+        """The figures written into ``folder`` (not its sub-folders), Figs. first, shown
+        with the section of the step that wrote them."""
+        pngs = sorted((f for f in folder.glob("*.png") if f not in used),
+                      key=lambda f: (not f.name.startswith("fig"), f.name))
+        used.update(pngs)
+        return [_img(f, run) for f in pngs]
+
     summary = run / "data_summary.json"
     if summary.exists():
         s = _load(summary)
-        parts.append("<h2>Data</h2>" + table(s.get("shifts", [])) if isinstance(s, dict)
-                     else "")
-    results = sorted(run.rglob("result.json"))
-    if results:
-        parts.append("<h2>Identification</h2>")
-        parts += [_fit_section(_label(p, run), _load(p)) for p in results]
-    controls = sorted(run.rglob("control.json"))
-    if controls:
-        parts.append("<h2>Feedforward optimization</h2>")
-        parts += [_control_section(_label(p, run), _load(p)) for p in controls]
-    evals = sorted(run.rglob("evaluation.json"))
-    if evals:
-        parts.append("<h2>Evaluation on the plant</h2>")
-        parts += [_evaluation_section(_label(p, run), _load(p)) for p in evals]
-    pngs = sorted(run.rglob("*.png"))
-    if pngs:
-        parts.append("<h2>Figures</h2>")
-        parts += [_img(p, run) for p in pngs]
+        if isinstance(s, dict):
+            parts.append("<h2>Data</h2>" + table(s.get("shifts", [])))
+            parts += figures_of(run)
+    for heading, name, section in (("Identification", "result.json", _fit_section),
+                                   ("Feedforward optimization", "control.json",
+                                    _control_section),
+                                   ("Evaluation on the plant", "evaluation.json",
+                                    _evaluation_section)):
+        found = sorted(run.rglob(name))
+        if found:
+            parts.append(f"<h2>{heading}</h2>")
+        for p in found:
+            parts.append(section(_label(p, run), _load(p)))
+            parts += figures_of(p.parent)
+    rest = [p for p in sorted(run.rglob("*.png")) if p not in used]
+    if rest:
+        parts.append("<h2>Other figures</h2>" if used else "<h2>Figures</h2>")
+        parts += [_img(p, run) for p in rest]
     if len(parts) == 1:
         raise DataError(f"{run}: nothing to report (no result.json, control.json, "
                         "evaluation.json or figures); run `shiftlab demo` or a step first")

@@ -1,0 +1,64 @@
+"""The HTML report's tables say what their numbers are, and figures sit with their step."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from shiftlab.report.html import write_report  # noqa: E402
+
+
+def _png(path):
+    fig, ax = plt.subplots(figsize=(1, 1))
+    ax.plot([0, 1])
+    fig.savefig(path, dpi=20)
+    plt.close(fig)
+
+
+def _rows(page):
+    return {m.group(1): re.findall(r"<td>(.*?)</td>", m.group(0))
+            for m in re.finditer(r"<tr><td>([^<]*)</td>.*?</tr>", page)}
+
+
+def test_report_labels_shares_fixed_parameters_and_places_figures(tmp_path):
+    run = tmp_path / "run"
+    (run / "fit").mkdir(parents=True)
+    (run / "evaluate").mkdir()
+    (run / "fit" / "result.json").write_text(json.dumps({
+        "model": "combined", "status": "converged", "cost": 0.1, "iterations": 3,
+        "theta": {"theta1": 1.0, "theta2": 2.0, "theta3": 3.0},
+        "free": ["theta1", "theta2"],
+        "ci": {"theta1": [0.5, 1.5], "theta2": [None, None]}}))
+    mean_b = {"torque_dip_Nm": 175.6, "flare": 0.0, "tie_up": 0.55}
+    mean_o = {"torque_dip_Nm": 31.2, "flare": 0.05, "tie_up": 0.65}
+    (run / "evaluate" / "evaluation.json").write_text(json.dumps({
+        "baseline": {"mean": mean_b, "per_shift": [{}] * 20},
+        "optimized": {"mean": mean_o, "per_shift": [{}] * 20},
+        "operating_point": {"throttle_pct": 30.0, "shift_speed_kmh": 30.5}}))
+    _png(run / "fit" / "convergence.png")
+    _png(run / "fit" / "fig3_identification.png")
+    _png(run / "evaluate" / "plant_comparison.png")
+    page = write_report(run).read_text()
+    rows = _rows(page)
+    # yes/no metrics: the mean is a share of shifts, in %, changed in points (not "+18 %")
+    assert rows["tie_up"][1].startswith("shifts with a tie-up") and "% of shifts" in rows[
+        "tie_up"][1]
+    assert rows["tie_up"][2:] == ["55 %", "65 %", "+10 points"]
+    assert rows["flare"][2:] == ["0 %", "5 %", "+5 points"]
+    assert rows["torque_dip_Nm"][1].endswith("[N·m]") and rows["torque_dip_Nm"][4] == "-82.2 %"
+    assert "mean over 20 plant shifts" in page and "30 % throttle" in page
+    # a fixed parameter is not an empty CI, an unbounded one is not "None"
+    assert rows["theta3"][2:] == ["fixed", "fixed"]
+    assert rows["theta2"][2:] == ["unbounded", "unbounded"]
+    assert "None" not in page
+    # each figure after its step's section, a Fig. before the convergence plot
+    order = [page.index(k) for k in ("<h2>Identification", "fit/fig3_identification.png",
+                                     "fit/convergence.png", "<h2>Evaluation",
+                                     "evaluate/plant_comparison.png")]
+    assert order == sorted(order)
+    assert "<h2>Figures</h2>" not in page and "Other figures" not in page
