@@ -30,8 +30,8 @@ def nominal_figure(path):
     a = ax[0]
     a.plot(t, s["engine_speed_rpm"], label="engine")
     a.plot(t, s["turbine_speed_rpm"], label="turbine")
-    a.plot(t, p.gear_ratio_1 * s["propshaft_speed_rpm"], "k:", lw=0.8, label="R1 x propshaft")
-    a.plot(t, p.gear_ratio_2 * s["propshaft_speed_rpm"], "k--", lw=0.8, label="R2 x propshaft")
+    a.plot(t, p.gear_ratio_1 * s["propshaft_speed_rpm"], "k:", lw=0.8, label="R1 × propshaft")
+    a.plot(t, p.gear_ratio_2 * s["propshaft_speed_rpm"], "k--", lw=0.8, label="R2 × propshaft")
     a.plot(t, s["propshaft_speed_rpm"], label="propshaft")
     a.set_ylabel("speed [rpm]")
     a.legend(loc="center left", fontsize=8, ncol=2)
@@ -43,19 +43,27 @@ def nominal_figure(path):
     a.plot(t, s["turbine_torque_Nm"], label="turbine")
     a.plot(t, s["offgoing_clutch_torque_Nm"], label="off-going clutch")
     a.plot(t, s["oncoming_clutch_torque_Nm"], label="on-coming clutch")
-    a.set_ylabel("torque [N*m]")
-    a.legend(loc="upper right", fontsize=8, ncol=2)
+    a.set_ylabel("torque [N·m]")
+    # left, below the pre-shift propshaft torque: upper right hid its overshoot at sync
+    a.legend(loc="upper left", bbox_to_anchor=(0.0, 0.82), fontsize=8, ncol=2)
     a = ax[2]
     a.plot(t, s["offgoing_pressure_bar"], "C0", label="off-going")
     a.plot(t, s["offgoing_pressure_cmd_bar"], "C0:", label="off-going cmd")
     a.plot(t, s["oncoming_pressure_bar"], "C1", label="on-coming")
     a.plot(t, s["oncoming_pressure_cmd_bar"], "C1:", label="on-coming cmd")
-    a.plot(t, 10 * s["torque_reduction_cmd"], "C2:", label="torque reduction cmd x10")
     a.set_ylabel("pressure [bar]")
-    a.legend(loc="upper right", fontsize=8, ncol=2)
+    b = a.twinx()  # a fraction, not a pressure: its own axis
+    b.plot(t, s["torque_reduction_cmd"], "C2:", label="torque red. cmd (right)")
+    b.set_ylabel("torque reduction cmd [-]", color="C2")
+    b.set_ylim(-0.02, 1.0)
+    h, lab = a.get_legend_handles_labels()
+    h2, lab2 = b.get_legend_handles_labels()
+    # before the command, between the two pressure levels: upper right hid the
+    # on-coming pressure's ramp to lock-up
+    a.legend(h + h2, lab + lab2, loc="center left", fontsize=7, ncol=1)
     a = ax[3]
     a.plot(t, s["vehicle_accel_m_s2"], label="vehicle acceleration")
-    a.set_ylabel("accel. [m/s^2]")
+    a.set_ylabel("vehicle accel. [m/s²]")
     a.set_xlabel("time after shift command [s]  (dotted: fill end, dashed: off-going "
                  "release, dash-dot: sync)")
     for a in ax:
@@ -77,7 +85,7 @@ def ensemble_figure(path, n=10):
         ax[2].plot(e.time, e["oncoming_pressure_bar"], c, lw=0.8)
         ax[2].plot(e.time, e["offgoing_pressure_bar"], c, lw=0.8, ls="--")
     ax[0].set_ylabel("speed [rpm]\n(solid engine, dashed turbine)")
-    ax[1].set_ylabel("propshaft torque [N*m]")
+    ax[1].set_ylabel("propshaft torque [N·m]")
     ax[2].set_ylabel("pressure [bar]\n(solid on-coming, dashed off-going)")
     ax[2].set_xlabel("time after shift command [s]")
     ax[0].set_title(f"Truth plant ensemble: {n} shifts, 100 Hz with sensor noise (seed 0)")
