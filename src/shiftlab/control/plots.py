@@ -230,13 +230,16 @@ def plot_plant_comparison(baseline, optimized, labels=("baseline", "optimized"))
             a.plot(tr.time[:n], tr[k][:n], **kw)
         ax[1].plot(tr.time[:n], tr["turbine_speed_rpm"][:n], color="0.35", lw=0.6, alpha=0.6,
                    ls="--")
-    for trajs, c, lab in ((baseline, "tab:orange", labels[0]), (optimized, "tab:blue", labels[1])):
+    # opaque, optimized drawn thinner over the baseline: where the two runs meet again
+    # after the shift both stay visible instead of blending into a third colour
+    for trajs, c, lab, lw in ((baseline, "tab:orange", labels[0], 1.4),
+                              (optimized, "tab:blue", labels[1], 0.8)):
         for i, tr in enumerate(trajs):
             s0 = common[i] - 1 if i < len(common) and common[i] >= 2 else 0
-            kw = dict(color=c, lw=0.8, alpha=0.6, label=lab if i == 0 else None)
+            kw = dict(color=c, lw=lw, label=lab if i == 0 else None)
             for a, (k, _) in zip(ax, keys, strict=True):
                 a.plot(tr.time[s0:], tr[k][s0:], **kw)
-            ax[1].plot(tr.time[s0:], tr["turbine_speed_rpm"][s0:], color=c, lw=0.6, alpha=0.5,
+            ax[1].plot(tr.time[s0:], tr["turbine_speed_rpm"][s0:], color=c, lw=0.6, alpha=0.8,
                        ls="--")
     for a, (_, lab) in zip(ax, keys, strict=True):
         a.set_ylabel(lab, fontsize=8)
