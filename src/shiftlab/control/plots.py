@@ -115,7 +115,7 @@ def _efficiency_note(a, t, eta, engine_speed=None, others=()) -> str:
         return note
     for i, j in _spans(over):
         a.axvspan(t[i], t[j], color="tab:red", alpha=0.08, lw=0)
-    note += f" Optimized model: η up to {np.nanmax(eta[over]):.2f} (shaded)"
+    note += f" Optimized model: η up to {np.nanmax(eta[over]):.3f} (shaded)"
     if engine_speed is not None and len(engine_speed) == len(t):
         rising = over & (np.gradient(np.asarray(engine_speed, float), t) >= 0)
         if rising.any():
