@@ -406,6 +406,13 @@ def test_cli_optimize_evaluate(tmp_path, shift):
     assert "plant_comparison.png" in page
     assert ev["baseline_calibration"] == d["baseline_source"]
     assert f"baseline: {d['baseline_source']}" in r.output
+    # flare and tie-up: shares of the variations (0 %, 50 % or 100 % of two), in the output
+    share = ev["baseline"]["mean"]["tie_up"]
+    assert f"tie-up: baseline {100 * share:.0f} %" in r.output and "shifts with a flare" in r.output
+    from shiftlab.control.plant_eval import SHARE_METRICS
+    from shiftlab.report import html as report_html
+
+    assert report_html.SHARE_METRICS == SHARE_METRICS  # one rule, two modules
     # again without --force: refused, one line
     r = run.invoke(app, ["evaluate", "--control", str(tmp_path / "opt" / "control.json"),
                          "--out", str(tmp_path / "ev")])
@@ -628,7 +635,8 @@ def test_plant_shift_baseline_is_its_exact_commands(tmp_path, shift, monkeypatch
     _, tuned = _optimize_files(tmp_path, shift, "tuned", "plant_robust = true\n"
                                "plant_shifts = 1\nplant_max_evals = 0\n")
     assert tuned.feedforward and tuned.baseline_source == "" and not tuned.baseline_commands
-    assert "plant-tuned phase feedforward" in baseline_description(tuned)
+    words = baseline_description(tuned)  # the baseline, not the feedforward replacing it
+    assert words.startswith("the plant's nominal calibration") and "replaces" in words
     veh = _vehicle_shift(shift)
     half = Experiment(veh.time, {k: v for k, v in veh.channels.items()
                                  if k != "oncoming_pressure_cmd_bar"}, dict(veh.metadata))

@@ -98,7 +98,7 @@ def evaluate(
 ):
     """Run baseline and optimized commands on SHIFTS plant variations; compare metrics."""
     from shiftlab.control.optimize import ControlResult
-    from shiftlab.control.plant_eval import EVAL_METRICS, evaluate_result
+    from shiftlab.control.plant_eval import EVAL_METRICS, SHARE_METRICS, evaluate_result
 
     if shifts < 1:
         raise ConfigError(f"--shifts must be >= 1, got {shifts}")
@@ -116,6 +116,9 @@ def evaluate(
     summary = {k: {"baseline": ev["baseline"]["mean"][k], "optimized": ev["optimized"]["mean"][k],
                    "change_pct": ev["change_pct"][k]} for k in EVAL_METRICS}
 
+    # flare and tie-up are per-shift yes/no: their means are shares of the variations
+    shares = {k: {"baseline": ev["baseline"]["mean"].get(k),
+                  "optimized": ev["optimized"]["mean"].get(k)} for k in SHARE_METRICS}
     # every metric is better lower: one more than 5 % up is named, not left to be spotted
     worse = [k for k, v in summary.items()
              if v["change_pct"] is not None and v["change_pct"] > 5.0]
@@ -126,6 +129,10 @@ def evaluate(
             fmt = lambda x: "nan" if x is None else f"{x:.4g}"  # noqa: E731
             typer.echo(f"{k:18s} baseline {fmt(b):>9s}  optimized {fmt(o):>9s}  "
                        f"({fmt(c)} %)")
+        pct = lambda x: "nan" if x is None else f"{100 * x:.0f} %"  # noqa: E731
+        typer.echo("shifts with a " + ", with a ".join(
+            f"{k.replace('_', '-')}: baseline {pct(v['baseline'])}, optimized "
+            f"{pct(v['optimized'])}" for k, v in shares.items()))
         typer.echo(f"baseline: {ev['baseline_calibration']}")
         op = ev["operating_point"]
         typer.echo(f"plant variations at {op['throttle_pct']:.3g} % throttle, shift at "
@@ -139,8 +146,9 @@ def evaluate(
                        f"{why}: see docs/control_results.md")
         typer.echo(f"wrote {out / 'evaluation.json'} and {out / 'plant_comparison.png'}")
 
-    emit({"metrics": summary, "worse": worse, "baseline": ev["baseline_calibration"],
-          "operating_point": ev["operating_point"], "file": str(out / "evaluation.json")},
+    emit({"metrics": summary, "shares": shares, "worse": worse,
+          "baseline": ev["baseline_calibration"], "operating_point": ev["operating_point"],
+          "file": str(out / "evaluation.json")},
          json_out, human)
 
 

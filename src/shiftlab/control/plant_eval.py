@@ -55,6 +55,8 @@ from shiftlab.metrics import METRIC_NAMES, shift_quality, summarize
 #: propshaft-torque bump over its post-shift level, at lock)
 EVAL_METRICS = ("torque_dip_Nm", "overshoot_Nm", "peak_jerk_m_s3", "rms_jerk_m_s3",
                 "vdv_m_s175", "shift_time_s", "clutch_energy_J")
+#: per-shift yes/no metrics: their means over the variations are shares (0-1) of shifts
+SHARE_METRICS = ("flare", "tie_up")
 
 
 @dataclass(frozen=True)
@@ -104,7 +106,8 @@ def baseline_commands(result):
 def baseline_description(result) -> str:
     """Where :func:`baseline_commands` comes from, in words."""
     if getattr(result, "feedforward", None):
-        return "the plant's nominal calibration (a plant-tuned phase feedforward)"
+        return ("the plant's nominal calibration (the phase feedforward that the "
+                "plant-tuned one replaces)")
     src = getattr(result, "baseline_source", "")
     if getattr(result, "baseline_commands", None):
         return src or "the shift's logged commands"

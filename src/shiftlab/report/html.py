@@ -131,7 +131,8 @@ METRIC_MEANING = {
     "tie_up": "shifts with a tie-up: propshaft torque below R2 × turbine torque − margin "
               "in the torque phase [% of shifts]",
 }
-#: yes/no metrics: their mean is the share of shifts, shown in %, changed in points
+#: yes/no metrics: their mean is the share of shifts, shown in %, changed in points (the
+#: same as :data:`shiftlab.control.plant_eval.SHARE_METRICS`, which imports the plant)
 SHARE_METRICS = ("flare", "tie_up")
 
 
