@@ -871,5 +871,5 @@ def test_figures_name_the_model_and_what_the_numbers_are(tc_clean):
     fig = plots.fig3(r, exps[0])
     labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
     assert labels[0] == "measured" and labels[1].startswith("model (NRMSE fit ")
-    assert fig.axes[-1].get_xlabel() == "time from shift command [s]"
+    assert fig.axes[-1].get_xlabel() == "time since shift command [s]"
     plt.close(fig)

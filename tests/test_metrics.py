@@ -242,7 +242,7 @@ def test_plot_experiment_ensemble_axis_and_styles():
     exps = [synthetic_shift(noise=0.5, seed=i, name=f"s{i}") for i in range(5)]
     fig = plot_experiment(exps)
     assert {ln.get_linestyle() for a in fig.axes for ln in a.lines} == {"-"}
-    assert fig.axes[-1].get_xlabel() == "time from shift command [s]"
+    assert fig.axes[-1].get_xlabel() == "time since shift command [s]"
     assert [t.get_text() for t in fig.axes[0].get_legend().get_texts()] == [
         "engine_speed_rpm", "turbine_speed_rpm", "propshaft_speed_rpm"]
     fig = plot_experiment(exps[:2])  # up to 4: one style each, named in the legend

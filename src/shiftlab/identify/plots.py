@@ -58,7 +58,7 @@ def fig2(result, train_exp: Experiment, val_exp: Experiment, scales=None, train_
         a.set_ylabel("speed [rpm]")
         a.set_title(f"{title}: {exp.name}", fontsize=9)
         a.legend(fontsize=7, ncol=2, loc="best")
-    ax[-1].set_xlabel("time from shift command [s]")
+    ax[-1].set_xlabel("time since shift command [s]")
     fig.suptitle(f"Torque-converter model, {len(result.theta)} parameters, trained on "
                  f"{len(result.train)} shifts\n(shown: {train_exp.name}; validated on "
                  f"{val_exp.name})")
@@ -90,7 +90,7 @@ def fig3(result, exp: Experiment, scales=None, index=0, split="train", states=No
         unit = "N·m" if "torque" in n else "rpm"
         a.set_ylabel(f"{_LABEL[n]} [{unit}]")
         a.legend(fontsize=7, loc="best")
-    ax[-1].set_xlabel("time from shift command [s]")
+    ax[-1].set_xlabel("time since shift command [s]")
     fig.suptitle(f"{result.model} model{result.structure_label()}, {_count(result)}, "
                  f"{split}: {exp.name}")
     return fig

@@ -64,7 +64,7 @@ def nominal_figure(path):
     a = ax[3]
     a.plot(t, s["vehicle_accel_m_s2"], label="vehicle acceleration")
     a.set_ylabel("vehicle accel. [m/s²]")
-    a.set_xlabel("time after shift command [s]  (dotted: fill end, dashed: off-going "
+    a.set_xlabel("time since shift command [s]  (dotted: fill end, dashed: off-going "
                  "release, dash-dot: sync)")
     for a in ax:
         _phase_lines(a, ph)
@@ -87,7 +87,7 @@ def ensemble_figure(path, n=10):
     ax[0].set_ylabel("speed [rpm]\n(solid engine, dashed turbine)")
     ax[1].set_ylabel("propshaft torque [N·m]")
     ax[2].set_ylabel("pressure [bar]\n(solid on-coming, dashed off-going)")
-    ax[2].set_xlabel("time after shift command [s]")
+    ax[2].set_xlabel("time since shift command [s]")
     ax[0].set_title(f"Truth plant ensemble: {n} shifts, 100 Hz with sensor noise (seed 0)")
     for a in ax:
         a.grid(alpha=0.3)

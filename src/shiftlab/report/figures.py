@@ -95,7 +95,7 @@ def plot_experiment(exp_or_list, channels=None, ax=None, labels=None, styles=Non
         a.set_ylabel(PANELS[p][1] if p < len(PANELS) else "value")
         a.grid(True, alpha=0.3)
         a.legend(fontsize="x-small", loc="best")
-    axes[-1].set_xlabel("time from shift command [s]")
+    axes[-1].set_xlabel("time since shift command [s]")
     if len(exps) > 4:
         axes[0].set_title(f"{len(exps)} experiments ({labels[0]} … {labels[-1]})",
                           fontsize="small")
