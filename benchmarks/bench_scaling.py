@@ -127,11 +127,17 @@ def _ensemble_child(E, reps):
     T, Q, D = cost._args(th, q0, None)
     adj = DiscreteAdjoint()
     ma = cm._value_and_grad.lower(adj, cost.spec, T, Q, D, ("theta",)).compile().memory_analysis()
+    import copy
+
+    in_turn = copy.copy(cost)
+    in_turn.block_threads = 1  # the blocks one after another (before: the only way)
     r = medians({"fwd": lambda: cm._value(cost.spec, T, Q, D),
                  "grad": lambda: cost.value_and_grad(th, q0),  # public path (blocked)
+                 "grad_seq": lambda: in_turn.value_and_grad(th, q0),
                  "batch": lambda: cm._value_and_grad(adj, cost.spec, T, Q, D, ("theta",))},
                 reps)
     return dict(E=E, forward_ms=1e3 * r["fwd"], grad_ms=1e3 * r["grad"],
+                grad_seq_ms=1e3 * r["grad_seq"], n_blocks=len(cost._blocks(th, q0, None)),
                 batch_ms=1e3 * r["batch"], block=cost.block(),
                 temp_MB=ma.temp_size_in_bytes / 2**20,
                 maxrss_MB=peak_rss_MB())
@@ -194,23 +200,29 @@ def tables(ctrl, ens) -> str:
     if m:
         out.append(f"\nFD vs adjoint DJ/Du at N = {m[0]['N']}: rel. error {m[0]['fd_rel_err']:.1e}")
     out += ["", "Gradient = `OutputErrorCost.value_and_grad` (blocks of `block` shifts sized to "
-            "the cache, `block_bytes`); one batch = the same jitted gradient on all E at "
+            "the cache, `block_bytes`; from 3 blocks on, the blocks after the first run side by "
+            "side on `BLOCK_THREADS` worker threads); in turn = the same with "
+            "`block_threads = 1`, the blocks one after another; one batch = the same jitted "
+            "gradient on all E at "
             "once (XLA temp is that batch's).  NumbaAdjoint = the same gradient by the opt-in "
             f"generated Numba adjoint ({_threads(ens)} threads, prange over shifts), in its "
             "own process: its time, in brackets its first call (first row: compiled into an "
             "empty kernel cache; later rows: a new process loading it), and peak RSS.", "",
-            "| E | forward [ms] | gradient [ms] | block | one batch [ms] | gradient × forward "
+            "| E | forward [ms] | gradient [ms] | blocks | in turn [ms] | in turn / gradient "
+            "| block | one batch [ms] | gradient × forward "
             "| gradient per shift [µs] | XLA temp, one batch [MB] | peak RSS [MB] "
             "| NumbaAdjoint gradient [ms] | NumbaAdjoint × forward | NumbaAdjoint peak RSS [MB] |",
-            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in ens:
         if "error" in r:
-            out.append(f"| {r['E']} | failed: {r['error']} | | | | | | | | | | |")
+            out.append(f"| {r['E']} | failed: {r['error']} | | | | | | | | | | | | | |")
             continue
         nb = (f"{r['numba_ms']:.2f} ({r['numba_first_s']:.1f} s) | "
               f"{r['numba_ms'] / r['forward_ms']:.2f} | {r['numba_rss_MB']:.0f}"
               if "numba_ms" in r else f"failed: {r.get('numba_error', '?')} | |")
-        out.append(f"| {r['E']} | {r['forward_ms']:.2f} | {r['grad_ms']:.2f} | {r['block']} | "
+        out.append(f"| {r['E']} | {r['forward_ms']:.2f} | {r['grad_ms']:.2f} | "
+                   f"{r['n_blocks']} | {r['grad_seq_ms']:.2f} | "
+                   f"{r['grad_seq_ms'] / r['grad_ms']:.2f} | {r['block']} | "
                    f"{r['batch_ms']:.2f} | {r['grad_ms'] / r['forward_ms']:.2f} | "
                    f"{1e3 * r['grad_ms'] / r['E']:.1f} | {r['temp_MB']:.1f} | "
                    f"{r['maxrss_MB']:.0f} | {nb} |")

@@ -167,3 +167,45 @@ def test_combined_fit_compiles_its_programs_ahead(monkeypatch):
     ahead = [(f, th) for f, th in seen if f.removeprefix("jit(").rstrip(")") in names]
     assert sorted(f for f, _ in ahead) == sorted(f"jit({n})" for n in names), seen
     assert all(_on_compile_thread(th) for _, th in ahead), ahead
+
+
+def test_map_blocks_keeps_order_and_does_not_nest():
+    from shiftlab.device import map_blocks
+
+    seen = []
+
+    def f(a, b):
+        seen.append(threading.current_thread().name)
+        inner = map_blocks(lambda x: x, [(1,), (2,), (3,)], threads=2)  # in a worker: in turn
+        return a * 10 + b, inner
+
+    out = map_blocks(f, [(i, i + 1) for i in range(7)], threads=2)
+    assert [o[0] for o in out] == [i * 10 + i + 1 for i in range(7)]
+    assert all(o[1] == [1, 2, 3] for o in out)
+    assert seen[0] == threading.current_thread().name  # the first block: the caller's
+    assert any(s.startswith("shiftlab-block") for s in seen[1:])
+
+
+def test_blocks_side_by_side_give_the_same_cost_and_gradient():
+    """A blocked ensemble cost on two worker threads equals the one evaluated in turn, to
+    the last bit (the same blocks, summed in the same order)."""
+    from helpers import initial_states, shift_inputs
+    from shiftlab.adjoint import OutputErrorCost
+    from shiftlab.integrate import simulate
+    from shiftlab.models import TorqueConverter
+
+    m = TorqueConverter()
+    t = np.arange(61) * 0.01
+    u = shift_inputs(m, t, E=13, seed=2)
+    q0 = initial_states(m, E=13, seed=2)
+    th = m.nominal_theta()
+    y = simulate(m, th, q0, t, u).states
+    cost = OutputErrorCost(m, t, u, y * 1.01, list(m.state_names), y0=y[:, 0])
+    cost.block_size = 4  # 4 blocks (the last of 1)
+    got = {}
+    for n in (1, 2):
+        cost.block_threads = n
+        got[n] = (cost.value(th * 1.02, q0), *cost.value_and_grad(th * 1.02, q0))
+    assert got[1][0] == got[2][0] and got[1][1] == got[2][1]
+    np.testing.assert_array_equal(got[1][2], got[2][2])
+    np.testing.assert_array_equal(got[1][3], got[2][3])

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor, wait
 
 import numpy as np
@@ -168,6 +169,41 @@ def cancel_on_error(futures):
         for f in futures:
             f.cancel()
         raise
+
+
+#: threads that evaluate a cost's blocks of experiments side by side (XLA releases the
+#: GIL while a program runs); SHIFTLAB_BLOCK_THREADS=1 evaluates them in turn
+BLOCK_THREADS = max(1, int(os.environ.get("SHIFTLAB_BLOCK_THREADS", 0))
+                    or min(2, _usable_cores()))
+_BLOCK_THREAD = threading.local()
+
+
+@functools.cache
+def _block_pool(n: int):
+    return ThreadPoolExecutor(n, thread_name_prefix="shiftlab-block")
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_block_pool.cache_clear)
+
+
+def map_blocks(fun, blocks, threads: int | None = None) -> list:
+    """[fun(*b) for b in blocks], the blocks after the first on ``threads`` (default
+    :data:`BLOCK_THREADS`) worker threads, in order.  A worker waits for its block's
+    device results, so that the blocks' programs run side by side.  The first block runs
+    on the calling thread (its call compiles the program, once for all); one thread, two
+    blocks or a call from a worker thread dispatch in turn, as a plain loop does."""
+    threads = BLOCK_THREADS if threads is None else max(1, int(threads))
+    blocks = list(blocks)
+    if threads == 1 or len(blocks) < 3 or getattr(_BLOCK_THREAD, "on", False):
+        return [fun(*b) for b in blocks]
+    first = fun(*blocks[0])
+
+    def run(b):
+        _BLOCK_THREAD.on = True  # (a nested map_blocks in this worker runs in turn)
+        return jax.block_until_ready(fun(*b))
+
+    return [first, *_block_pool(threads).map(run, blocks[1:])]
 
 
 def to_device(x, dtype=jnp.float64) -> jax.Array:

@@ -18,7 +18,7 @@ import numpy as np
 from shiftlab._jax import jax, jnp
 from shiftlab.adjoint import autodiff, continuous, discrete
 from shiftlab.adjoint.terms import CostData, CostSpec, Select, as_weight, trapezoid_weights
-from shiftlab.device import jit_arg, to_device
+from shiftlab.device import jit_arg, map_blocks, to_device
 from shiftlab.errors import DataError
 from shiftlab.integrate import check_grid
 
@@ -166,9 +166,15 @@ class TrajectoryCost:
             out.append((th, q0[sl], db))
         return out
 
+    #: worker threads that evaluate the blocks side by side (None: the package's
+    #: :data:`shiftlab.device.BLOCK_THREADS`; 1: in turn).  Measured (Combined, E = 10 000,
+    #: 173 blocks, 2 cores): gradient 1.0-1.3 s on 2 threads against 1.5-2.0 s in turn.
+    block_threads: int | None = None
+
     def value(self, theta, q0, u=None) -> float:
         """J (``inf`` when any simulation leaves the valid region)."""
-        return float(sum(_value(self.spec, *b) for b in self._blocks(theta, q0, u)))
+        return float(sum(map_blocks(lambda *b: _value(self.spec, *b),
+                                    self._blocks(theta, q0, u), self.block_threads)))
 
     def value_and_grad(self, theta, q0, u=None):
         """(J, DJ/Dθ (p,), DJ/Dq0 (E, n)) from one forward and one adjoint solve."""
@@ -197,8 +203,9 @@ class TrajectoryCost:
                                  "only; use DiscreteAdjoint() for input gradients")
             J, g_th, g_q0 = self.adjoint.value_and_grad(self, theta, q0)
             return J, g_th, g_q0, None
-        parts = [_value_and_grad(self.adjoint, self.spec, *b, wrt)
-                 for b in self._blocks(theta, q0, u)]
+
+        parts = map_blocks(lambda *b: _value_and_grad(self.adjoint, self.spec, *b, wrt),
+                           self._blocks(theta, q0, u), self.block_threads)
         J = float(sum(p[0] for p in parts))
         g_th = np.sum([np.asarray(p[1]) for p in parts], axis=0)
         g_q0 = np.concatenate([np.asarray(p[2]) for p in parts])

@@ -162,6 +162,7 @@ class Shard:
             self._cost = OutputErrorCost(c.model, c.t, self.u, self.y, list(c.measured),
                                          Q=c.Q, R0=c.R0, Rbar=0.0, theta_ref=None,
                                          y0=self.y0, adjoint=c.adjoint, substeps=c.substeps)
+            self._cost.block_threads = 1  # the cluster runs the shards side by side already
         return self._cost
 
     def __getstate__(self):
