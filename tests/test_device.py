@@ -172,40 +172,80 @@ def test_combined_fit_compiles_its_programs_ahead(monkeypatch):
 def test_map_blocks_keeps_order_and_does_not_nest():
     from shiftlab.device import map_blocks
 
-    seen = []
+    outer, inner_threads = [], []
 
     def f(a, b):
-        seen.append(threading.current_thread().name)
-        inner = map_blocks(lambda x: x, [(1,), (2,), (3,)], threads=2)  # in a worker: in turn
+        me = threading.current_thread().name
+        outer.append(me)
+
+        def g(x):
+            inner_threads.append((me, threading.current_thread().name))
+            return x
+
+        inner = map_blocks(g, [(1,), (2,), (3,)], threads=2)  # in a worker: in turn
         return a * 10 + b, inner
 
     out = map_blocks(f, [(i, i + 1) for i in range(7)], threads=2)
     assert [o[0] for o in out] == [i * 10 + i + 1 for i in range(7)]
     assert all(o[1] == [1, 2, 3] for o in out)
-    assert seen[0] == threading.current_thread().name  # the first block: the caller's
-    assert any(s.startswith("shiftlab-block") for s in seen[1:])
+    assert outer[0] == threading.current_thread().name  # the first block: the caller's
+    workers = [t for t in outer[1:] if t.startswith("shiftlab-block")]
+    assert len(workers) == 6
+    # a worker's own map_blocks ran on that worker, not on the pool it is part of
+    assert all(o == i for o, i in inner_threads if o.startswith("shiftlab-block"))
 
 
-def test_blocks_side_by_side_give_the_same_cost_and_gradient():
+def test_map_blocks_raises_a_workers_error():
+    from shiftlab.device import map_blocks
+
+    def f(k):
+        if k == 4:
+            raise ValueError("block 4 is bad")
+        return k
+
+    with pytest.raises(ValueError, match="block 4 is bad"):
+        map_blocks(f, [(k,) for k in range(6)], threads=2)
+
+
+def test_blocks_side_by_side_give_the_same_cost_and_gradients(monkeypatch):
     """A blocked ensemble cost on two worker threads equals the one evaluated in turn, to
-    the last bit (the same blocks, summed in the same order)."""
+    the last bit (the same blocks, the prior once, summed in the same order), for J, the
+    θ and q0 gradients and the input gradients with ``u`` given per call; the blocks
+    after the first ran on the worker threads."""
+    import shiftlab.adjoint.cost as cost_mod
     from helpers import initial_states, shift_inputs
     from shiftlab.adjoint import OutputErrorCost
     from shiftlab.integrate import simulate
     from shiftlab.models import TorqueConverter
 
     m = TorqueConverter()
-    t = np.arange(61) * 0.01
+    t = np.arange(59) * 0.01  # a grid no other test uses: its programs are new
     u = shift_inputs(m, t, E=13, seed=2)
     q0 = initial_states(m, E=13, seed=2)
     th = m.nominal_theta()
     y = simulate(m, th, q0, t, u).states
-    cost = OutputErrorCost(m, t, u, y * 1.01, list(m.state_names), y0=y[:, 0])
+    cost = OutputErrorCost(m, t, u, y * 1.01, list(m.state_names), y0=y[:, 0],
+                           Rbar=1e-3, theta_ref=th * 0.9)
     cost.block_size = 4  # 4 blocks (the last of 1)
+    threads = []
+    real = cost_mod._value_and_grad
+
+    def spy(*a, **kw):
+        threads.append(threading.current_thread().name)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(cost_mod, "_value_and_grad", spy)
     got = {}
-    for n in (1, 2):
-        cost.block_threads = n
-        got[n] = (cost.value(th * 1.02, q0), *cost.value_and_grad(th * 1.02, q0))
-    assert got[1][0] == got[2][0] and got[1][1] == got[2][1]
-    np.testing.assert_array_equal(got[1][2], got[2][2])
-    np.testing.assert_array_equal(got[1][3], got[2][3])
+    with backend_compiles() as seen:
+        for n in (2, 1):  # side by side first: its workers meet the remainder's shape
+            cost.block_threads = n
+            got[n] = (cost.value(th * 1.02, q0), *cost.value_and_grad(th * 1.02, q0),
+                      *cost.value_and_grad_inputs(th * 1.02, q0, u * 1.01))
+    assert got[1][0] == got[2][0] and got[1][1] == got[2][1] and got[1][4] == got[2][4]
+    for k in (2, 3, 5, 6):
+        np.testing.assert_array_equal(got[1][k], got[2][k])
+    assert sum(th.startswith("shiftlab-block") for th in threads[:8]) == 6  # n = 2: 3 + 3
+    # at most one compile per program, block shape (4, 1) and gradient kind (θ, u): no
+    # compile twice side by side (fewer where the persistent cache has them)
+    names = [f for f, _ in seen]
+    assert names.count("jit(_value_and_grad)") <= 4 and names.count("jit(_value)") <= 2, seen

@@ -171,10 +171,27 @@ def cancel_on_error(futures):
         raise
 
 
+def _block_threads() -> int:
+    """SHIFTLAB_BLOCK_THREADS (1 .. the usable cores), else 2 or the usable cores."""
+    cores = _usable_cores()
+    text = os.environ.get("SHIFTLAB_BLOCK_THREADS", "").strip()
+    if not text:
+        return max(1, min(2, cores))
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        from shiftlab.errors import ConfigError
+
+        raise ConfigError(f"SHIFTLAB_BLOCK_THREADS={text!r}: give a whole number of threads "
+                          f">= 1 (1 evaluates a cost's blocks in turn), or unset it")
+    return min(n, cores)
+
+
 #: threads that evaluate a cost's blocks of experiments side by side (XLA releases the
 #: GIL while a program runs); SHIFTLAB_BLOCK_THREADS=1 evaluates them in turn
-BLOCK_THREADS = max(1, int(os.environ.get("SHIFTLAB_BLOCK_THREADS", 0))
-                    or min(2, _usable_cores()))
+BLOCK_THREADS = _block_threads()
 _BLOCK_THREAD = threading.local()
 
 
@@ -190,14 +207,17 @@ if hasattr(os, "register_at_fork"):
 def map_blocks(fun, blocks, threads: int | None = None) -> list:
     """[fun(*b) for b in blocks], the blocks after the first on ``threads`` (default
     :data:`BLOCK_THREADS`) worker threads, in order.  A worker waits for its block's
-    device results, so that the blocks' programs run side by side.  The first block runs
-    on the calling thread (its call compiles the program, once for all); one thread, two
-    blocks or a call from a worker thread dispatch in turn, as a plain loop does."""
+    device results, so that the blocks' programs run side by side, ``threads`` at a
+    time.  The first block runs on the calling thread and is waited for (its call
+    compiles the program, once for all); one thread, two blocks or a call from a worker
+    thread dispatch in turn, as a plain loop does.  Workers see JAX's global settings,
+    not the calling thread's own (``jax.disable_jit()``, ``debug_nans`` and the like);
+    ``fun`` must not be traced (its results are concrete)."""
     threads = BLOCK_THREADS if threads is None else max(1, int(threads))
     blocks = list(blocks)
     if threads == 1 or len(blocks) < 3 or getattr(_BLOCK_THREAD, "on", False):
         return [fun(*b) for b in blocks]
-    first = fun(*blocks[0])
+    first = jax.block_until_ready(fun(*blocks[0]))
 
     def run(b):
         _BLOCK_THREAD.on = True  # (a nested map_blocks in this worker runs in turn)

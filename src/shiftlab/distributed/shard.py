@@ -162,13 +162,29 @@ class Shard:
             self._cost = OutputErrorCost(c.model, c.t, self.u, self.y, list(c.measured),
                                          Q=c.Q, R0=c.R0, Rbar=0.0, theta_ref=None,
                                          y0=self.y0, adjoint=c.adjoint, substeps=c.substeps)
-            self._cost.block_threads = 1  # the cluster runs the shards side by side already
+            if _on_dask_worker():  # the cluster runs the shards side by side already
+                self._cost.block_threads = 1
         return self._cost
 
     def __getstate__(self):
         d = dict(self.__dict__)
         d["_cost"] = None
         return d
+
+
+def _on_dask_worker() -> bool:
+    """True in a Dask worker (its shards' blocks run in turn: the cluster's workers are
+    the parallelism); False in-process (one local shard keeps its block threads)."""
+    import sys
+
+    dask = sys.modules.get("distributed")  # (a Dask worker has imported it)
+    if dask is None:
+        return False
+    try:
+        dask.get_worker()
+    except ValueError:
+        return False
+    return True
 
 
 def make_shard(raw: RawShard, config: ShardConfig, y0=None, savgol_window: int = 11) -> Shard:
