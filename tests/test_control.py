@@ -409,10 +409,7 @@ def test_cli_optimize_evaluate(tmp_path, shift):
     # flare and tie-up: shares of the variations (0 %, 50 % or 100 % of two), in the output
     share = ev["baseline"]["mean"]["tie_up"]
     assert f"tie-up: baseline {100 * share:.0f} %" in r.output and "shifts with a flare" in r.output
-    from shiftlab.control.plant_eval import SHARE_METRICS
-    from shiftlab.report import html as report_html
-
-    assert report_html.SHARE_METRICS == SHARE_METRICS  # one rule, two modules
+    assert f"{100 * share:.0f} %" in page and " points" in page  # the report: the same rule
     # again without --force: refused, one line
     r = run.invoke(app, ["evaluate", "--control", str(tmp_path / "opt" / "control.json"),
                          "--out", str(tmp_path / "ev")])

@@ -98,7 +98,8 @@ def evaluate(
 ):
     """Run baseline and optimized commands on SHIFTS plant variations; compare metrics."""
     from shiftlab.control.optimize import ControlResult
-    from shiftlab.control.plant_eval import EVAL_METRICS, SHARE_METRICS, evaluate_result
+    from shiftlab.control.plant_eval import EVAL_METRICS, evaluate_result
+    from shiftlab.metrics.shift_quality import SHARE_METRICS
 
     if shifts < 1:
         raise ConfigError(f"--shifts must be >= 1, got {shifts}")

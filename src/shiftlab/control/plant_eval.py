@@ -55,8 +55,6 @@ from shiftlab.metrics import METRIC_NAMES, shift_quality, summarize
 #: propshaft-torque bump over its post-shift level, at lock)
 EVAL_METRICS = ("torque_dip_Nm", "overshoot_Nm", "peak_jerk_m_s3", "rms_jerk_m_s3",
                 "vdv_m_s175", "shift_time_s", "clutch_energy_J")
-#: per-shift yes/no metrics: their means over the variations are shares (0-1) of shifts
-SHARE_METRICS = ("flare", "tie_up")
 
 
 @dataclass(frozen=True)

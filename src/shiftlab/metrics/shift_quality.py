@@ -72,6 +72,8 @@ METRIC_NAMES = (
     "flare",
     "tie_up",
 )
+#: the per-shift yes/no metrics: their means over shifts are shares (0-1) of shifts
+SHARE_METRICS = ("flare", "tie_up")
 
 PRE_WINDOW_S = 0.2
 CLUTCH_KEYS = ("clutch1_torque_Nm", "clutch2_torque_Nm", "clutch1_slip_rad_s",

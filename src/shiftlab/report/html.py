@@ -131,12 +131,11 @@ METRIC_MEANING = {
     "tie_up": "shifts with a tie-up: propshaft torque below R2 × turbine torque − margin "
               "in the torque phase [% of shifts]",
 }
-#: yes/no metrics: their mean is the share of shifts, shown in %, changed in points (the
-#: same as :data:`shiftlab.control.plant_eval.SHARE_METRICS`, which imports the plant)
-SHARE_METRICS = ("flare", "tie_up")
 
 
 def _evaluation_section(name: str, ev: dict) -> str:
+    from shiftlab.metrics.shift_quality import SHARE_METRICS  # (scipy: not at import)
+
     b, o = (ev.get("baseline") or {}).get("mean") or {}, (ev.get("optimized") or {}).get(
         "mean") or {}
     rows = []
