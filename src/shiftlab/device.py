@@ -153,9 +153,6 @@ def _compile_pool():
     return ThreadPoolExecutor(COMPILE_THREADS, thread_name_prefix="shiftlab-compile")
 
 
-if hasattr(os, "register_at_fork"):  # a forked child has none of the pool's threads
-    os.register_at_fork(after_in_child=_compile_pool.cache_clear)
-
 
 @contextlib.contextmanager
 def cancel_on_error(futures):
@@ -200,8 +197,9 @@ def _block_pool(n: int):
     return ThreadPoolExecutor(n, thread_name_prefix="shiftlab-block")
 
 
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_block_pool.cache_clear)
+if hasattr(os, "register_at_fork"):  # a forked child has none of the pools' threads
+    for _pool in (_compile_pool, _block_pool):
+        os.register_at_fork(after_in_child=_pool.cache_clear)
 
 
 def map_blocks(fun, blocks, threads: int | None = None) -> list:
