@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import sys
 import types
@@ -202,6 +203,49 @@ def test_calibration_axis_reduced_for_a_controller(result, tmp_path):
     assert "axis: " in pd_.read_text() and "strays from the full curves" in pd_.read_text()
     with pytest.raises(Exception, match="calibration_points"):
         ControlOptions(calibration_points=2)
+
+
+def test_calibration_sidecar_describes_every_column(result, tmp_path):
+    """calibration.json beside the CSV: every column with its unit, DCM curve and the
+    lead already in it (the model optimum's reduction 25 ms, on-coming 32 ms; the
+    plant-tuned feedforward's request 50 ms and nothing else), the axis as written
+    (thinned: from how many points, how far it strays), and the command mapping."""
+    import pandas as pd
+
+    from shiftlab.control import plant_tune as pt
+    from shiftlab.control.export import export_calibration
+
+    files = export_calibration(result, tmp_path, max_points=16)
+    pc, pd_ = files  # still unpacks as (csv, dcm)
+    side = json.loads(files.sidecar.read_text())
+    tab = pd.read_csv(pc)
+    assert side["format"] == "shiftlab-calibration" and side["table"] == pc.name
+    assert list(side["columns"]) == list(tab.columns)
+    assert side["axis"]["points"] == len(tab) <= 16
+    assert side["axis"]["reduced_from"] > 16
+    assert set(side["axis"]["max_deviation"]) <= set(tab.columns)
+    assert side["axis"]["last_s"] == pytest.approx(tab["time_since_shift_command_s"].iloc[-1])
+    curves = read_dcm(pd_)
+    for d in side["columns"].values():
+        if d["dcm_curve"] is not None:  # the DCM has it, with the same unit
+            unit = curves[d["dcm_curve"]]["unit"]
+            assert {"Nm": "N*m"}.get(unit, unit) == d["unit"]
+    assert {d["dcm_curve"] for d in side["columns"].values()} - {None} == set(curves)
+    leads = {c: d["lead_s"] for c, d in side["columns"].items()}
+    assert leads["engine_torque_reduction"] == pytest.approx(0.025)
+    assert leads["oncoming_pressure_cmd_bar"] == pytest.approx(0.032)
+    assert leads["engine_torque_Nm"] == 0.0 and leads["offgoing_pressure_cmd_bar"] == 0.0
+    assert side["source"]["kind"] == "model optimum"
+    assert side["mapping"]["throttle_pct"] == pytest.approx(30.0)
+    r = copy.copy(result)
+    r.feedforward = pt.FeedforwardParams(**pt.PRETUNED).to_dict()
+    side = json.loads(export_calibration(r, tmp_path / "ff").sidecar.read_text())
+    assert side["source"]["kind"] == "plant-tuned feedforward"
+    assert side["axis"]["reduced_from"] is None
+    leads = {c: d["lead_s"] for c, d in side["columns"].items()}
+    assert leads["engine_torque_request_Nm"] == pytest.approx(0.05)
+    assert leads["oncoming_pressure_cmd_bar"] == 0.0
+    assert side["columns"]["engine_torque_raise"]["dcm_curve"] == "SHIFT12_ENG_TQ_RAISE"
 
 
 def test_damaged_dcm_files_are_refused_by_line(result, tmp_path):

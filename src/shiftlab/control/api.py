@@ -85,7 +85,8 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
                if all((f.get("stability") or {}).get("mode") == "all" for f in fits) else
                "a fit with [identify] stability = \"all\"")
             + ", or [control] plant_robust = true")
-    files += export_calibration(res, out, max_points=opts.calibration_points)
+    cal = export_calibration(res, out, max_points=opts.calibration_points)
+    files += [*cal, cal.sidecar]
     from .plots import save_figures
 
     files += save_figures(res, exp, out)  # Figs. 4-5, for the report
@@ -106,7 +107,8 @@ def record_setting(res, exp, opts, baseline) -> None:
 
 
 #: what ``optimize`` writes besides control.json (the calibration and Figs. 4-5)
-EXPORTS = ("calibration.csv", "calibration.dcm", "fig4_inputs.png", "fig5_outputs.png")
+EXPORTS = ("calibration.csv", "calibration.dcm", "calibration.json", "fig4_inputs.png",
+           "fig5_outputs.png")
 #: a logged pressure command this far below 0 bar [bar] is an offset and counts as 0
 NEGATIVE_COMMAND_TOL_BAR = 0.5
 COMMAND_CHANNELS = ("offgoing_pressure_cmd_bar", "oncoming_pressure_cmd_bar")

@@ -45,11 +45,17 @@ applies) when the commands raise the torque above the map.  The curves are linea
 between their points; a controller holds the last value after the axis ends (the table
 ends where the commands are the baseline calibration's again).
 Comment lines start with ``*``.  :func:`read_dcm` parses this subset back.
+
+**JSON sidecar** (``calibration.json``, :func:`calibration_sidecar`): the CSV's columns
+for scripts and calibration tools, as the shift files' sidecars are for data: each
+column's unit, DCM curve and the lead already applied (``lead_s``), the axis
+(interpolation, points, thinning), the command mapping and the baseline kept.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -141,6 +147,14 @@ def _rows(label, values, per_line=6):
     return out
 
 
+def raises(table) -> bool:
+    """True where the table's commands raise the engine torque above the driver's map
+    somewhere (then the DCM has the :data:`RAISE_CURVE`)."""
+    if "engine_torque_raise" not in table:
+        return False
+    return bool(np.any(np.asarray(table["engine_torque_raise"], float) > 1.0 + 1e-9))
+
+
 def write_dcm(table, path, comments=()) -> Path:
     """Write the DCM-style text file (format in the module docstring); ``comments``: more
     header lines (``*`` comments)."""
@@ -149,8 +163,7 @@ def write_dcm(table, path, comments=()) -> Path:
              *(f"* {c}" for c in comments), "KONSERVIERUNG_FORMAT 2.0", ""]
     x = np.asarray(table["time_since_shift_command_s"], float)
     curves = dict(CURVES)
-    g = np.asarray(table.get("engine_torque_raise", np.ones(x.shape)), float)
-    if np.any(g > 1.0 + 1e-9):  # a raise over the map (a fill-in): its factor curve
+    if raises(table):  # a raise over the map (a fill-in): its factor curve
         curves[RAISE_CURVE] = ("engine_torque_raise", "-",
                                "engine torque raise over the driver's map (1: the map, "
                                "capped at full load), 1-2 upshift")
@@ -244,17 +257,31 @@ def reduce_axis(table, max_points: int):
         c: float(v) for c, v in zip(cols, np.max(err, axis=0), strict=True)}
 
 
+class CalibrationFiles(NamedTuple):
+    """What :func:`export_calibration` writes: it unpacks as ``(csv, dcm)``; ``sidecar``
+    is the JSON that describes the CSV's columns (:func:`calibration_sidecar`)."""
+
+    csv: Path
+    dcm: Path
+
+    @property
+    def sidecar(self) -> Path:
+        return self.csv.with_suffix(".json")
+
+
 def export_calibration(result, folder, mapping=None,
-                       max_points: int | None = None) -> tuple[Path, Path]:
-    """Write ``calibration.csv`` and ``calibration.dcm`` into ``folder``; ``max_points``
-    (``[control] calibration_points``): at most that many axis points
+                       max_points: int | None = None) -> CalibrationFiles:
+    """Write ``calibration.csv``, ``calibration.dcm`` and ``calibration.json`` (the CSV's
+    columns: units, leads, interpolation; :func:`calibration_sidecar`) into ``folder``;
+    ``max_points`` (``[control] calibration_points``): at most that many axis points
     (:func:`reduce_axis`; None: every point of the commands)."""
+    from shiftlab.atomic import json_text, replace_atomic
+
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     tab = calibration_table(result, mapping)
-    notes = []
+    notes, n_full, dev = [], len(tab), None
     if max_points is not None and len(tab) > max_points:
-        n_full = len(tab)
         tab, dev = reduce_axis(tab, max_points)
         notes = [f"axis: {len(tab)} of the commands' {n_full} points; linear interpolation "
                  "strays from the full curves by at most " + ", ".join(
@@ -263,9 +290,83 @@ def export_calibration(result, folder, mapping=None,
     tab.to_csv(pc, index=False, float_format="%.6g")
     from .plant_eval import baseline_description
 
-    return pc, write_dcm(tab, folder / "calibration.dcm", comments=[
+    files = CalibrationFiles(pc, write_dcm(tab, folder / "calibration.dcm", comments=[
         f"on-coming fill and off-going pressure kept from {baseline_description(result)}",
-        *notes, *mapping_description(result, mapping)])
+        *notes, *mapping_description(result, mapping)]))
+    side = calibration_sidecar(result, tab, mapping, n_full=n_full, deviation=dev)
+    replace_atomic(files.sidecar, lambda f: f.write(json_text(side) + "\n"), mode="w")
+    return files
+
+
+#: each CSV column's unit, DCM curve (None: CSV only) and meaning
+COLUMNS = {
+    "time_since_shift_command_s": ("s", None, "the axis: time since the shift command"),
+    **{col: (("N*m" if unit == "Nm" else unit), name, text)
+       for name, (col, unit, text) in CURVES.items()},
+    "engine_torque_request_Nm": ("N*m", None, "the engine-torque request the plant "
+                                 "evaluation sends; empty (null): the driver's map applies"),
+    "engine_torque_raise": ("-", RAISE_CURVE, "the request as a factor over the driver's "
+                            "map (1: the map)"),
+}
+
+
+def column_leads(result, mapping=None) -> dict[str, float]:
+    """How early [s] each column is already sent: its value at τ is what to command at
+    τ, made from the profile at τ + lead (0: no lead)."""
+    from .plant_eval import CommandMapping
+
+    m = mapping or CommandMapping.for_result(result)
+    ff = getattr(result, "feedforward", None)
+    if ff:  # the phase feedforward's own commands: only its request leads
+        from .plant_tune import FeedforwardParams
+
+        lead = FeedforwardParams.from_dict(ff).applied().request_lead_s
+        return {"engine_torque_Nm": lead, "engine_torque_reduction": 0.0,
+                "oncoming_pressure_cmd_bar": 0.0, "offgoing_pressure_cmd_bar": 0.0,
+                "engine_torque_request_Nm": lead, "engine_torque_raise": lead}
+    return {"engine_torque_Nm": 0.0, "engine_torque_reduction": m.reduction_lead_s,
+            "oncoming_pressure_cmd_bar": m.oncoming_lead_s, "offgoing_pressure_cmd_bar": 0.0,
+            "engine_torque_request_Nm": m.request_lead_s,
+            "engine_torque_raise": m.request_lead_s}
+
+
+def calibration_sidecar(result, table, mapping=None, n_full: int | None = None,
+                        deviation: dict | None = None) -> dict:
+    """The JSON beside calibration.csv (``format`` "shiftlab-calibration"): per column its
+    unit, DCM curve, lead already applied [s] and meaning; the axis (linear
+    interpolation, the last value held after it; ``reduced_from``/``max_deviation``
+    where ``[control] calibration_points`` thinned it); the command mapping and the
+    baseline the curves keep; the DCM comments (:func:`mapping_description`)."""
+    from dataclasses import asdict
+
+    from .plant_eval import CommandMapping, baseline_description, window_end
+
+    m = mapping or CommandMapping.for_result(result)
+    ff = getattr(result, "feedforward", None)
+    leads = column_leads(result, m)
+    x = np.asarray(table["time_since_shift_command_s"], float)
+    cols = {}
+    for c in table.columns:
+        unit, curve, text = COLUMNS[c]
+        if curve == RAISE_CURVE and not raises(table):
+            curve = None  # written to the DCM only where the commands raise the torque
+        cols[c] = {"unit": unit, "dcm_curve": curve, "lead_s": leads.get(c, 0.0),
+                   "description": text}
+    return {
+        "format": "shiftlab-calibration", "version": 1,
+        "table": "calibration.csv", "dcm": "calibration.dcm",
+        "axis": {"column": "time_since_shift_command_s", "unit": "s", "points": int(x.size),
+                 "first_s": float(x[0]), "last_s": float(x[-1]), "interpolation": "linear",
+                 "after_last_point": "hold the last value (the baseline calibration's)",
+                 "reduced_from": None if deviation is None else int(n_full),
+                 "max_deviation": deviation},
+        "columns": cols,
+        "source": {"kind": "plant-tuned feedforward" if ff else "model optimum",
+                   "optimized_window_end_s": None if ff else float(window_end(result)),
+                   "baseline": baseline_description(result)},
+        "mapping": asdict(m),
+        "notes": mapping_description(result, m),
+    }
 
 
 def mapping_description(result, mapping=None) -> list[str]:
