@@ -177,7 +177,15 @@ def _fit_json(text):
 def _control_json(text):
     def build(tmp, good):
         p = tmp / "control.json"
-        p.write_text(text)
+        p.write_bytes(text) if isinstance(text, bytes) else p.write_text(text)
+        return p
+    return build
+
+
+def _fit_bytes(data: bytes):
+    def build(tmp, good):
+        p = tmp / "result.json"
+        p.write_bytes(data)
         return p
     return build
 
@@ -333,6 +341,10 @@ CASES = [
          ("control.json", "not valid json")),
     Case("control result missing key", "evaluate", _control_json('{"time": [0, 0.1]}'),
          ("control", "missing key")),
+    Case("fit result not UTF-8 (a UTF-16 export)", "optimize",
+         _fit_bytes('{"model": "combined"}'.encode("utf-16")), ("result.json", "utf-8")),
+    Case("control result not UTF-8 (a UTF-16 export)", "evaluate",
+         _control_json('{"time": [0, 0.1]}'.encode("utf-16")), ("control.json", "utf-8")),
     Case("optimize on a shift with a NaN run", "optimize-shift",
          csv_case("", _set("oncoming_pressure_bar", slice(10, 12), np.nan), ()).build,
          ("bad.csv", "oncoming_pressure_bar", "rows 10-12")),

@@ -139,7 +139,7 @@ def test_units_of_channels_recognized_by_name_are_applied_or_refused():
 
 
 def test_a_control_result_is_not_taken_for_a_fit_nor_the_reverse(tmp_path):
-    from shiftlab.cli.control_cmd import read_fit_json
+    from shiftlab.control.fits import read_fit_json
     from shiftlab.control.optimize import ControlResult
 
     ctrl = tmp_path / "control.json"

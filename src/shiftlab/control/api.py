@@ -10,6 +10,7 @@ from shiftlab.config import load_section
 from shiftlab.errors import ConfigError, DataError, SimulationError
 
 from .export import export_calibration
+from .fits import fit_json_path, read_fit_json
 from .optimize import ControlResult, optimize_control
 from .problem import ControlOptions, ShiftControlProblem
 
@@ -25,7 +26,6 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
     ``out/checkpoint.{npz,json}`` is written atomically after every iteration (unless
     ``checkpoint=False``); ``resume`` (a folder holding one) continues that run - the
     fits, shift file and [control] options (except ``max_iter``) must be the same."""
-    from shiftlab.cli.control_cmd import fit_json_path, read_fit_json
     from shiftlab.config import DataOptions
     from shiftlab.data import load_shift_file
     from shiftlab.data.load import loader_fingerprint

@@ -340,6 +340,9 @@ class ControlResult:
             d = json.loads(path.read_text())
         except json.JSONDecodeError as e:
             raise DataError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+        except UnicodeDecodeError:
+            raise DataError(f"{path}: not UTF-8 text, so not a control.json; pass the "
+                            "control.json that `shiftlab optimize` wrote") from None
         if not isinstance(d, dict):
             raise DataError(f"{path}: expected a JSON object")
         if "model" in d and "fit" in d and "profiles" not in d:

@@ -172,6 +172,11 @@ class FitResult:
             raise DataError(f"{path}: no fit result there; check the path") from None
         except json.JSONDecodeError as e:
             raise DataError(f"{path}: not valid JSON ({e})") from None
+        except UnicodeDecodeError:
+            raise DataError(f"{path}: not UTF-8 text, so not a result.json; pass the "
+                            "result.json that `shiftlab identify` wrote") from None
+        except IsADirectoryError:
+            raise DataError(f"{path}: is a folder; pass a fit's result.json") from None
         npz = path.with_suffix(".npz")
         arrays = {}
         if npz.exists():
