@@ -3,8 +3,9 @@
     python examples/mdf_to_calibration.py [OUT_DIR]
 
 The log here is synthetic (three truth-plant 1-2 upshifts written to MDF4 under vendor
-channel names, with turbine speed in rad/s and pressures in kPa) so the example runs
-anywhere; replace ``make_log`` with your own file.
+channel names, with turbine speed in rad/s and pressures in kPa, logged as an
+event-triggered logger does: a record around each shift, pauses between them) so the
+example runs anywhere; replace ``make_log`` with your own file.
 """
 
 from __future__ import annotations
@@ -18,7 +19,9 @@ import shiftlab
 from shiftlab.control.export import export_calibration
 from shiftlab.control.optimize import optimize_control
 from shiftlab.control.problem import ControlOptions, ShiftControlProblem
-from shiftlab.data import ChannelMap, read_mdf, segment_upshifts, write_mdf
+from shiftlab.data import ChannelMap, write_mdf
+from shiftlab.data.load import load_log_stretches
+from shiftlab.data.segment import segment_stretches
 from shiftlab.identify import IdentificationProblem, fit
 from shiftlab.models import Combined
 
@@ -35,8 +38,10 @@ VENDOR = {  # vendor channel -> (canonical channel, unit in the file, factor fro
 
 
 def make_log(path: Path, n_shifts: int = 3, spacing_s: float = 4.0) -> Path:
-    """Write a synthetic drive log: n plant shifts, `spacing_s` apart, as one MDF4 file."""
-    shifts = shiftlab.plant.ensemble(n_shifts, seed=3, rate=1000)
+    """Write a synthetic drive log: n plant shifts, `spacing_s` apart (nothing logged
+    between their records), as one MDF4 file."""
+    # each record 0.5 s before to 1.2 s after its command: room for the windows cut below
+    shifts = shiftlab.plant.ensemble(n_shifts, seed=3, rate=1000, t_before=0.5, t_after=1.2)
     t_all, cols = [], {k: [] for k in VENDOR}
     for i, e in enumerate(shifts):
         t_all.append(e.time + 1.0 + i * spacing_s)
@@ -51,10 +56,11 @@ def main(out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     log_path = make_log(out / "drive_log.mf4")
     cmap = ChannelMap({k: (c, u or None) for k, (c, u, _f) in VENDOR.items()})
-    log = read_mdf(log_path, channel_map=cmap, rate=100.0)
-    shifts = segment_upshifts(log, before=0.3, after=0.9)
-    print(f"{log_path.name}: {log.time.size} samples, {len(shifts)} 1-2 upshifts found at "
-          + ", ".join(f"{s.metadata['command_time_s']:.2f} s" for s in shifts))
+    # the log as its stretches between logging gaps (what `shiftlab import --segment` reads)
+    stretches = load_log_stretches(log_path, channel_map=cmap, rate=100.0)
+    shifts = segment_stretches(stretches, before=0.3, after=0.9)
+    print(f"{log_path.name}: {len(stretches)} logged stretches, {len(shifts)} 1-2 upshifts "
+          "found at " + ", ".join(f"{s.metadata['command_time_s']:.2f} s" for s in shifts))
 
     # identify the 38-parameter model on the first shift, validate on the others
     problem = IdentificationProblem(Combined(), shifts[:1])

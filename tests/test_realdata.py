@@ -148,6 +148,88 @@ def test_mdf_gap_is_refused_not_interpolated(tmp_path):
     assert set(np.unique(back["gear"])) == {1.0, 2.0}
 
 
+def _with_pauses(log, pauses):
+    """``log`` with nothing logged in each (t0, t1) of ``pauses`` (a logger's pauses)."""
+    keep = np.ones(log.time.size, bool)
+    for a, b in pauses:
+        keep &= ~((log.time > a) & (log.time < b))
+    return type(log)(
+        log.time[keep], {k: v[keep] for k, v in log.channels.items()}, {}, log.name)
+
+
+def test_a_log_with_logging_gaps_is_segmented_stretch_by_stretch(tmp_path):
+    """An event-triggered log (records around the shifts, nothing between): read as its
+    stretches between the gaps (MDF4 and CSV alike), segmented and numbered through the
+    log, the split said, a too-short stretch dropped by name; read whole, the gap is
+    still refused (no samples invented across it)."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from shiftlab.cli import app
+    from shiftlab.data.load import load_log_stretches
+    from shiftlab.data.segment import segment_stretches, stretch_notes
+
+    log = drive_log(shift_times=(5.0, 15.0, 25.0), gear=True, noise=1.0)
+    gappy = _with_pauses(log, [(7.0, 13.0), (17.0, 17.05), (17.08, 23.0)])
+    sigs = {c: (gappy.time, gappy[c], "") for c in gappy.channels}
+    mdf = write_mdf(sigs, tmp_path / "events.mf4")
+    with pytest.raises(DataError, match="gap of .* `shiftlab import --segment`"):
+        read_mdf(mdf)
+    csv = write_experiment(gappy, tmp_path / "events.csv")
+    for path in (mdf, csv):
+        parts = load_log_stretches(path, rate=100.0)
+        spans = [p.metadata["stretch_s"] for p in parts]
+        assert len(parts) == 3 and spans[0][0] == pytest.approx(0.0), spans
+        assert spans[1] == pytest.approx([13.0, 17.0], abs=0.011)
+        assert parts[0].metadata["dropped_stretches_s"] == [pytest.approx([17.05, 17.08],
+                                                                          abs=0.011)]
+        segs = segment_stretches(parts, before=0.5, after=1.5)
+        stem = "events" if path.suffix == ".mf4" else "drive"  # (the CSV's sidecar name)
+        assert [s.name for s in segs] == [f"{stem}_12_{k:03d}" for k in range(3)]
+        assert [s.metadata["command_time_s"] for s in segs] == pytest.approx(
+            [5.0, 15.0, 25.0], abs=1e-9)
+        for s, (a, b) in zip(segs, spans, strict=True):  # each inside its own stretch
+            assert a <= s.time[0] and s.time[-1] <= b
+        note, dropped = stretch_notes(path, parts)
+        assert "logging gaps split it into 3 stretches" in note and "dropped 1" in dropped
+    r = CliRunner().invoke(app, ["import", str(mdf), "--out", str(tmp_path / "imp"),
+                                 "--segment", "--json"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    assert out["shifts"] == 3 and any("3 stretches" in w for w in out["warnings"])
+    side = json.loads((tmp_path / "imp" / "events_12_001.csv.json").read_text())
+    assert side["metadata"]["stretch_s"] == pytest.approx([13.0, 17.0], abs=0.011)
+    r = CliRunner().invoke(app, ["import", str(mdf), "--out", str(tmp_path / "whole")])
+    assert r.exit_code == 1 and "import --segment" in r.stderr  # whole: refused
+
+
+def test_a_drive_log_is_not_taken_as_one_shift(tmp_path):
+    """`import` without --segment says that a file holds several upshifts (it wrote one
+    file of three); `optimize --shift` refuses it as `identify --train` does (its command
+    would have been the last shift's)."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from shiftlab.cli import app
+
+    f = write_experiment(drive_log(shift_times=(5.0, 15.0, 25.0), gear=True, noise=1.0),
+                         tmp_path / "drive.csv")
+    r = CliRunner().invoke(app, ["import", str(f), "--out", str(tmp_path / "imp"), "--json"])
+    assert r.exit_code == 0, r.output
+    assert any("holds 3 1-2 upshifts" in w and "--segment" in w
+               for w in json.loads(r.stdout)["warnings"])
+    from shiftlab.models import Combined
+
+    m, fit = Combined(), tmp_path / "result.json"
+    fit.write_text(json.dumps({"model": "combined",
+                               "theta": m.theta_to_dict(m.nominal_theta())}))
+    r = CliRunner().invoke(app, ["optimize", "--fit", str(fit), "--shift", str(f),
+                                 "--out", str(tmp_path / "ctrl")])
+    assert r.exit_code == 1 and "holds 3 1-2 upshifts" in r.stderr, r.output
+
+
 def test_write_mdf_refuses_overwrite(tmp_path):
     p = write_mdf(synthetic_shift(), tmp_path / "a.mf4")
     with pytest.raises(DataError, match="already exists"):

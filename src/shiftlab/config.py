@@ -132,9 +132,11 @@ class DataOptions:
     (rpm, rad/s, 1/min, N*m, %, bar, kPa, ...); reference_torque_Nm: for torques logged
     in % of a reference; rate_hz: resampling rate [Hz] (unset: import resamples to 100
     Hz, identify and optimize keep a table's own rate and read MDF logs at 100 Hz);
-    check_plausibility: false reads files whose values look implausible (wrong units,
-    gaps) instead of refusing them.  These keys reach every command that reads shift
-    files; segment (cut 1-2 upshifts out of long logs) and before_s / after_s (the window
+    check_plausibility: false reads files whose values look implausible (wrong units, a
+    gap in a table's time axis) instead of refusing them (an MDF4 channel's gap is
+    refused either way, since resampling would invent its samples).  These keys reach
+    every command that reads shift files; segment (cut 1-2 upshifts out of long logs,
+    each stretch between logging gaps on its own) and before_s / after_s (the window
     around each shift command [s]) are import's, since identify and optimize take one
     shift per file."""
 
@@ -314,7 +316,8 @@ def example_config() -> str:
 
     lines = ["# shiftlab run configuration (every key shown at its default; the [data]",
              "# channel_map and units lines are commented-out examples for your names).",
-             "# Use with: shiftlab identify/optimize/demo ... --config this.toml", ""]
+             "# Use with: shiftlab import/identify/optimize/evaluate/demo ... --config "
+             "this.toml", ""]
     for name, cls in _section_classes().items():
         doc = " ".join((cls.__doc__ or "").split())
         lines += ["# " + ln for ln in textwrap.wrap(doc, 88)]

@@ -39,9 +39,15 @@ def import_logs(
     import dataclasses
 
     from shiftlab.config import load_config
-    from shiftlab.data import load_shift_files, segment_upshifts, write_experiment
-    from shiftlab.data.load import DEFAULT_RATE_HZ
-    from shiftlab.data.segment import overlap_warnings
+    from shiftlab.data import load_shift_files, write_experiment
+    from shiftlab.data.io import expand_paths
+    from shiftlab.data.load import DEFAULT_RATE_HZ, SUFFIXES, load_log_stretches
+    from shiftlab.data.segment import (
+        count_upshifts,
+        overlap_warnings,
+        segment_stretches,
+        stretch_notes,
+    )
     from shiftlab.errors import ConfigError, DataError
 
     if format not in ("csv", "parquet"):
@@ -60,26 +66,32 @@ def import_logs(
             if key in over:
                 msg = msg.replace(f"`{key}`", f"{flag} (`{key}`)")
         raise ConfigError(msg) from None
-    logs = load_shift_files([str(f) for f in files], **opts.loader_args(),
-                            locate=not opts.segment)
-    shifts = []
-    for log in logs:
-        if opts.segment:
-            found = segment_upshifts(log, before=opts.before_s, after=opts.after_s)
+    shifts, notes = [], []
+    if opts.segment:  # each log as its stretches between logging gaps, then its shifts
+        for path in expand_paths([str(f) for f in files], SUFFIXES):
+            parts = load_log_stretches(path, **opts.loader_args())
+            found = segment_stretches(parts, before=opts.before_s, after=opts.after_s)
             if not found:
-                raise DataError(f"{log.metadata.get('source', log.name)}: no 1-2 upshift "
-                                "found (no gear 1->2 change, no ratio change from 2.39 to "
-                                "1.45); check the channel map or pass --no-segment")
+                raise DataError(f"{path}: no 1-2 upshift found (no gear 1->2 change, no "
+                                "ratio change from 2.39 to 1.45); check the channel map or "
+                                "pass --no-segment")
+            notes += stretch_notes(path, parts)
             shifts += found
-        else:  # the command placed here is the file's from now on (import warned)
-            log.metadata.pop("command_time_located", None)
+    else:
+        for log in load_shift_files([str(f) for f in files], **opts.loader_args()):
+            log.metadata.pop("command_time_located", None)  # the file's from now on
+            n = count_upshifts(log)
+            if n > 1:  # one file per shift is what identify and optimize take
+                notes.append(f"{log.metadata.get('source', log.name)}: holds {n} 1-2 "
+                             "upshifts, written as one file; pass --segment (or [data] "
+                             "segment = true) to cut one file per shift")
             shifts.append(log)
     names = output_names(shifts, format)  # before the folder is made or written to
     out = prepare_out(out, force)
     refuse_existing([out / n for n in names], force)
     written = [str(write_experiment(s, out / n, overwrite=force))
                for s, n in zip(shifts, names, strict=True)]
-    warnings = overlap_warnings(shifts) if opts.segment else []
+    warnings = notes + (overlap_warnings(shifts) if opts.segment else [])
 
     def human():
         for w in warnings:

@@ -29,6 +29,7 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
     from shiftlab.config import DataOptions
     from shiftlab.data import load_shift_file
     from shiftlab.data.load import loader_fingerprint
+    from shiftlab.data.segment import refuse_drive_log
 
     from .problem import RobustControlProblem
 
@@ -43,6 +44,7 @@ def optimize_files(fit_path, shift_path, out, config=None, resume=None,
                         f"{Path(shift_path) / 'shift_000.csv'}")
     load = load_section(config, "data", DataOptions).loader_args()
     exp = load_shift_file(shift_path, **load)
+    refuse_drive_log(exp, shift_path)  # its command would be the last shift's
     # the calibration the exported commands keep: checked before the optimization runs
     # (a plant-tuned feedforward keeps the plant's own, see plant_eval.baseline_commands)
     baseline = ({}, "") if opts.plant_robust else logged_baseline(exp, shift_path)

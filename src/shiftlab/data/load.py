@@ -4,7 +4,8 @@
 files via :func:`~shiftlab.data.io.read_experiment`; other column names through a
 :class:`~shiftlab.data.channel_map.ChannelMap`, with units from the map, the column
 header such as ``EngSpeed [rad/s]``, or the sidecar) and ``.mf4``/``.mdf`` logs via
-:func:`~shiftlab.data.mdf.read_mdf`.
+:func:`~shiftlab.data.mdf.read_mdf`.  :func:`load_log_stretches` reads a drive log to be
+segmented as its stretches between logging gaps.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from shiftlab.data.io import (
     read_sidecar,
     read_table,
 )
-from shiftlab.data.mdf import MDF_SUFFIXES, read_mdf
+from shiftlab.data.mdf import MDF_SUFFIXES, MIN_STRETCH_SAMPLES, read_mdf, read_mdf_stretches
 from shiftlab.data.resample import resample
 from shiftlab.data.segment import locate_command
 from shiftlab.errors import ConfigError, DataError
@@ -143,6 +144,44 @@ def load_shift_file(path, channel_map=None, rate: float | None = None,
     return locate_command(exp) if locate else exp
 
 
+def load_log_stretches(path, channel_map=None, rate: float | None = None,
+                       check_plausibility: bool = True) -> list[Experiment]:
+    """A drive log to be segmented (``shiftlab import --segment``), as its stretches
+    between logging gaps: one Experiment for a log without gaps.  A gap is a time step
+    above ``validate.GAP_FACTOR`` × the median step (MDF4: of any channel but the gear,
+    :func:`~shiftlab.data.mdf.read_mdf_stretches`); a stretch shorter than
+    ``MIN_STRETCH_SAMPLES`` samples is dropped.  Each stretch is checked for plausibility
+    on its own and carries ``metadata["stretch"]`` and ``metadata["stretch_s"]``; no
+    shift command is placed (segmentation finds them)."""
+    path = Path(path)
+    cmap = _as_map(channel_map)
+    if path.suffix.lower() in MDF_SUFFIXES:
+        return read_mdf_stretches(path, cmap, DEFAULT_RATE_HZ if rate is None else rate,
+                                  check_plausibility)
+    whole = load_shift_file(path, cmap, None, check_plausibility=False, locate=False)
+    t = whole.time
+    cuts = [0, *(int(i) + 1 for i in _validate.gap_indices(t)), t.size]
+    parts = [(a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+    keep = [(a, b) for a, b in parts if b - a >= MIN_STRETCH_SAMPLES]
+    if not keep:
+        raise DataError(f"{path}: no stretch between its time gaps holds "
+                        f"{MIN_STRETCH_SAMPLES} samples; log without gaps")
+    dropped = [[float(t[a]), float(t[b - 1])] for a, b in parts if (a, b) not in keep]
+    out = []
+    for i, (a, b) in enumerate(keep):
+        exp = whole.slice(float(t[a]), float(t[b - 1]))
+        exp.metadata.update({"stretch": i, "stretch_s": [float(t[a]), float(t[b - 1])]})
+        if len(keep) > 1 or dropped:
+            exp.metadata["stretches"] = len(keep)
+        if dropped:
+            exp.metadata["dropped_stretches_s"] = dropped
+        if check_plausibility:
+            where = f" (its stretch {t[a]:.6g}..{t[b - 1]:.6g} s)" if len(parts) > 1 else ""
+            _validate.check_plausibility(exp, f"{path}{where}", path.suffix.lower() == ".csv")
+        out.append(exp if rate is None else resample(exp, rate))
+    return out
+
+
 def load_shift_files(paths, channel_map=None, rate: float | None = None,
                      check_plausibility: bool = True, locate: bool = True) -> list[Experiment]:
     """Load shift files given as a path, a folder, a glob pattern or a list of them."""
@@ -162,4 +201,5 @@ def loader_fingerprint(channel_map=None, rate: float | None = None) -> dict:
     return out
 
 
-__all__ = ["load_shift_file", "load_shift_files", "loader_fingerprint", "read_mapped_table"]
+__all__ = ["load_log_stretches", "load_shift_file", "load_shift_files", "loader_fingerprint",
+           "read_mapped_table"]

@@ -82,8 +82,46 @@ def read_mdf(path, channel_map: ChannelMap | dict | None = None, rate: float = 1
 
     Channels not in the map (nor a built-in alias) are ignored and listed in
     ``metadata["unmapped_channels"]``; ``metadata["channel_sources"]`` records which file
-    channel and unit each canonical channel came from.
+    channel and unit each canonical channel came from.  A logging gap in a channel is
+    refused (resampling would invent the samples); :func:`read_mdf_stretches` reads
+    such a log as the stretches between its gaps.
     """
+    return _read_mdf(path, channel_map, rate, check_plausibility, split=False)[0]
+
+
+def read_mdf_stretches(path, channel_map: ChannelMap | dict | None = None,
+                       rate: float = 100.0, check_plausibility: bool = True,
+                       ) -> list[Experiment]:
+    """An MDF4 log as its stretches between logging gaps, each as :func:`read_mdf` reads a
+    log without gaps (a logger that records around events, or pauses): a gap is a step
+    above ``validate.GAP_FACTOR`` × a channel's median step in any channel but the gear
+    (logged on change).  Each stretch has ``metadata["stretch"]`` (its index) and
+    ``metadata["stretch_s"]`` (its [first, last] time [s]); a stretch shorter than
+    :data:`MIN_STRETCH_SAMPLES` samples at ``rate`` is dropped (listed in the others'
+    ``metadata["dropped_stretches_s"]``)."""
+    return _read_mdf(path, channel_map, rate, check_plausibility, split=True)
+
+
+#: a stretch between logging gaps with fewer samples than this at the rate is dropped
+MIN_STRETCH_SAMPLES = 10
+
+
+def _stretch_bounds(timed: dict, rate: float) -> tuple[list, list]:
+    """([a, b] of every stretch between the channels' gaps, [a, b] of the dropped ones)."""
+    gaps = sorted(g for canon, (t, _) in timed.items() if canon not in STEP_CHANNELS
+                  for g in _validate.gap_spans(t))
+    lo = max(float(t[0]) for t, _ in timed.values())
+    hi = min(float(t[-1]) for t, _ in timed.values())
+    keep, dropped, a = [], [], lo
+    for g0, g1 in gaps + [(hi, hi)]:
+        b = min(g0, hi)
+        if b > a:
+            (keep if (b - a) * rate >= MIN_STRETCH_SAMPLES else dropped).append([a, b])
+        a = max(a, g1)
+    return keep, dropped
+
+
+def _read_mdf(path, channel_map, rate, check_plausibility, split) -> list[Experiment]:
     path = Path(path)
     src = str(path)
     cmap = channel_map if isinstance(channel_map, ChannelMap) else ChannelMap(
@@ -105,12 +143,13 @@ def read_mdf(path, channel_map: ChannelMap | dict | None = None, rate: float = 1
         _validate.check_finite(f"{sname}` time `t", t, src)
         _validate.check_time(t, f"{src}: channel `{sname}`")
         gap = None if canon in STEP_CHANNELS else _validate.find_gap(t)  # gear: on change
-        if gap is not None:  # resampling would draw a line through it: invented samples
+        if gap is not None and not split:  # resampling would invent the missing samples
             r, step, med = gap
             raise DataError(
                 f"{src}: channel `{sname}` has a gap of {step:.6g} s at t = {t[r - 1]:.6g} s "
                 f"(its step is {med:.6g} s elsewhere); resampling would invent the missing "
-                "samples: cut the log at the gap, or log them")
+                "samples: `shiftlab import --segment` (Python: read_mdf_stretches) reads the "
+                "stretches between gaps, or log the missing samples")
         timed[canon] = (t, x)
     meta = {
         "source": src,
@@ -122,7 +161,32 @@ def read_mdf(path, channel_map: ChannelMap | dict | None = None, rate: float = 1
     if m.overridden:  # the config's unit replaced the one the file declares
         meta["unit_overrides"] = {k: {"file": f, "config": c}
                                   for k, (f, c) in m.overridden.items()}
-    exp = resample(timed, rate, name=path.stem, metadata=meta)
+    if not split:
+        return [_checked(resample(timed, rate, name=path.stem, metadata=meta), src, m,
+                         check_plausibility)]
+    keep, dropped = _stretch_bounds(timed, rate)
+    if not keep:
+        raise DataError(f"{src}: no stretch between its logging gaps holds "
+                        f"{MIN_STRETCH_SAMPLES} samples at {rate:g} Hz; log without gaps")
+    out = []
+    for i, (a, b) in enumerate(keep):
+        part = {c: (t, x) if c in STEP_CHANNELS else (t[(t >= a) & (t <= b)],
+                                                       x[(t >= a) & (t <= b)])
+                for c, (t, x) in timed.items()}
+        info = {"stretch": i, "stretch_s": [a, b]}
+        if len(keep) > 1 or dropped:
+            info["stretches"] = len(keep)
+        if dropped:
+            info["dropped_stretches_s"] = dropped
+        exp = resample(part, rate, name=path.stem, metadata={**meta, **info},
+                       t_start=a, t_end=b)
+        out.append(_checked(exp, f"{src} (its stretch {a:.6g}..{b:.6g} s)", m,
+                            check_plausibility))
+    return out
+
+
+def _checked(exp: Experiment, src: str, m, check_plausibility: bool) -> Experiment:
+    """``exp``, checked for plausibility unless off (the config's unit overrides named)."""
     if check_plausibility:
         try:
             _validate.check_plausibility(exp, src)
@@ -177,4 +241,5 @@ def write_mdf(exp_or_signals, path, overwrite: bool = False) -> Path:
     return path
 
 
-__all__ = ["MDF_SUFFIXES", "read_mdf", "read_mdf_channels", "write_mdf"]
+__all__ = ["MDF_SUFFIXES", "read_mdf", "read_mdf_channels", "read_mdf_stretches",
+           "write_mdf"]

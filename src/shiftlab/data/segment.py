@@ -245,11 +245,28 @@ def segment_upshifts(log: Experiment, before: float = 0.5, after: float = 1.5,
     another detected upshift's command lists those (metadata ``overlaps``: their
     segment names; :func:`overlap_warnings` words them).
     """
+    return segment_stretches([log], before, after, from_gear, to_gear, **detect_kw)
+
+
+def segment_stretches(stretches, before: float = 0.5, after: float = 1.5,
+                      from_gear: int = 1, to_gear: int = 2, **detect_kw) -> list[Experiment]:
+    """:func:`segment_upshifts` over the stretches of one log between its logging gaps
+    (:func:`~shiftlab.data.load.load_log_stretches`), numbered through the log: a
+    window is cut by a gap as by the log's ends."""
     if before < 0 or after <= 0:
         raise DataError(f"`before` must be >= 0 and `after` > 0 seconds (got {before}, {after})")
-    times, how = detect_upshifts(log, from_gear, to_gear, **detect_kw)
+    segs, first = [], 0
+    for log in stretches:
+        times, how = detect_upshifts(log, from_gear, to_gear, **detect_kw)
+        segs += _cut(log, times, how, before, after, f"{from_gear}{to_gear}", first)
+        first += len(times)
+    return segs
+
+
+def _cut(log, times, how, before, after, tag, first) -> list[Experiment]:
+    """The segments of ``log`` around the commands ``times``, numbered from ``first``."""
     segs = []
-    for k, tc in enumerate(times):
+    for k, tc in enumerate(times, start=first):
         t0, t1 = tc - before, tc + after
         m = (log.time >= t0) & (log.time <= t1)
         if m.sum() < 2 or not (log.time[0] <= tc <= log.time[-1]):
@@ -257,7 +274,7 @@ def segment_upshifts(log: Experiment, before: float = 0.5, after: float = 1.5,
         seg = log.slice(t0, t1)
         for stale in ("shift_command_time_s", "commands", "phases"):  # the log's, not
             seg.metadata.pop(stale, None)  # this segment's (command_time_s is)
-        seg.name = f"{log.name}_{from_gear}{to_gear}_{k:03d}"
+        seg.name = f"{log.name}_{tag}_{k:03d}"
         seg.metadata.update({
             "event_index": k,
             "command_time_s": float(tc),
@@ -265,15 +282,53 @@ def segment_upshifts(log: Experiment, before: float = 0.5, after: float = 1.5,
             "source_log": log.name,
             "window_s": [float(t0), float(t1)],
             "window_truncated": bool(t0 < log.time[0] or t1 > log.time[-1]),
-            "shift": f"{from_gear}-{to_gear}",
+            "shift": f"{tag[0]}-{tag[1:]}",
         })
         # another shift in the window: its command, or its shift after a command just
         # before the window (identify then finds two upshifts in the file)
-        seg.metadata["overlaps"] = [f"{log.name}_{from_gear}{to_gear}_{j:03d}"
-                                    for j, tj in enumerate(times)
+        seg.metadata["overlaps"] = [f"{log.name}_{tag}_{j:03d}"
+                                    for j, tj in enumerate(times, start=first)
                                     if j != k and t0 - SHIFT_SPAN_S <= tj <= t1]
         segs.append(seg)
     return segs
+
+
+def count_upshifts(exp: Experiment) -> int:
+    """How many 1-2 upshifts ``exp`` holds, by gear or speed ratio (0 where it has no
+    signals to tell by)."""
+    try:
+        return int(detect_upshifts(exp, use_pressure=False)[0].size)
+    except DataError:
+        return 0
+
+
+def refuse_drive_log(exp: Experiment, path) -> None:
+    """A file holding several 1-2 upshifts is a drive log, not a shift: fitting it, or
+    optimizing on it, as one would be silently wrong (its pre-command window, its
+    first-sample start, its command at the last shift)."""
+    n = count_upshifts(exp)
+    if n > 1:
+        raise DataError(f"{path}: holds {n} 1-2 upshifts over {exp.time[-1] - exp.time[0]:.3g} "
+                        "s, a drive log; shiftlab takes one shift per file: cut it with "
+                        f"`shiftlab import {path} --config FILE.toml --out DIR` ([data] "
+                        "segment = true)")
+
+
+def stretch_notes(path, stretches) -> list[str]:
+    """What reading ``path`` as ``stretches`` between logging gaps left out, in words
+    (nothing for a log without gaps)."""
+    meta = stretches[0].metadata if stretches else {}
+    if "stretches" not in meta:
+        return []
+    spans = ", ".join(f"{a:.3f}..{b:.3f} s" for a, b in
+                      (s.metadata["stretch_s"] for s in stretches))
+    out = [f"{path}: logging gaps split it into {len(stretches)} stretches ({spans}); "
+           "a shift across a gap is not cut"]
+    dropped = meta.get("dropped_stretches_s")
+    if dropped:
+        out.append(f"{path}: dropped {len(dropped)} stretch(es) too short to hold a shift ("
+                   + ", ".join(f"{a:.3f}..{b:.3f} s" for a, b in dropped) + ")")
+    return out
 
 
 def overlap_warnings(segments) -> list[str]:
@@ -291,11 +346,14 @@ def overlap_warnings(segments) -> list[str]:
                        "below the gap, or leave one of the two files out of identify")
         if s.metadata.get("window_truncated"):
             w = s.metadata.get("window_s") or [np.nan, np.nan]
+            by = ("start or end, or a logging gap" if "stretches" in s.metadata
+                  else "start or end")
             out.append(f"{s.name}: its window {w[0]:.3f}..{w[1]:.3f} s is cut by the log's "
-                       f"start or end (it spans {s.time[0]:.3f}..{s.time[-1]:.3f} s): it may "
+                       f"{by} (it spans {s.time[0]:.3f}..{s.time[-1]:.3f} s): it may "
                        "miss the pre-command window or the end of the shift")
     return out
 
 
-__all__ = ["GEAR_RATIOS", "RATIO_DELAY_S", "detect_upshifts", "overlap_warnings",
-           "segment_upshifts"]
+__all__ = ["GEAR_RATIOS", "RATIO_DELAY_S", "count_upshifts", "detect_upshifts",
+           "overlap_warnings", "refuse_drive_log", "segment_stretches", "segment_upshifts",
+           "stretch_notes"]

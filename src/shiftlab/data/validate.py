@@ -193,18 +193,28 @@ def sampling_problem(t: np.ndarray, csv: bool = False) -> str | None:
     return None
 
 
-def find_gap(t) -> tuple[int, float, float] | None:
-    """The first step of ``t`` above :data:`GAP_FACTOR` × its median step: (index of the
-    sample after it, the step [s], the median step [s]), or None."""
+def gap_indices(t) -> np.ndarray:
+    """The i with t[i+1] − t[i] above :data:`GAP_FACTOR` × the median step of ``t``."""
     d = np.diff(np.asarray(t, float))
     if d.size < 2:
+        return np.zeros(0, dtype=int)
+    return np.flatnonzero(d > GAP_FACTOR * float(np.median(d)))
+
+
+def gap_spans(t) -> list[tuple[float, float]]:
+    """Every gap of ``t`` as (last time before it, first time after it) [s]."""
+    t = np.asarray(t, float)
+    return [(float(t[i]), float(t[i + 1])) for i in gap_indices(t)]
+
+
+def find_gap(t) -> tuple[int, float, float] | None:
+    """The first gap of ``t`` (:func:`gap_indices`): (index of the sample after it, the
+    step [s], the median step [s]), or None."""
+    i = gap_indices(t)
+    if i.size == 0:
         return None
-    med = float(np.median(d))
-    big = d > GAP_FACTOR * med
-    if not big.any():
-        return None
-    r = int(np.argmax(big)) + 1
-    return r, float(d[r - 1]), med
+    d = np.diff(np.asarray(t, float))
+    return int(i[0]) + 1, float(d[i[0]]), float(np.median(d))
 
 
 def check_excitation(values: np.ndarray, names, source: str) -> None:

@@ -128,6 +128,7 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
     """
     from shiftlab.data import load_shift_file
     from shiftlab.data.load import _as_map, loader_fingerprint
+    from shiftlab.data.segment import refuse_drive_log
 
     channel_map = _as_map(channel_map)  # a ChannelMap, a plain dict, or None
     train, validate = _expand_patterns(train), _expand_patterns(validate)
@@ -142,7 +143,7 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
     va = [load_shift_file(p, channel_map, rate, check_plausibility) for p in validate]
     for e, p in zip(tr + va, train + validate, strict=True):
         e.name = p.name
-        _refuse_drive_logs(e, p)
+        refuse_drive_log(e, p)
     for files in (train, validate):
         seen = {}
         for p in files:
@@ -182,23 +183,6 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
 
         save_figures(res, tr, va, out)  # Fig. 2 / Fig. 3 and convergence, for the report
     return res
-
-
-def _refuse_drive_logs(exp, path) -> None:
-    """A file holding several 1-2 upshifts is a drive log, not a shift: fitting it as one
-    would be silently wrong (its pre-command window, its first-sample start)."""
-    from shiftlab.data.segment import detect_upshifts
-    from shiftlab.errors import DataError
-
-    try:
-        n = detect_upshifts(exp, use_pressure=False)[0].size
-    except DataError:  # no speeds to tell by: the model's own checks speak later
-        return
-    if n > 1:
-        raise DataError(f"{path}: holds {n} 1-2 upshifts over {exp.time[-1] - exp.time[0]:.3g} "
-                        "s, a drive log; identification takes one shift per file: cut it with "
-                        f"`shiftlab import {path} --config FILE.toml --out DIR` ([data] "
-                        "segment = true)")
 
 
 def summary_rows(res: FitResult):
