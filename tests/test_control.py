@@ -290,6 +290,23 @@ def test_commands_keep_the_baseline_fill_to_its_end(result):
         assert not np.any((v > 0) & (v < 1e-6)), col
 
 
+def test_exported_engine_torque_is_the_optimum_before_the_fill_ends(result):
+    """Every model sample of the window is an axis point, those before the fill's end
+    too (the grid had only the fill's 4 points there: the exported torque strayed up to
+    5 N*m from control.json's between them)."""
+    from shiftlab.control.plant_eval import window_end
+
+    t = np.asarray(result.time, float)
+    T = float(result.scales.get("torque_Nm", 500.0))
+    tab = calibration_table(result)
+    x = tab["time_since_shift_command_s"].to_numpy()
+    inside = t[(t >= 0) & (t <= window_end(result))]
+    assert np.all(np.min(np.abs(x[:, None] - inside[None]), axis=0) < 1e-9)
+    want = np.interp(inside, t, np.asarray(result.profiles["engine_torque"])) * T
+    got = np.interp(inside, x, tab["engine_torque_Nm"].to_numpy())
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9)
+
+
 def test_engine_torque_raise_maps_to_a_capped_request(result):
     """A fill-in (engine torque above the map) needs a request; a cut only a reduction."""
     from shiftlab.control import plant_tune as pt

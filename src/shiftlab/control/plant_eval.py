@@ -140,10 +140,12 @@ def to_commands(result, mapping: CommandMapping | None = None, baseline=None,
     pos = t >= 0
     t_end = window_end(result)
     # on-coming pressure: the baseline's fill up to its end (a sample there, so the fill's
-    # last value is not interpolated towards the model's first one), then the model's
+    # last value is not interpolated towards the model's first one), then the model's;
+    # every model sample of the window is a grid point (the engine torque is optimized
+    # from τ = 0: with the fill's few points only, the exported torque strayed 5 N*m)
     fill_end = float(result.knots.get("oncoming_clutch", [0.15])[0]) if result.knots else 0.15
     tau = _grid(np.concatenate([base.time[base.time <= fill_end], [fill_end],
-                                t[pos & (t > fill_end) & (t <= t_end)],
+                                t[pos & (t <= t_end)],
                                 [t_end, t_end + HANDBACK_S], base.time[base.time > t_end],
                                 [base.time[-1]]]))
     w = handback(tau, t_end)
