@@ -99,3 +99,32 @@ def test_fit_end_to_end_from_perturbed_and_invalid_starts():
     assert all(np.isfinite(v) for d in r.fit["train"].values() for v in d.values())
     with pytest.raises(SimulationError, match="outside the model's valid region"):
         identify_experiments(exps, options=opts, theta0=th0 * -50.0)
+
+
+def test_a_failed_gain_calibration_is_an_invalid_point_not_nan():
+    """nuisance_fit="pre_window": where a shift's pre-command window diverges at θ its
+    calibrated gain is NaN; the cost there is +inf for every objective (it was NaN for
+    the line-search optimizers' one, and a fit started next to it reported a NaN start
+    cost), and a fit from such a start ends on a valid point with no NaN recorded."""
+    import warnings
+
+    from shiftlab import plant
+    from shiftlab.identify import IdentificationProblem, fit
+    from shiftlab.identify.fit import Variables
+    from shiftlab.models import Combined
+
+    m = Combined()
+    prob = IdentificationProblem(m, plant.ensemble(3, seed=0), nuisance_fit="pre_window")
+    th = m.nominal_theta().copy()
+    th[20] = -5.0  # θ21: the torque path diverges before the command
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        q0 = prob.initial_states(th)
+        v = Variables(prob, th, q0, prob.cost())
+        z = v.pack(th, q0)
+        assert np.isnan(v.unpack(z)[1][:, prob.gain_idx]).any()  # the calibration failed
+        assert v.fun(z) == np.inf and v.residual_fun(z) == np.inf
+        J, g = v.fun_grad(z)
+        assert J == np.inf and g.shape == z.shape
+        r = fit(prob, theta0=th, optimizer=NonlinearCG(max_iter=3), covariance=False)
+    assert not np.isnan(r.cost_start) and np.isfinite(r.cost), (r.status, r.cost_start)

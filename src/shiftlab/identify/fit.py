@@ -169,6 +169,8 @@ class Variables:
 
     def fun_grad(self, z):
         th, q0 = self.unpack(z)
+        if self._bad_gains(q0):  # as fun: invalid, no simulation
+            return np.inf, np.full(self.size, np.nan)
         J, gt, gq = self.cost.value_and_grad(th, q0)
         if self.follows:  # q0 entries set from θ: the chain rule through them
             gt = np.asarray(gt) + np.einsum(
@@ -190,8 +192,9 @@ class Variables:
         Jacobian only once accepted, was measured as a wash (accepted points then cost
         both: 0.99 against 0.92 s of evaluations over the Fig. 2 fit without gains).  It
         runs on the client, also when the problem has a cluster backend."""
-        if self._gpos.size and self._bad_gains(self.unpack(z)[1]):  # (unpack: cached,
-            return np.inf  # the residuals need its derivatives next)
+        if ((self._gpos.size or self.problem.gains_follow)  # (unpack: cached, the
+                and self._bad_gains(self.unpack(z)[1])):  # residuals need its derivatives)
+            return np.inf
         r, _ = self.residuals(z)
         with np.errstate(over="ignore", invalid="ignore"):  # a diverged trial point
             f = 0.5 * float(r @ r)
@@ -240,8 +243,18 @@ class Variables:
                                *self._prior_rows(th, q0)[0]])
 
     def _bad_gains(self, q0) -> bool:
-        """An estimated gain ≤ 0: the point is invalid (the gain prior is log g)."""
-        return bool(self._gpos.size) and bool(np.any(np.asarray(q0)[self.gmask] <= 0))
+        """A gain the fit sets - estimated, or calibrated at θ (nuisance_fit="pre_window")
+        - that is not a positive number: the point is invalid (the gain prior is log g; a
+        calibration that failed on a diverging pre-command window gives NaN, whose cost
+        was NaN instead of inf)."""
+        p, q0 = self.problem, np.asarray(q0)
+        if p.gains_follow:
+            g = q0[:, p.gain_idx]
+        elif self._gpos.size:
+            g = q0[self.gmask]
+        else:
+            return False
+        return bool(np.any(~(g > 0)))
 
     def _data_rows(self, states):
         """The data residual rows √w_k Lqᵀ(ŷ_k − y_k) (Q = Lq Lqᵀ) of simulated states."""
