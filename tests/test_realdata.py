@@ -230,6 +230,51 @@ def test_a_drive_log_is_not_taken_as_one_shift(tmp_path):
     assert r.exit_code == 1 and "holds 3 1-2 upshifts" in r.stderr, r.output
 
 
+def test_resampled_span_is_set_by_the_measured_channels(tmp_path):
+    """A gear logged on change holds its last value to the log's end (its last sample,
+    the 1->2 change, had ended the whole record there, so no shift was found after it);
+    a channel that stops early is named in a warning (it silently cut shifts off a
+    drive log); a table with a gap is not resampled across it, plausibility on or off."""
+    log = drive_log(shift_times=(5.0, 15.0), gear=True, noise=1.0)
+    sigs = {c: (log.time, log[c], "") for c in log.channels}
+    change = np.r_[0, np.flatnonzero(np.diff(log["gear"])) + 1]
+    sigs["gear"] = (log.time[change], log["gear"][change], "")  # no sample at the end
+    back = read_mdf(write_mdf(sigs, tmp_path / "onchange.mf4"))
+    assert back.time[-1] == pytest.approx(log.time[-1], abs=0.011)
+    assert len(segment_upshifts(back)) == 2
+    short = dict(sigs)
+    short["vehicle_speed_kmh"] = (log.time[log.time < 8.0], np.full((log.time < 8.0).sum(),
+                                                                    30.0), "km/h")
+    with pytest.warns(UserWarning, match="channel `vehicle_speed_kmh` ends at t = 7.99"):
+        cut = read_mdf(write_mdf(short, tmp_path / "short.mf4"))
+    assert cut.time[-1] < 8.0
+    gappy = _with_pauses(log, [(7.0, 13.0)])
+    f = write_experiment(gappy, tmp_path / "gap.csv")
+    with pytest.raises(DataError, match="gap of 6.* resampling would invent"):
+        load_shift_files(f, rate=100.0, check_plausibility=False)
+
+
+def test_logger_jitter_is_resampled_not_refused(tmp_path):
+    """Time stamps with a CAN logger's jitter: ±2 ms at 100 Hz reads as it is; ±4 ms
+    (steps 2-18 ms) is refused at the file's own rate, with the `[data] rate_hz` fix,
+    and read when resampled (the fix the message gave was refused the same way)."""
+    rng = np.random.default_rng(3)
+    exp = synthetic_shift()
+
+    def jittered(ms):
+        t = exp.time + 1e-3 * rng.integers(-ms, ms + 1, exp.time.size)
+        t[1:] = np.maximum(t[1:], t[:-1] + 1e-3)  # still increasing
+        return write_experiment(type(exp)(t, dict(exp.channels), {}, "j"),
+                                tmp_path / f"j{ms}.csv", overwrite=True)
+
+    assert load_shift_files(jittered(2))[0].time.size == exp.time.size
+    f = jittered(4)
+    with pytest.raises(DataError, match=r"jitter by more than half a step.*\[data\] rate_hz"):
+        load_shift_files(f)
+    back = load_shift_files(f, rate=100.0)[0]
+    assert np.allclose(np.diff(back.time), 0.01)
+
+
 def test_write_mdf_refuses_overwrite(tmp_path):
     p = write_mdf(synthetic_shift(), tmp_path / "a.mf4")
     with pytest.raises(DataError, match="already exists"):

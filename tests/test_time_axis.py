@@ -183,3 +183,30 @@ def test_the_cluster_backend_aligns_starts_as_the_problem_does(shifts):
     late = _cut(shifts[1], shifts[1].time >= -0.1, "late")
     with pytest.raises(DataError, match=r"starts -0\.3 s from its shift command, late -0\.1"):
         LocalBackend().build(prob.model, [shifts[0], late])
+
+
+def test_shifts_logged_on_an_absolute_clock_share_one_grid(tmp_path):
+    """Logs on Unix time (~1.7e9 s) resolve their steps to ~2e-7 s only: read back from
+    files, their grids differ by that much and were refused as "sample times differ"
+    (the fix it suggested, resampling, gave the same grids)."""
+    import warnings
+
+    from shiftlab import plant
+    from shiftlab.data import load_shift_files, write_experiment
+    from shiftlab.identify import IdentificationProblem
+    from shiftlab.models import TorqueConverter
+
+    files = []
+    for i, e in enumerate(plant.ensemble(2, seed=0)):
+        k0 = 170_000_000_000 + 9713 * i - 30  # a 100 Hz logger's sample count
+        t = (k0 + np.arange(e.time.size)) / 100.0  # its clock, as it writes it
+        e.metadata = {"command_time_s": float(t[30])}
+        e.time = t
+        files.append(write_experiment(e, tmp_path / f"s{i}.csv"))
+    exps = load_shift_files(files)
+    d = [np.diff(x.time_from_command) for x in exps]
+    assert np.max(np.abs(d[0] - d[1])) > 1e-8  # the clock's resolution shows
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        prob = IdentificationProblem(TorqueConverter(), exps)
+    assert prob.t.size == exps[0].time.size

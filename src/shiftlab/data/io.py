@@ -234,14 +234,16 @@ def read_table(path) -> tuple[pd.DataFrame, bool]:
     return df, False
 
 
-def read_experiment(path, check_plausibility: bool = True) -> Experiment:
+def read_experiment(path, check_plausibility: bool = True,
+                    resampled: bool = False) -> Experiment:
     """Read one canonical shift file (CSV or Parquet, with its optional sidecar), as it is.
 
     The low-level reader: no channel map, no resampling, and a file without
     ``command_time_s`` keeps its clock (:func:`shiftlab.data.load_shift_file` places the
     command at the fill start then, with a warning).  Validates the table (see module
     docstring) and, unless ``check_plausibility=False``, the physical plausibility of the
-    channels (:func:`shiftlab.data.validate.plausibility`).
+    channels (:func:`shiftlab.data.validate.plausibility`; ``resampled``: the caller
+    resamples it next, so jittered or mixed time steps pass).
     """
     path = Path(path)
     df, csv = read_table(path)
@@ -267,7 +269,7 @@ def read_experiment(path, check_plausibility: bool = True) -> Experiment:
     _check_command_in_file(exp, path)
     if check_plausibility:
         try:
-            _validate.check_plausibility(exp, src, csv)
+            _validate.check_plausibility(exp, src, csv, resampled)
         except DataError as e:  # a canonical file's units live in its sidecar, not [data]
             raise DataError(str(e).replace(_validate.UNIT_HINT, (
                 f"this file is in shiftlab's canonical format, so `[data]` units do not "

@@ -41,8 +41,9 @@ def _as_map(channel_map) -> ChannelMap | None:
 
 
 def read_mapped_table(path, channel_map: ChannelMap | None = None,
-                      check_plausibility: bool = True) -> Experiment:
-    """Read a CSV/Parquet table with user channel names through a ChannelMap."""
+                      check_plausibility: bool = True, resampled: bool = False) -> Experiment:
+    """Read a CSV/Parquet table with user channel names through a ChannelMap
+    (``resampled``: it is resampled next, so jittered or mixed time steps pass)."""
     path = Path(path)
     src = str(path)
     cmap = channel_map or ChannelMap()
@@ -70,7 +71,7 @@ def read_mapped_table(path, channel_map: ChannelMap | None = None,
     chans = {k: v for k, v in m.channels.items() if k != "time_s"}
     exp = Experiment(m.channels["time_s"], chans, meta, str(side.get("name", path.stem)))
     if check_plausibility:
-        _validate.check_plausibility(exp, src, csv)
+        _validate.check_plausibility(exp, src, csv, resampled)
     return exp
 
 
@@ -136,9 +137,9 @@ def load_shift_file(path, channel_map=None, rate: float | None = None,
         )
     if _is_canonical(path):  # shiftlab's own columns (and sidecar): no map applies
         _refuse_map_of_canonical(path, cmap)
-        exp = read_experiment(path, check_plausibility)
+        exp = read_experiment(path, check_plausibility, resampled=rate is not None)
     else:
-        exp = read_mapped_table(path, cmap, check_plausibility)
+        exp = read_mapped_table(path, cmap, check_plausibility, resampled=rate is not None)
     if rate is not None:
         exp = resample(exp, rate)
     return locate_command(exp) if locate else exp
@@ -177,7 +178,8 @@ def load_log_stretches(path, channel_map=None, rate: float | None = None,
             exp.metadata["dropped_stretches_s"] = dropped
         if check_plausibility:
             where = f" (its stretch {t[a]:.6g}..{t[b - 1]:.6g} s)" if len(parts) > 1 else ""
-            _validate.check_plausibility(exp, f"{path}{where}", path.suffix.lower() == ".csv")
+            _validate.check_plausibility(exp, f"{path}{where}", path.suffix.lower() == ".csv",
+                                         resampled=rate is not None)
         out.append(exp if rate is None else resample(exp, rate))
     return out
 

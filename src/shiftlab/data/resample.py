@@ -126,8 +126,8 @@ def resample(exp_or_channels, rate: float = 100.0, *, t_start: float | None = No
             f"{type(exp_or_channels).__name__}"
         )
     chans = {k: _check(k, *tv) for k, tv in chans.items()}
-    lo = max(float(t[0]) for t, _ in chans.values())
-    hi = min(float(t[-1]) for t, _ in chans.values())
+    _refuse_gaps(chans, step_channels)
+    lo, hi = _common_span(chans, step_channels)
     if t_start is not None:
         lo = max(lo, float(t_start))
     if t_end is not None:
@@ -141,6 +141,55 @@ def resample(exp_or_channels, rate: float = 100.0, *, t_start: float | None = No
     meta.update(metadata or {})
     meta["resample_rate_Hz"] = rate
     return Experiment(grid, out, meta, nm)
+
+
+def _refuse_gaps(chans: dict, step_channels) -> None:
+    """A channel (not a step channel: logged on change) with a time step over
+    ``validate.GAP_FACTOR`` × its median step: interpolating across it would invent the
+    missing samples."""
+    from shiftlab.data.validate import find_gap
+
+    for k, (t, _) in chans.items():
+        gap = None if k in step_channels or k == "_" else find_gap(t)
+        if gap is not None:
+            r, step, med = gap
+            raise DataError(
+                f"channel `{k}` has a gap of {step:.6g} s at t = {t[r - 1]:.6g} s (its step "
+                f"is {med:.6g} s elsewhere); resampling would invent the missing samples: "
+                "`shiftlab import --segment` reads the stretches between gaps, or log them")
+
+
+#: a channel that covers this much [s] less of the log than the others is named
+SHORT_CHANNEL_S = 0.5
+
+
+def _common_span(chans: dict, step_channels) -> tuple[float, float]:
+    """[first, last] time covered by every channel [s].  A step channel (logged on
+    change: the gear) holds its last value to the end, so it does not end the span; a
+    channel that ends the span (or starts it) more than :data:`SHORT_CHANNEL_S` inside
+    the others' is named in a warning (the record is cut to it)."""
+    import warnings
+
+    ends = {k: float(t[-1]) for k, (t, _) in chans.items() if k not in step_channels}
+    starts = {k: float(t[0]) for k, (t, _) in chans.items()}
+    lo = max(starts.values())
+    hi = min(ends.values()) if ends else max(float(t[-1]) for t, _ in chans.values())
+    if len(ends) > 1:
+        k = min(ends, key=ends.get)
+        rest = min(v for c, v in ends.items() if c != k)
+        if rest - hi > SHORT_CHANNEL_S:
+            warnings.warn(f"channel `{k}` ends at t = {hi:.6g} s, the others at {rest:.6g} s "
+                          "or later: the resampled record ends with it; leave it out of the "
+                          "channel map (if optional) or log it throughout", stacklevel=3)
+    if len(starts) > 1:
+        k = max(starts, key=starts.get)
+        rest = max(v for c, v in starts.items() if c != k)
+        if lo - rest > SHORT_CHANNEL_S:
+            warnings.warn(f"channel `{k}` starts at t = {lo:.6g} s, the others at {rest:.6g} "
+                          "s or earlier: the resampled record starts with it; leave it out "
+                          "of the channel map (if optional) or log it throughout",
+                          stacklevel=3)
+    return lo, hi
 
 
 __all__ = ["COMMAND_CHANNELS", "STEP_CHANNELS", "lowpass", "resample", "resample_channel",

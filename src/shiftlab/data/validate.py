@@ -156,8 +156,9 @@ UNIT_HINT = ("declare its unit (`[data] units = { <file channel> = \"unit\" }` i
 
 #: a time step this many times the median step is a gap (a few lost samples are not)
 GAP_FACTOR = 3.0
-#: steps deviating from the median by more than this fraction count as another rate ...
-RATE_DEVIATION = 0.3
+#: steps deviating from the median by more than this fraction count as another rate
+#: (a CAN logger's ±2 ms jitter at 100 Hz moves steps by up to 40 %: not another rate) ...
+RATE_DEVIATION = 0.5
 #: ... and more than this share of such steps means mixed sampling rates (not jitter)
 MIXED_SHARE = 0.05
 
@@ -178,9 +179,10 @@ def sampling_problem(t: np.ndarray, csv: bool = False) -> str | None:
         r = int(np.argmax(off)) + 1
         lo, hi = float(d.min()), float(d.max())
         return (
-            f"`time_s` mixes sampling rates (steps from {lo:.6g} s to {hi:.6g} s, "
-            f"first off-rate step at {where(r, csv)}); resample the file to one rate "
-            "(shiftlab.data.resample) before loading"
+            f"`time_s` mixes sampling rates, or its time stamps jitter by more than half a "
+            f"step (steps from {lo:.6g} s to {hi:.6g} s, first off-rate step at "
+            f"{where(r, csv)}); resample the file to one rate (`[data] rate_hz`; Python: "
+            "shiftlab.data.resample) or log at one rate"
         )
     gap = find_gap(t)
     if gap is not None:
@@ -374,7 +376,8 @@ def _pressure_problems(exp: Experiment, flagged: set, engine_Nm: float) -> list[
     return probs
 
 
-def plausibility(exp: Experiment, csv: bool = False) -> list[str]:
+def plausibility(exp: Experiment, csv: bool = False,
+                 resampled: bool = False) -> list[str]:
     """Physical sanity checks of canonical channels; a list of problems (empty if fine).
 
     Flags: speeds declared rpm that look like rad/s or rev/s (engine peak below 600 rpm;
@@ -472,7 +475,8 @@ def plausibility(exp: Experiment, csv: bool = False) -> list[str]:
     eng_ok = "engine_torque_Nm" in exp and "engine_torque_Nm" not in flagged
     probs += _pressure_problems(
         exp, flagged, float(np.max(np.abs(exp["engine_torque_Nm"]))) if eng_ok else 0.0)
-    samp = sampling_problem(exp.time, csv)
+    # a file that is resampled next may jitter or mix rates (a gap, resample refuses)
+    samp = None if resampled else sampling_problem(exp.time, csv)
     if samp:
         probs.append(samp)
     if exp.time.size > 1 and exp.dt > 0.5:
@@ -490,9 +494,11 @@ def plausibility(exp: Experiment, csv: bool = False) -> list[str]:
     return probs
 
 
-def check_plausibility(exp: Experiment, source: str, csv: bool = False) -> None:
-    """Raise DataError listing every :func:`plausibility` problem of ``exp``."""
-    probs = plausibility(exp, csv)
+def check_plausibility(exp: Experiment, source: str, csv: bool = False,
+                       resampled: bool = False) -> None:
+    """Raise DataError listing every :func:`plausibility` problem of ``exp``
+    (``resampled``: it is resampled next, so its time steps may vary)."""
+    probs = plausibility(exp, csv, resampled)
     if probs:
         extra = "" if len(probs) == 1 else f" (and {len(probs) - 1} more: " + "; ".join(
             probs[1:]) + ")"

@@ -383,8 +383,11 @@ class IdentificationProblem:
         if K < 8:
             raise DataError(f"{short.name}: only {K} samples; a shift needs at least 8")
         t = taus[0][self.first[0]: self.first[0] + K]
+        # a log on an absolute clock (Unix time, ~1.7e9 s) resolves steps to ~2e-7 s only
+        atol = max(1e-9, 16 * np.finfo(float).eps * max(float(np.max(np.abs(e.time)))
+                                                        for e in exps))
         for e, te, n in zip(exps[1:], taus[1:], self.first[1:], strict=True):
-            if not np.allclose(np.diff(t), np.diff(te[n: n + K]), rtol=1e-6, atol=1e-9):
+            if not np.allclose(np.diff(t), np.diff(te[n: n + K]), rtol=1e-6, atol=atol):
                 raise DataError(
                     f"{e.name}: its sample times differ from {exps[0].name}'s; all shifts "
                     "must share one grid - resample them to one rate (`[data] rate_hz = 100` in "
