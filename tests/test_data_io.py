@@ -711,3 +711,41 @@ def test_canonical_files_accept_the_same_unit_spelled_otherwise_and_null_sidecar
     side.update(name=None, units=None)
     (tmp_path / "s.csv.json").write_text(json.dumps(side))
     assert load_shift_file(p).name == "s"
+
+
+@pytest.mark.parametrize("rate", [20, 100, 1000])
+def test_no_logging_glitch_in_plant_shifts(rate):
+    """The glitch check (a run of up to 3 samples leaving both neighbours and coming
+    back) never fires on the truth plant's shifts at 20-1000 Hz: its floors are 3x or
+    more what the plant's sharpest features (the torque-phase V, the shaft mode) give."""
+    from shiftlab.data.validate import GLITCH_FLOOR, glitch_floor, glitch_rows
+    from shiftlab.plant import ensemble
+
+    for e in ensemble(8, seed=21, rate=rate):
+        for c in GLITCH_FLOOR:
+            assert glitch_rows(e[c], glitch_floor(c, e.dt) / 3).size == 0, (rate, e.name, c)
+
+
+def test_logging_glitches_are_refused_by_row(tmp_path):
+    """A "not available" frame (8191.875 rpm) or a lost one read as 0 N*m, one or two
+    samples long, wrecked a fit silently (engine-speed fit 90 -> 1 %); now named with
+    the channel, row and time, in a table and in an MDF4 log (on the log's own samples:
+    resampling smears them)."""
+    from shiftlab.data import read_mdf, write_mdf
+
+    exp = synthetic_shift()
+    bad = exp.slice(-np.inf, np.inf)
+    bad.channels["engine_speed_rpm"] = exp["engine_speed_rpm"].copy()
+    bad.channels["engine_speed_rpm"][[40, 65]] = 8191.875
+    f = write_experiment(bad, tmp_path / "na.csv")
+    with pytest.raises(DataError, match=r"`engine_speed_rpm` jumps from .* to 8191\.88 and "
+                                        r"back at row 40 \(line 42\).*\(and 1 more\)"):
+        read_experiment(f)
+    assert read_experiment(f, check_plausibility=False)["engine_speed_rpm"][40] == 8191.875
+    lost = exp.slice(-np.inf, np.inf)
+    lost.channels["propshaft_torque_Nm"] = exp["propshaft_torque_Nm"].copy()
+    lost.channels["propshaft_torque_Nm"][50:52] = 0.0
+    sigs = {c: (lost.time, lost[c], "") for c in lost.channels}
+    with pytest.raises(DataError, match=r"lost\.mf4: channel `propshaft_torque_Nm` jumps "
+                                        r"from .* to 0 and back at sample 50"):
+        read_mdf(write_mdf(sigs, tmp_path / "lost.mf4"))

@@ -150,6 +150,12 @@ def _read_mdf(path, channel_map, rate, check_plausibility, split) -> list[Experi
                 f"(its step is {med:.6g} s elsewhere); resampling would invent the missing "
                 "samples: `shiftlab import --segment` (Python: read_mdf_stretches) reads the "
                 "stretches between gaps, or log the missing samples")
+        g = None if not check_plausibility else _validate.glitch_problem(
+            canon, x, t, name=sname)  # on the file's own samples: resampling smears them
+        if g:
+            raise DataError(f"{src}: channel {g.replace('at row', 'at sample', 1)}; to read "
+                            "it anyway set `[data] check_plausibility = false` in the "
+                            "--config TOML (Python: check_plausibility=False)")
         timed[canon] = (t, x)
     meta = {
         "source": src,

@@ -219,6 +219,62 @@ def find_gap(t) -> tuple[int, float, float] | None:
     return int(i[0]) + 1, float(d[i[0]]), float(np.median(d))
 
 
+#: a run of at most this many samples that leaves both its neighbours and comes back ...
+GLITCH_RUN = 3
+#: ... by more than this (per measured channel, its unit; at 100 Hz and faster, scaled
+#: up with the step below: :func:`glitch_floor`) is a logging glitch (a lost or "not
+#: available" frame: 8191.875 rpm, a torque read as 0), not physics.  On the truth plant
+#: no run departs by more than 58 rpm, 64 N*m or 0.3 bar (40 shifts, 20-1000 Hz), on
+#: strongly varied calibrations (``plant --excite 1``) at 100 Hz by less than half these
+GLITCH_FLOOR = {**{c: 300.0 for c in SPEED_COLUMNS}, "propshaft_torque_Nm": 200.0,
+                "engine_torque_Nm": 200.0, "offgoing_pressure_bar": 5.0,
+                "oncoming_pressure_bar": 5.0}
+
+
+def glitch_floor(channel: str, dt: float) -> float | None:
+    """:data:`GLITCH_FLOOR` of ``channel`` at a sample step ``dt`` [s] (None: not checked):
+    × dt/10 ms below 100 Hz, where the physics moves further between samples."""
+    f = GLITCH_FLOOR.get(channel)
+    return None if f is None else f * max(1.0, float(dt) / 0.01)
+
+
+def glitch_rows(x, floor: float) -> np.ndarray:
+    """First rows of the runs of 1..:data:`GLITCH_RUN` samples of ``x`` that depart from
+    both neighbours by more than ``floor`` (on one side) while the neighbours agree."""
+    x = np.asarray(x, float)
+    n, hits = x.size, np.zeros(x.size, bool)
+    for L in range(1, GLITCH_RUN + 1):
+        if n < L + 2:
+            break
+        a, b = x[: n - L - 1], x[L + 1:]  # the samples before and after each run
+        run = np.stack([x[1 + k: n - L + k] for k in range(L)])
+        up = np.all(run - np.maximum(a, b) > floor, axis=0)
+        down = np.all(np.minimum(a, b) - run > floor, axis=0)
+        agree = np.abs(b - a) < 0.5 * floor
+        hits[1: n - L][(up | down) & agree] = True
+    return np.flatnonzero(hits & ~np.r_[False, hits[:-1]])  # a run's first row only
+
+
+def glitch_problem(channel: str, x, t, name: str | None = None,
+                   csv: bool = False) -> str | None:
+    """The logging glitches of the canonical ``channel`` (file name ``name``) in words, or
+    None (none, or a channel not checked)."""
+    t = np.asarray(t, float)
+    floor = glitch_floor(channel, np.median(np.diff(t)) if t.size > 1 else 0.01)
+    if floor is None:
+        return None
+    rows = glitch_rows(x, floor)
+    name = channel if name is None else name
+    if rows.size == 0:
+        return None
+    r = int(rows[0])
+    more = f" (and {rows.size - 1} more)" if rows.size > 1 else ""
+    return (f"`{name}` jumps from {x[r - 1]:.6g} to {x[r]:.6g} and back at {where(r, csv)} (t "
+            f"= {t[r]:.6g} s){more}, faster than any shift moves it: a logging glitch (a "
+            "lost or 'not available' frame); remove or interpolate those rows, or log "
+            "without them")
+
+
 def check_excitation(values: np.ndarray, names, source: str) -> None:
     """DataError if a channel of ``values`` (K, m) never changes: nothing to identify."""
     v = np.asarray(values, float)
@@ -471,6 +527,11 @@ def plausibility(exp: Experiment, csv: bool = False,
         if c in exp and float(np.max(np.abs(exp[c]))) > 20000.0:
             flagged.add(c)
             probs.append(f"`{c}` exceeds 20000 N*m; check its unit (N*m expected)")
+    for c in GLITCH_FLOOR:
+        if c in exp and c not in flagged:
+            g = glitch_problem(c, exp[c], exp.time, csv=csv)
+            if g:
+                probs.append(g)
     probs += _torque_problems(exp, flagged)
     eng_ok = "engine_torque_Nm" in exp and "engine_torque_Nm" not in flagged
     probs += _pressure_problems(
