@@ -461,3 +461,22 @@ def test_segments_feed_the_metrics(tmp_path):
     for q, tc in zip(qs, (3.0, 8.0, 13.0), strict=True):
         assert q.command_time_s == pytest.approx(tc)
         assert q.shift_time_s == pytest.approx(0.61, abs=0.03)
+
+
+def test_a_stuck_model_input_is_said(tmp_path):
+    """An input logged constant over a shift (a stale engine-torque frame) was fitted
+    without a word: the fit's warnings name the input and the shift."""
+    import warnings
+
+    from shiftlab import plant
+    from shiftlab.identify import IdentificationProblem
+    from shiftlab.models import TorqueConverter
+
+    ex = plant.ensemble(2, seed=0)
+    ex[1].channels["engine_torque_Nm"] = np.full(ex[1].time.size, 180.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        prob = IdentificationProblem(TorqueConverter(), ex)
+    assert prob.notes == ["input `engine_torque` is constant over shift_001 (1 of 2 shifts): "
+                          "a stale frame or a dead sensor? The model cannot tell its effect "
+                          "from θ's constant terms there; check the channel"]

@@ -71,6 +71,23 @@ class Roles:
         return dict(self.__dict__)
 
 
+def constant_inputs(u, names, shifts) -> list[str]:
+    """A note per model input that does not change at all over a shift (a stale CAN
+    frame, a dead sensor, a channel logged as 0): fitted without complaint, θ's terms in
+    it then trade against the constant ones.  ``u`` (E, K, n_in)."""
+    u = np.asarray(u, float)
+    flat = np.ptp(u, axis=1) <= 1e-12 * (np.max(np.abs(u), axis=1) + 1.0)  # (E, n_in)
+    out = []
+    for j, name in enumerate(names):
+        hit = [s for s, f in zip(shifts, flat[:, j], strict=True) if f]
+        if hit:
+            out.append(f"input `{name}` is constant over {', '.join(hit[:4])}"
+                       f"{' ...' if len(hit) > 4 else ''} ({len(hit)} of {len(shifts)} "
+                       "shifts): a stale frame or a dead sensor? The model cannot tell its "
+                       "effect from θ's constant terms there; check the channel")
+    return out
+
+
 class IdentificationProblem:
     """``model`` + ``experiments`` + weights, masks and bounds; build the cost once.
 
@@ -237,6 +254,8 @@ class IdentificationProblem:
                 raise DataError(f"{self.experiments[e].name}: {name} not finite at sample "
                                 f"{k}; clean or drop those samples")
         self.u.flags.writeable = False  # device copies are cached (sensitivities)
+        self.notes += constant_inputs(self.u, model.input_names,
+                                      [e.name for e in self.experiments])
         self.dt = float(np.median(np.diff(self.t)))
         self.y_smooth = smooth(np.swapaxes(self.y, 0, 1), self.savgol_window)
         self.y_smooth = np.swapaxes(self.y_smooth, 0, 1)
