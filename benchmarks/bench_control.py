@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -89,6 +90,7 @@ def main():
     ap.add_argument("--plant-evals", type=int, default=60)
     ap.add_argument("--seed", type=int, default=99, help="held-out variations' seed")
     a = ap.parse_args()
+    Path(a.out).mkdir(parents=True, exist_ok=True)  # the figures go there
     SEED[0] = a.seed
     exps = plant.ensemble(4, seed=11)
     t0 = time.time()
