@@ -1222,3 +1222,47 @@ def test_a_fit_dict_without_every_theta_is_refused_not_filled():
     with pytest.raises(ModelError, match="lacks theta38"):
         theta_and_scales({"model": "combined", "theta": {k: v for k, v in full.items()
                                                          if k != "theta38"}})
+
+
+def test_clutch_rate_limit_penalty_gradient(shift):
+    """|ΔῩc1/Δt| ≤ clutch_rate_limit active on a wavy clutch profile: the penalty is
+    positive and the knot gradient (model cost + penalty) matches central differences
+    on knots where the penalty acts."""
+    opts = ControlOptions(knot_spacing_s=0.05, plant_robust=False, clutch_rate_limit=0.5)
+    p = ShiftControlProblem(Combined().nominal_theta(), shift, opts)
+    x = p.x_from_profiles(*p.initial_profiles())
+    n0 = p.n_knots[0]
+    x[n0:] = np.clip(x[n0:] + 0.3 * np.sin(np.arange(x.size - n0)), 0, None)
+    P, gP = p._clutch_rate_penalty(x)
+    assert P > 0 and np.count_nonzero(gP) >= 4
+    _, g = p.value_and_grad(x)
+    idx = np.flatnonzero(gP)[:4]
+    fd = central_difference(lambda v: p.value(x + np.eye(x.size)[idx].T @ v),
+                            np.zeros(len(idx)), rel_step=1e-4)
+    assert rel_error(g[idx], fd) <= 1e-6
+
+
+def test_engine_torque_bound_penalty_gradient(problem):
+    """A rate profile that drives Ῡf past its map-scaled bounds: cost_breakdown's
+    engine_torque_penalty is positive and the knot gradient through the bound-violation
+    output rows matches central differences."""
+    rate, clutch = problem.initial_profiles()
+    x = problem.x_from_profiles(rate + 2.0 * np.sin(8 * problem.tau), clutch)
+    assert problem.cost_breakdown(x)["engine_torque_penalty"] > 0
+    _, g = problem.value_and_grad(x)
+    idx = [2, problem.n_knots[0] // 2, problem.n_knots[0] - 2]
+    fd = central_difference(lambda v: problem.value(x + np.eye(x.size)[idx].T @ v),
+                            np.zeros(len(idx)), rel_step=1e-4)
+    assert rel_error(g[idx], fd) <= 1e-6
+
+
+def test_two_shift_problem_gradient_knots_vs_fd():
+    """A control problem over two shifts (mean cost over the shifts sharing one profile):
+    its knot gradient matches central differences."""
+    shifts = plant.ensemble(2, seed=3)
+    p = ShiftControlProblem(Combined().nominal_theta(), shifts,
+                            ControlOptions(knot_spacing_s=0.05, plant_robust=False))
+    assert p.cost.n_experiments == 2
+    _, J, err = knot_gradient_error(p)
+    assert np.isfinite(J)
+    assert err <= 1e-6

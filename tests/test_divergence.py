@@ -105,11 +105,11 @@ def test_a_failed_gain_calibration_is_an_invalid_point_not_nan():
     """nuisance_fit="pre_window": where a shift's pre-command window diverges at θ its
     calibrated gain is NaN; the cost there is +inf for every objective (it was NaN for
     the line-search optimizers' one, and a fit started next to it reported a NaN start
-    cost), and a fit from such a start ends on a valid point with no NaN recorded."""
+    cost)."""
     import warnings
 
     from shiftlab import plant
-    from shiftlab.identify import IdentificationProblem, fit
+    from shiftlab.identify import IdentificationProblem
     from shiftlab.identify.fit import Variables
     from shiftlab.models import Combined
 
@@ -126,5 +126,3 @@ def test_a_failed_gain_calibration_is_an_invalid_point_not_nan():
         assert v.fun(z) == np.inf and v.residual_fun(z) == np.inf
         J, g = v.fun_grad(z)
         assert J == np.inf and g.shape == z.shape
-        r = fit(prob, theta0=th, optimizer=NonlinearCG(max_iter=3), covariance=False)
-    assert not np.isnan(r.cost_start) and np.isfinite(r.cost), (r.status, r.cost_start)

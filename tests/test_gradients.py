@@ -23,24 +23,25 @@ MEASURED = {
 }
 
 
-def make_cost(model, E=3, K=151, dt=0.01, seed=0, adjoint=None, noise=0.01):
+def make_cost(model, E=3, K=151, dt=0.01, seed=0, adjoint=None, noise=0.01, substeps=1):
     """A cost on data from the model at a perturbed θ, evaluated near a stable point."""
     rng = np.random.default_rng(seed)
     t = np.arange(K) * dt
     u = shift_inputs(model, t, E, seed)
     q0 = initial_states(model, E, seed)
     th_true = model.nominal_theta()
-    states = shiftlab.simulate(model, th_true, q0, t, u).raise_if_invalid().states
+    states = shiftlab.simulate(model, th_true, q0, t, u, substeps).raise_if_invalid().states
     if model.name == "shift-control":
         s = np.asarray(model.outputs(states)) + noise * rng.standard_normal((E, K, 5))
         cost = TrajectoryCost(model, t, u, s, model.outputs, Q=[1, 1, 0.5, 0.1, 0.5],
-                              adjoint=adjoint)
+                              adjoint=adjoint, substeps=substeps)
     else:
         meas = MEASURED[model.name]
         y = states[..., model.state_index(meas)] + noise * rng.standard_normal(
             (E, K, len(meas)))
         cost = OutputErrorCost(model, t, u, y, meas, Q=np.linspace(1, 2, len(meas)),
-                               R0=10.0, Rbar=0.01, theta_ref=th_true, adjoint=adjoint)
+                               R0=10.0, Rbar=0.01, theta_ref=th_true, adjoint=adjoint,
+                               substeps=substeps)
     th = th_true * (1 + 0.03 * rng.standard_normal(th_true.size))
     q0p = q0 * (1 + 0.01 * rng.standard_normal(q0.shape))
     return cost, th, q0p
@@ -56,26 +57,6 @@ def test_discrete_adjoint_matches_fd_grad_and_jvp(model):
     assert chk.rel_err_grad <= 1e-9
     assert chk.rel_err_jvp <= 1e-9
     assert len(chk.table) == model.n_params
-
-
-@pytest.mark.parametrize("model", MODELS, ids=model_id)
-def test_q0_and_input_gradients(model):
-    cost, th, q0 = make_cost(model, E=2, K=81)
-    J, g_th, g_q0, g_u = cost.value_and_grad_all(th, q0)
-    _, a_th, a_q0, a_u = cost.with_adjoint(AutoDiff()).value_and_grad_all(th, q0)
-    assert rel_error(g_q0, a_q0) <= 1e-9
-    assert rel_error(g_u, a_u) <= 1e-9
-    fd_q0 = central_difference(lambda x: cost.value(th, x.reshape(q0.shape)), q0.ravel())
-    assert rel_error(g_q0.ravel(), fd_q0) <= 1e-6
-    # a few input samples by central differences
-    u = np.asarray(cost.data.u)
-    for e, k, i in [(0, 0, 0), (1, 40, u.shape[2] - 1), (0, 80, 1)]:
-        def f(v, e=e, k=k, i=i):
-            uu = u.copy()
-            uu[e, k, i] = v[0]
-            return cost.value(th, q0, uu)
-        fd = central_difference(f, np.array([u[e, k, i]]))[0]
-        assert g_u[e, k, i] == pytest.approx(fd, rel=1e-6, abs=1e-9 * np.abs(g_u).max())
 
 
 def test_continuous_adjoint_converges_to_discrete():
@@ -150,3 +131,93 @@ def test_large_ensembles_are_evaluated_in_blocks_with_the_same_result():
     np.testing.assert_allclose(gb, g, rtol=1e-12, atol=1e-15 * np.abs(g).max())
     np.testing.assert_allclose(gqb, gq, rtol=1e-12, atol=1e-15 * np.abs(gq).max())
     np.testing.assert_allclose(gub, gu, rtol=1e-12, atol=1e-15 * np.abs(gu).max())
+
+
+@pytest.mark.parametrize("model", [Combined()], ids=model_id)  # (one sweep for all costs)
+def test_substeps_gradients_match_fd_and_jax_grad(model):
+    """With substeps = 3 (RK4 stages inside each data step) the discrete adjoint's
+    DJ/Dθ, DJ/Dq0 and DJ/Du equal central differences and jax.grad: guards the reversed
+    substep loop of the adjoint sweep (identical to a forward loop when substeps = 1)."""
+    cost, th, q0 = make_cost(model, E=2, K=151, substeps=3)
+    J, g_th, g_q0, g_u = cost.value_and_grad_all(th, q0)
+    _, a_th, a_q0, a_u = cost.with_adjoint(AutoDiff()).value_and_grad_all(th, q0)
+    assert rel_error(g_th, a_th) <= 1e-9
+    assert rel_error(g_q0, a_q0) <= 1e-9
+    assert rel_error(g_u, a_u) <= 1e-9
+    d = np.random.default_rng(2).standard_normal(th.size)  # θ by one directional FD
+    fd = central_difference(lambda a: cost.value(th + a[0] * d, q0), np.zeros(1))[0]
+    assert g_th @ d == pytest.approx(fd, rel=1e-6)
+    u = np.asarray(cost.data.u)
+    for e, k, i in [(0, 105, 1), (1, 112, u.shape[2] - 1)]:  # inside the shift
+        def f(v, e=e, k=k, i=i):
+            uu = u.copy()
+            uu[e, k, i] = v[0]
+            return cost.value(th, q0, uu)
+        fd = central_difference(f, np.array([u[e, k, i]]))[0]
+        assert abs(g_u[e, k, i]) > 1e-3 * np.abs(g_u).max()
+        assert g_u[e, k, i] == pytest.approx(fd, rel=1e-6, abs=1e-9 * np.abs(g_u).max())
+
+
+@pytest.mark.parametrize("model", MODELS, ids=model_id)
+def test_q0_and_input_gradients_through_the_shift(model):
+    """DJ/Dq0 and DJ/Du against jax.grad and central differences, on a window (1.5 s)
+    that covers the shift at 1.0 s (an earlier version of this test ended at 0.8 s, before
+    the clutch handover and the load share's kinks): probed at the record's first and
+    last samples (the input gradient's boundary terms) and inside the shift where DJ/Du
+    is clearly nonzero."""
+    cost, th, q0 = make_cost(model, E=2, K=151)
+    J, g_th, g_q0, g_u = cost.value_and_grad_all(th, q0)
+    _, a_th, a_q0, a_u = cost.with_adjoint(AutoDiff()).value_and_grad_all(th, q0)
+    assert rel_error(g_q0, a_q0) <= 1e-9
+    assert rel_error(g_u, a_u) <= 1e-9
+    fd_q0 = central_difference(lambda x: cost.value(th, x.reshape(q0.shape)), q0.ravel())
+    assert rel_error(g_q0.ravel(), fd_q0) <= 1e-6
+    u = np.asarray(cost.data.u)
+    for e, k in [(0, 0), (1, 150), (0, 104), (1, 110), (0, 118)]:
+        i = int(np.argmax(np.abs(g_u[e, k])))  # an input the model uses there
+
+        def f(v, e=e, k=k, i=i):
+            uu = u.copy()
+            uu[e, k, i] = v[0]
+            return cost.value(th, q0, uu)
+        fd = central_difference(f, np.array([u[e, k, i]]))[0]
+        print(f"\n{model_id(model)} g_u[{e}, {k}, {i}] = {g_u[e, k, i]:.3e} "
+              f"(max {np.abs(g_u).max():.3e})")
+        if 0 < k < 150:  # inside the shift
+            assert abs(g_u[e, k, i]) > 1e-3 * np.abs(g_u).max()
+        assert g_u[e, k, i] == pytest.approx(fd, rel=1e-6, abs=1e-9 * np.abs(g_u).max())
+
+
+NON_UNIFORM_T = np.cumsum(np.r_[0.0, np.full(60, 0.01), np.full(30, 0.02), np.full(40, 0.005)])
+
+
+@pytest.mark.parametrize("model", [TorqueConverter(), Combined()], ids=model_id)
+def test_non_uniform_grid_cost_and_gradient(model):
+    """On a grid of 10, 20 and 5 ms steps (through the shift) the cost is its definition
+    with trapezoid weights of the actual steps, and the discrete adjoint's DJ/Dθ and
+    DJ/Dq0 equal central differences and jax.grad."""
+    t = NON_UNIFORM_T
+    u = shift_inputs(model, t, 2, 0)
+    q0 = initial_states(model, 2, 0)
+    th_true = model.nominal_theta()
+    meas = MEASURED[model.name]
+    idx = model.state_index(meas)
+    y = shiftlab.simulate(model, th_true, q0, t, u).states[..., idx] + 0.01
+    cost = OutputErrorCost(model, t, u, y, meas, Q=np.linspace(1, 2, len(meas)), R0=1.0,
+                           Rbar=1e-3, theta_ref=th_true)
+    th = th_true * (1 + 0.02 * np.random.default_rng(1).standard_normal(th_true.size))
+    r = shiftlab.simulate(model, th, q0, t, u).states[..., idx] - y
+    h = np.diff(t)
+    w = np.r_[h, 0.0] / 2 + np.r_[0.0, h] / 2
+    J = 0.5 * np.einsum("k,eki,i,eki->", w, r, np.linspace(1, 2, len(meas)), r)
+    J += 0.5 * 1.0 * np.sum((q0[:, idx] - y[:, 0]) ** 2)
+    J += 0.5 * 1e-3 * np.sum((th - th_true) ** 2)
+    assert cost.value(th, q0) == pytest.approx(J, rel=1e-12)
+    chk = check_gradient(cost, th, q0)
+    assert chk.rel_err_fd <= 1e-6
+    assert chk.rel_err_grad <= 1e-9
+    _, g, gq = cost.value_and_grad(th, q0)
+    _, _, a_q = cost.with_adjoint(AutoDiff()).value_and_grad(th, q0)
+    assert rel_error(gq, a_q) <= 1e-9
+    fd_q0 = central_difference(lambda x: cost.value(th, x.reshape(q0.shape)), q0.ravel())
+    assert rel_error(gq.ravel(), fd_q0) <= 1e-6

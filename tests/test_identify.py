@@ -66,7 +66,9 @@ def perturbed(theta, seed=1, rel=0.2):
 
 
 def test_equation_error_close_to_truth_noise_free(tc_clean):
-    m, th, exps, _ = tc_clean
+    """The equation-error start on noise-free data simulates the shifts and matches the
+    state derivatives it was fitted on."""
+    m, th, exps, q0 = tc_clean
     prob = IdentificationProblem(m, exps, estimate_q0="all")
     th0, info = equation_error(prob)
     assert info["stage_a_rows"] == ["engine_speed", "turbine_speed"]
@@ -75,9 +77,20 @@ def test_equation_error_close_to_truth_noise_free(tc_clean):
     st = prob.predict(th0, prob.initial_states(th0))
     fits = [nrmse_fit(prob.y[e, :, c], st[e, :, c]) for e in range(3) for c in range(2)]
     assert min(fits) > 95.0, fits
-    # and the derivatives it was fitted on are matched to a small fraction
+    # and the derivatives it was fitted on are matched to a small fraction: the model's
+    # right-hand side at θ0 along the true trajectory (measured 0.5 % and 2.5 % RMS)
+    import jax
+
+    st_true = shiftlab.simulate(m, th, q0, prob.t, prob.u).states
+    rhs = jax.vmap(jax.vmap(m.rhs, (0, None, 0)), (0, None, 0))
+    d_true = np.asarray(rhs(st_true, th, prob.u))
+    d_ee = np.asarray(rhs(st_true, th0, prob.u))
+    rms = np.sqrt(np.mean((d_ee - d_true) ** 2, axis=(0, 1)) / np.mean(d_true**2, axis=(0, 1)))
+    assert np.all(rms < 0.1), rms
+    # individual θ: the four best-determined within 10 %, none off by more than 20x
     rel = np.abs(th0 - th) / np.abs(th)
-    assert np.all(np.isfinite(rel))
+    assert np.all(np.isfinite(rel)) and rel.max() < 20.0, rel
+    assert np.sort(rel)[3] < 0.1, rel  # measured 0.007, 0.013, 0.021, 0.031
 
 
 def test_recovery_noise_free_tight(tc_clean):
@@ -93,19 +106,36 @@ def test_recovery_noise_free_tight(tc_clean):
 
 
 def test_recovery_noisy_ci_coverage():
+    """Linearized 95 % CIs of a noisy converter fit over three noise seeds: θ* inside for
+    ≥ 90 % of the finite ones, z-scores (θ̂ − θ*)/σ̂ of unit size (a CI 10x too wide or
+    too narrow fails), the four unidentifiable entries' CIs infinite, and the noise std
+    estimated from the residuals."""
     m = TorqueConverter()
     th = m.nominal_theta()
-    exps, _ = model_experiments(m, th, E=3, noise=2e-4, seed=3)
-    prob = IdentificationProblem(m, exps, estimate_q0="all")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        r = fit(prob, theta0=perturbed(th, 2), optimizer=GaussNewton(max_iter=60))
-    inside = [r.ci[k][0] <= v <= r.ci[k][1] for k, v in zip(m.param_names, th, strict=True)]
-    assert np.mean(inside) >= 0.9, (np.mean(inside), r.ci)
-    # noise std estimated from the residuals (2e-4 normalized = 1 rpm)
-    for c in ("engine_speed", "turbine_speed"):
-        assert 1.5e-4 < r.noise_std[c] < 2.7e-4
-    assert r.correlation.shape == (18, 18)
+    inside, z2 = [], []
+    for seed in (3, 4, 5):
+        exps, _ = model_experiments(m, th, E=3, noise=2e-4, seed=seed)
+        prob = IdentificationProblem(m, exps, estimate_q0="all")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            r = fit(prob, theta0=perturbed(th, 2), optimizer=GaussNewton(max_iter=60))
+        infinite = [k for k in m.param_names if not np.all(np.isfinite(r.ci[k]))]
+        # θ8, θ9, θ17, θ18 are not determined by these shifts (measured: the same 4 at
+        # every seed); counting their (-inf, inf) as "inside" would inflate the coverage
+        assert infinite == ["theta8", "theta9", "theta17", "theta18"], infinite
+        for k, v in zip(m.param_names, th, strict=True):
+            if k in infinite:
+                continue
+            lo, hi = r.ci[k]
+            inside.append(lo <= v <= hi)
+            z2.append(((r.theta[k] - v) / ((hi - lo) / 3.92)) ** 2)
+        # noise std estimated from the residuals (2e-4 normalized = 1 rpm)
+        for c in ("engine_speed", "turbine_speed"):
+            assert 1.5e-4 < r.noise_std[c] < 2.7e-4
+        assert r.correlation.shape == (18, 18)
+    assert len(inside) == 3 * 14
+    assert np.mean(inside) >= 0.9, np.mean(inside)
+    assert 0.5 < np.sqrt(np.mean(z2)) < 1.6, np.sqrt(np.mean(z2))  # measured 0.77
 
 
 @pytest.mark.parametrize("opt", [SteepestDescent(max_iter=15), NonlinearCG(max_iter=15),
@@ -873,3 +903,21 @@ def test_figures_name_the_model_and_what_the_numbers_are(tc_clean):
     assert labels[0] == "measured" and labels[1].startswith("model (NRMSE fit ")
     assert fig.axes[-1].get_xlabel() == "time since shift command [s]"
     plt.close(fig)
+
+
+def test_identification_gradient_with_substeps_matches_central_differences(tc_clean):
+    """IdentificationProblem(..., substeps=2): the gradient of its cost in the packed
+    variables (θ and the estimated q0) equals central differences."""
+    from shiftlab.adjoint import central_difference, rel_error
+    from shiftlab.identify.fit import Variables
+
+    m, th, exps, _ = tc_clean
+    prob = IdentificationProblem(m, exps, estimate_q0="all", substeps=2)
+    assert prob.substeps == 2
+    th1 = perturbed(th, 5, rel=0.02)
+    q0 = prob.initial_states(th1)
+    v = Variables(prob, th1, q0, prob.cost())
+    z = v.pack(th1, q0)
+    _, grad = v.fun_grad(z)
+    fd = central_difference(v.fun, z, rel_step=1e-6)
+    assert rel_error(grad, fd) <= 1e-6, rel_error(grad, fd)

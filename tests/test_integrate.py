@@ -106,3 +106,18 @@ def test_non_uniform_grid_and_bad_arguments():
         shiftlab.simulate(m, m.nominal_theta(), initial_states(m)[0], t, u[:, :2])
     with pytest.raises(DataError, match="`theta` must have 38"):
         shiftlab.simulate(m, np.ones(18), initial_states(m)[0], t, u)
+
+
+@pytest.mark.parametrize("model", [TorqueConverter(), Combined()], ids=model_id)
+def test_non_uniform_grid_end_state_agrees_with_solve_ivp(model):
+    """Steps of 10, 20 and 5 ms in one grid: RK4 takes each step's own length (the end
+    state matches solve_ivp; a grid treated as uniform is off by orders of magnitude)."""
+    t = np.cumsum(np.r_[0.0, np.full(30, 0.01), np.full(20, 0.02), np.full(60, 0.005)])
+    assert t[-1] == pytest.approx(T_END)
+    a, b = _linear_inputs(model)
+    u = a[None] + b[None] * t[:, None]
+    q0 = initial_states(model)[0]
+    got = shiftlab.simulate(model, model.nominal_theta(), q0, t, u).states[-1]
+    err = np.max(np.abs(got - _reference(model, q0)))
+    print(f"{model.name}: non-uniform grid end-state error {err:.2e}")
+    assert err <= 2e-8  # measured 2.4e-9 and 5.3e-10

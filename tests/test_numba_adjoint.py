@@ -205,3 +205,28 @@ def test_jax_cache_folder_others_can_write_is_refused(tmp_path):
     d.chmod(0o700)
     out, err = run()
     assert out == repr(str(d)) and "not private" not in err
+
+
+def test_non_uniform_grid_same_as_the_discrete_adjoint():
+    """On a grid of 10, 20 and 5 ms steps the kernel gives the discrete adjoint's J and
+    gradients, and J is the trapezoid rule over the actual steps (not a uniform grid's)."""
+    pytest.importorskip("numba")
+    m = TorqueConverter()
+    t = np.cumsum(np.r_[0.0, np.full(60, 0.01), np.full(30, 0.02), np.full(20, 0.005)])
+    u = shift_inputs(m, t, 2, 0)
+    q0 = initial_states(m, 2, 0)
+    y = shiftlab.simulate(m, m.nominal_theta(), q0, t, u).states + 0.01
+    cost = OutputErrorCost(m, t, u, y, ["engine_speed", "turbine_speed"], R0=1.0, Rbar=1e-3,
+                           theta_ref=m.nominal_theta())
+    th = m.nominal_theta() * 1.02
+    J0, g0, gq0 = cost.value_and_grad(th, q0)
+    J1, g1, gq1 = cost.with_adjoint(NumbaAdjoint(parallel=False)).value_and_grad(th, q0)
+    assert abs(J1 - J0) <= 1e-13 * abs(J0)
+    np.testing.assert_allclose(g1, g0, rtol=1e-11, atol=1e-13 * np.abs(g0).max())
+    np.testing.assert_allclose(gq1, gq0, rtol=1e-11, atol=1e-13 * np.abs(gq0).max())
+    r = shiftlab.simulate(m, th, q0, t, u).states - y
+    h = np.diff(t)
+    w = np.r_[h, 0.0] / 2 + np.r_[0.0, h] / 2
+    J = 0.5 * np.einsum("k,eki,eki->", w, r, r) + 0.5 * np.sum((q0 - y[:, 0]) ** 2)
+    J += 0.5 * 1e-3 * np.sum((th - m.nominal_theta()) ** 2)
+    assert J1 == pytest.approx(J, rel=1e-12)

@@ -290,6 +290,34 @@ def test_to_experiment_channels_and_metadata(nom):
         nom.to_experiment(rate=1e6)
 
 
+def test_clutch_torques_follow_the_friction_law(nom):
+    """On the nominal shift's true signals: a locked clutch has zero slip and carries
+    |T| ≤ its capacity; a slipping one carries capacity·μ(s)/μ0·sign(s) (opposing the
+    slip, μ(s)/μ0 = 1 + 0.2·tanh(|s|/30 rad/s)); the off-going clutch unlocks before the
+    on-coming one locks; every speed stays positive."""
+    tru, sig = nom.true_signals(), nom.signals
+    t = nom.time
+    for c in ("offgoing", "oncoming"):
+        T = tru[f"{c}_clutch_torque_Nm"]
+        s = tru[f"{c}_slip_rad_s"]
+        cap = np.asarray(sig[f"{c}_capacity_Nm"])
+        locked = np.asarray(sig[f"{c}_locked"]) == 1
+        assert locked.any() and (~locked).any(), c
+        assert np.all(s[locked] == 0.0), c
+        assert np.all(np.abs(T[locked]) <= cap[locked] * (1 + 1e-9)), c
+        mu = 1 + 0.2 * np.tanh(np.abs(s) / 30.0)
+        np.testing.assert_allclose(T[~locked], (cap * mu * np.sign(s))[~locked], rtol=1e-9,
+                                   atol=1e-9 * cap.max(), err_msg=c)
+        assert np.all(T[~locked & (np.abs(s) > 1e-3)] * s[~locked & (np.abs(s) > 1e-3)]
+                      >= 0), c
+    off_unlocks = t[np.argmax(np.asarray(sig["offgoing_locked"]) == 0)]
+    on = np.asarray(sig["oncoming_locked"])
+    on_locks = t[np.argmax((on == 1) & (t > t[np.argmax(on == 0)]))]
+    assert off_unlocks < on_locks, (off_unlocks, on_locks)
+    for k in ("engine_speed_rpm", "turbine_speed_rpm", "propshaft_speed_rpm"):
+        assert np.all(np.asarray(sig[k]) > 0), k
+
+
 def test_true_signals(nom):
     tru = nom.true_signals()
     for k in ("offgoing_clutch_torque_Nm", "oncoming_clutch_torque_Nm", "offgoing_slip_rad_s",
