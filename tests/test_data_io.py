@@ -718,12 +718,13 @@ def test_no_logging_glitch_in_plant_shifts(rate):
     """The glitch check (a run of up to 3 samples leaving both neighbours and coming
     back) never fires on the truth plant's shifts at 20-1000 Hz: its floors are 3x or
     more what the plant's sharpest features (the torque-phase V, the shaft mode) give."""
-    from shiftlab.data.validate import GLITCH_FLOOR, glitch_floor, glitch_rows
+    from shiftlab.data.validate import GLITCH_FLOOR, GLITCH_MAX_RUN, glitch_floor, glitch_rows
     from shiftlab.plant import ensemble
 
     for e in ensemble(8, seed=21, rate=rate):
         for c in GLITCH_FLOOR:
-            assert glitch_rows(e[c], glitch_floor(c, e.dt) / 3).size == 0, (rate, e.name, c)
+            f = glitch_floor(c, e.dt) / 3
+            assert glitch_rows(e[c], f, GLITCH_MAX_RUN[c]).size == 0, (rate, e.name, c)
 
 
 def test_logging_glitches_are_refused_by_row(tmp_path):
@@ -749,3 +750,27 @@ def test_logging_glitches_are_refused_by_row(tmp_path):
     with pytest.raises(DataError, match=r"lost\.mf4: channel `propshaft_torque_Nm` jumps "
                                         r"from .* to 0 and back at sample 50"):
         read_mdf(write_mdf(sigs, tmp_path / "lost.mf4"))
+
+
+def test_glitch_rule_on_edge_cases():
+    """Runs counted once each, with the normal samples between two glitches not taken for
+    one; a fast-fill pulse on a measured pressure (3 samples) and a 20 ms engine-torque
+    cut are physics, not glitches; a lost frame read as 0 is one at any level above a
+    quarter of the floor."""
+    from shiftlab.data.validate import glitch_problem, glitch_rows
+
+    x = np.full(20, 100.0)
+    x[[5, 6, 9]] = 1000.0
+    assert glitch_rows(x, 300.0).tolist() == [5, 9]
+    x = np.full(20, 100.0)
+    x[[5, 7]] = 1000.0
+    assert glitch_rows(x, 300.0).tolist() == [5, 7]
+    t = np.arange(40) * 0.01
+    fill = np.r_[np.zeros(10), [9.0, 9.0, 9.0], np.full(27, 2.0)]
+    assert glitch_problem("oncoming_pressure_bar", fill, t) is None
+    cut = np.full(40, 250.0)
+    cut[10:12] = 20.0
+    assert glitch_problem("engine_torque_Nm", cut, t) is None
+    lost = np.full(40, 120.0)
+    lost[10:12] = 0.0
+    assert "jumps from 120 to 0 and back at row 10" in glitch_problem("engine_torque_Nm", lost, t)

@@ -202,6 +202,20 @@ def test_a_log_with_logging_gaps_is_segmented_stretch_by_stretch(tmp_path):
     assert side["metadata"]["stretch_s"] == pytest.approx([13.0, 17.0], abs=0.011)
     r = CliRunner().invoke(app, ["import", str(mdf), "--out", str(tmp_path / "whole")])
     assert r.exit_code == 1 and "import --segment" in r.stderr  # whole: refused
+    # a gear logged on change does not end the last stretch at its last change, and a
+    # channel that stops early ends the log there, said (it dropped shifts silently)
+    change = np.r_[0, np.flatnonzero(np.diff(gappy["gear"])) + 1]
+    onchange = dict(sigs, gear=(gappy.time[change], gappy["gear"][change], ""))
+    parts = load_log_stretches(write_mdf(onchange, tmp_path / "onchange.mf4"))
+    assert len(segment_stretches(parts, before=0.5, after=1.5)) == 3
+    early = dict(sigs)
+    keep = gappy.time < 20.0
+    early["engine_torque_Nm"] = (gappy.time[keep], gappy["engine_torque_Nm"][keep], "")
+    p = write_mdf(early, tmp_path / "early.mf4")
+    parts = load_log_stretches(p)
+    assert [q.metadata["stretch_s"][1] for q in parts] == pytest.approx([7.0, 17.0])  # not 25
+    assert any("`engine_torque_Nm` is logged only from 0.000 to 17.080 s" in n
+               for n in stretch_notes(p, parts))
 
 
 def test_a_drive_log_is_not_taken_as_one_shift(tmp_path):

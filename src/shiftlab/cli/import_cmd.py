@@ -72,9 +72,11 @@ def import_logs(
             parts = load_log_stretches(path, **opts.loader_args())
             found = segment_stretches(parts, before=opts.before_s, after=opts.after_s)
             if not found:
-                raise DataError(f"{path}: no 1-2 upshift found (no gear 1->2 change, no "
-                                "ratio change from 2.39 to 1.45); check the channel map or "
-                                "pass --no-segment")
+                where = (f" in its {len(parts)} stretches between logging gaps"
+                         if "stretches" in parts[0].metadata else "")
+                raise DataError(f"{path}: no 1-2 upshift found{where} (no gear 1->2 change, "
+                                "no ratio change from 2.39 to 1.45); check the channel map"
+                                + ("" if where else " or pass --no-segment"))
             notes += stretch_notes(path, parts)
             shifts += found
     else:

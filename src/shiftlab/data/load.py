@@ -22,7 +22,7 @@ from shiftlab.data.io import (
     read_sidecar,
     read_table,
 )
-from shiftlab.data.mdf import MDF_SUFFIXES, MIN_STRETCH_SAMPLES, read_mdf, read_mdf_stretches
+from shiftlab.data.mdf import MDF_SUFFIXES, MIN_STRETCH_S, read_mdf, read_mdf_stretches
 from shiftlab.data.resample import resample
 from shiftlab.data.segment import locate_command
 from shiftlab.errors import ConfigError, DataError
@@ -135,51 +135,55 @@ def load_shift_file(path, channel_map=None, rate: float | None = None,
             f"{path}: unsupported file type `{path.suffix}`; supported: "
             + ", ".join(SUFFIXES)
         )
-    if _is_canonical(path):  # shiftlab's own columns (and sidecar): no map applies
-        _refuse_map_of_canonical(path, cmap)
-        exp = read_experiment(path, check_plausibility, resampled=rate is not None)
-    else:
-        exp = read_mapped_table(path, cmap, check_plausibility, resampled=rate is not None)
+    exp = _read_table(path, cmap, check_plausibility, resampled=rate is not None)
     if rate is not None:
         exp = resample(exp, rate)
     return locate_command(exp) if locate else exp
+
+
+def _read_table(path: Path, cmap, check_plausibility: bool, resampled: bool) -> Experiment:
+    """A CSV/Parquet shift table: canonical (its sidecar's units) or through ``cmap``."""
+    if _is_canonical(path):  # shiftlab's own columns (and sidecar): no map applies
+        _refuse_map_of_canonical(path, cmap)
+        return read_experiment(path, check_plausibility, resampled=resampled)
+    return read_mapped_table(path, cmap, check_plausibility, resampled=resampled)
 
 
 def load_log_stretches(path, channel_map=None, rate: float | None = None,
                        check_plausibility: bool = True) -> list[Experiment]:
     """A drive log to be segmented (``shiftlab import --segment``), as its stretches
     between logging gaps: one Experiment for a log without gaps.  A gap is a time step
-    above ``validate.GAP_FACTOR`` × the median step (MDF4: of any channel but the gear,
-    :func:`~shiftlab.data.mdf.read_mdf_stretches`); a stretch shorter than
-    ``MIN_STRETCH_SAMPLES`` samples is dropped.  Each stretch is checked for plausibility
-    on its own and carries ``metadata["stretch"]`` and ``metadata["stretch_s"]``; no
-    shift command is placed (segmentation finds them)."""
+    above ``validate.GAP_FACTOR`` × the median step (MDF4: of any channel, or where one is
+    not logged; :func:`~shiftlab.data.mdf.read_mdf_stretches`); a stretch shorter than
+    :data:`~shiftlab.data.mdf.MIN_STRETCH_S` is dropped.  A table is checked for
+    plausibility as a whole (rows as in the file), an MDF4 log per stretch; each stretch
+    carries ``metadata["stretch"]`` and ``metadata["stretch_s"]``; no shift command is
+    placed (segmentation finds them)."""
     path = Path(path)
     cmap = _as_map(channel_map)
     if path.suffix.lower() in MDF_SUFFIXES:
         return read_mdf_stretches(path, cmap, DEFAULT_RATE_HZ if rate is None else rate,
                                   check_plausibility)
-    whole = load_shift_file(path, cmap, None, check_plausibility=False, locate=False)
+    if path.suffix.lower() not in TABLE_SUFFIXES:
+        raise DataError(f"{path}: unsupported file type `{path.suffix}`; supported: "
+                        + ", ".join(SUFFIXES))
+    whole = _read_table(path, cmap, check_plausibility, resampled=True)  # (gaps: cut here)
     t = whole.time
     cuts = [0, *(int(i) + 1 for i in _validate.gap_indices(t)), t.size]
-    parts = [(a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
-    keep = [(a, b) for a, b in parts if b - a >= MIN_STRETCH_SAMPLES]
+    parts = [(float(t[a]), float(t[b - 1])) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+    keep = [p for p in parts if p[1] - p[0] >= MIN_STRETCH_S]
     if not keep:
-        raise DataError(f"{path}: no stretch between its time gaps holds "
-                        f"{MIN_STRETCH_SAMPLES} samples; log without gaps")
-    dropped = [[float(t[a]), float(t[b - 1])] for a, b in parts if (a, b) not in keep]
+        raise DataError(f"{path}: no stretch between its time gaps lasts {MIN_STRETCH_S:g} s; "
+                        "log without gaps")
+    dropped = [list(p) for p in parts if p not in keep and p[1] > p[0]]
     out = []
     for i, (a, b) in enumerate(keep):
-        exp = whole.slice(float(t[a]), float(t[b - 1]))
-        exp.metadata.update({"stretch": i, "stretch_s": [float(t[a]), float(t[b - 1])]})
+        exp = whole.slice(a, b)
+        exp.metadata.update({"stretch": i, "stretch_s": [a, b]})
         if len(keep) > 1 or dropped:
             exp.metadata["stretches"] = len(keep)
         if dropped:
             exp.metadata["dropped_stretches_s"] = dropped
-        if check_plausibility:
-            where = f" (its stretch {t[a]:.6g}..{t[b - 1]:.6g} s)" if len(parts) > 1 else ""
-            _validate.check_plausibility(exp, f"{path}{where}", path.suffix.lower() == ".csv",
-                                         resampled=rate is not None)
         out.append(exp if rate is None else resample(exp, rate))
     return out
 

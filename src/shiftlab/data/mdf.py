@@ -18,7 +18,7 @@ import numpy as np
 from shiftlab.data import validate as _validate
 from shiftlab.data.channel_map import ChannelMap
 from shiftlab.data.experiment import CANONICAL_COLUMNS, REQUIRED_COLUMNS, Experiment
-from shiftlab.data.resample import STEP_CHANNELS, resample
+from shiftlab.data.resample import SHORT_CHANNEL_S, STEP_CHANNELS, resample
 from shiftlab.errors import DataError
 
 MDF_SUFFIXES = (".mf4", ".mdf", ".dat")
@@ -96,29 +96,42 @@ def read_mdf_stretches(path, channel_map: ChannelMap | dict | None = None,
     log without gaps (a logger that records around events, or pauses): a gap is a step
     above ``validate.GAP_FACTOR`` × a channel's median step in any channel but the gear
     (logged on change).  Each stretch has ``metadata["stretch"]`` (its index) and
-    ``metadata["stretch_s"]`` (its [first, last] time [s]); a stretch shorter than
-    :data:`MIN_STRETCH_SAMPLES` samples at ``rate`` is dropped (listed in the others'
+    ``metadata["stretch_s"]`` (its [first, last] time [s]).  A channel is absent where it
+    has a gap and before its first or after its last sample (the gear: before its first
+    only; one that covers :data:`SHORT_CHANNEL_S` less than the others is listed in
+    ``metadata["short_channels"]``), and a stretch is where every channel is present; one
+    shorter than :data:`MIN_STRETCH_S` is dropped (listed in the others'
     ``metadata["dropped_stretches_s"]``)."""
     return _read_mdf(path, channel_map, rate, check_plausibility, split=True)
 
 
-#: a stretch between logging gaps with fewer samples than this at the rate is dropped
-MIN_STRETCH_SAMPLES = 10
+#: a stretch between logging gaps shorter than this [s] is dropped (no shift fits in it)
+MIN_STRETCH_S = 0.2
 
 
-def _stretch_bounds(timed: dict, rate: float) -> tuple[list, list]:
-    """([a, b] of every stretch between the channels' gaps, [a, b] of the dropped ones)."""
-    gaps = sorted(g for canon, (t, _) in timed.items() if canon not in STEP_CHANNELS
-                  for g in _validate.gap_spans(t))
-    lo = max(float(t[0]) for t, _ in timed.values())
-    hi = min(float(t[-1]) for t, _ in timed.values())
+def _stretch_bounds(timed: dict, rate: float) -> tuple[list, list, dict]:
+    """([a, b] of every stretch in which every channel is logged, [a, b] of the dropped
+    ones, {channel: [first, last]} of the channels that start or end inside the others)."""
+    measured = {c: t for c, (t, _) in timed.items() if c not in STEP_CHANNELS}
+    lo = min(float(t[0]) for t, _ in timed.values())
+    hi = max(float(t[-1]) for t in measured.values())
+    gaps, short = [], {}
+    for c, (t, _) in timed.items():
+        t0, t1 = float(t[0]), float(t[-1])
+        gaps.append((lo, t0))  # absent before its first sample ...
+        if c in measured:  # ... and after its last, and in its gaps
+            gaps += [(t1, hi), *_validate.gap_spans(t)]
+            if t0 - lo > SHORT_CHANNEL_S or hi - t1 > SHORT_CHANNEL_S:
+                short[c] = [t0, t1]
     keep, dropped, a = [], [], lo
-    for g0, g1 in gaps + [(hi, hi)]:
+    for g0, g1 in sorted(gaps) + [(hi, hi)]:
         b = min(g0, hi)
-        if b > a:
-            (keep if (b - a) * rate >= MIN_STRETCH_SAMPLES else dropped).append([a, b])
+        if b - a >= MIN_STRETCH_S:
+            keep.append([a, b])
+        elif b - a >= 2.0 / rate:  # (not the sliver between two channels' first samples)
+            dropped.append([a, b])
         a = max(a, g1)
-    return keep, dropped
+    return keep, dropped, short
 
 
 def _read_mdf(path, channel_map, rate, check_plausibility, split) -> list[Experiment]:
@@ -133,7 +146,7 @@ def _read_mdf(path, channel_map, rate, check_plausibility, split) -> list[Experi
         if c != "time_s" and c not in m.channels:
             raise DataError(cmap.missing_message(c, list(raw), src,
                                                  used=[v[0] for v in m.sources.values()]))
-    timed = {}
+    timed, glitches = {}, []
     for canon, x in m.channels.items():
         if canon == "time_s":
             continue
@@ -151,11 +164,9 @@ def _read_mdf(path, channel_map, rate, check_plausibility, split) -> list[Experi
                 "samples: `shiftlab import --segment` (Python: read_mdf_stretches) reads the "
                 "stretches between gaps, or log the missing samples")
         g = None if not check_plausibility else _validate.glitch_problem(
-            canon, x, t, name=sname)  # on the file's own samples: resampling smears them
-        if g:
-            raise DataError(f"{src}: channel {g.replace('at row', 'at sample', 1)}; to read "
-                            "it anyway set `[data] check_plausibility = false` in the "
-                            "--config TOML (Python: check_plausibility=False)")
+            canon, x, t, name=sname)  # on the file's own samples:
+        if g:  # resampling smears them; said after the unit checks (a unit slip first)
+            glitches.append(g.replace("at row", "at sample", 1))
         timed[canon] = (t, x)
     meta = {
         "source": src,
@@ -168,26 +179,40 @@ def _read_mdf(path, channel_map, rate, check_plausibility, split) -> list[Experi
         meta["unit_overrides"] = {k: {"file": f, "config": c}
                                   for k, (f, c) in m.overridden.items()}
     if not split:
-        return [_checked(resample(timed, rate, name=path.stem, metadata=meta), src, m,
-                         check_plausibility)]
-    keep, dropped = _stretch_bounds(timed, rate)
+        return _refuse_glitches([_checked(resample(timed, rate, name=path.stem,
+                                                   metadata=meta), src, m,
+                                          check_plausibility)], glitches, src)
+    keep, dropped, short = _stretch_bounds(timed, rate)
     if not keep:
-        raise DataError(f"{src}: no stretch between its logging gaps holds "
-                        f"{MIN_STRETCH_SAMPLES} samples at {rate:g} Hz; log without gaps")
+        raise DataError(f"{src}: no stretch between its logging gaps, in which every channel "
+                        f"is logged, lasts {MIN_STRETCH_S:g} s; log without gaps")
     out = []
     for i, (a, b) in enumerate(keep):
         part = {c: (t, x) if c in STEP_CHANNELS else (t[(t >= a) & (t <= b)],
                                                        x[(t >= a) & (t <= b)])
                 for c, (t, x) in timed.items()}
         info = {"stretch": i, "stretch_s": [a, b]}
-        if len(keep) > 1 or dropped:
+        if len(keep) > 1 or dropped or short:
             info["stretches"] = len(keep)
         if dropped:
             info["dropped_stretches_s"] = dropped
+        if short:
+            info["short_channels"] = {m.sources[c][0]: v for c, v in short.items()}
         exp = resample(part, rate, name=path.stem, metadata={**meta, **info},
                        t_start=a, t_end=b)
         out.append(_checked(exp, f"{src} (its stretch {a:.6g}..{b:.6g} s)", m,
                             check_plausibility))
+    return _refuse_glitches(out, glitches, src)
+
+
+def _refuse_glitches(out: list, glitches: list, src: str) -> list:
+    """``out``, unless the log's own samples have logging glitches (then a DataError)."""
+    if glitches:
+        more = f" (and {len(glitches) - 1} more channel(s): " + "; ".join(glitches[1:]) + ")" \
+            if len(glitches) > 1 else ""
+        raise DataError(f"{src}: channel {glitches[0]}{more}; to read it anyway set `[data] "
+                        "check_plausibility = false` in the --config TOML (Python: "
+                        "check_plausibility=False)")
     return out
 
 
@@ -195,7 +220,7 @@ def _checked(exp: Experiment, src: str, m, check_plausibility: bool) -> Experime
     """``exp``, checked for plausibility unless off (the config's unit overrides named)."""
     if check_plausibility:
         try:
-            _validate.check_plausibility(exp, src)
+            _validate.check_plausibility(exp, src, glitches=False)  # (raw: checked)
         except DataError as e:
             if not m.overridden:
                 raise

@@ -328,6 +328,10 @@ def stretch_notes(path, stretches) -> list[str]:
     if dropped:
         out.append(f"{path}: dropped {len(dropped)} stretch(es) too short to hold a shift ("
                    + ", ".join(f"{a:.3f}..{b:.3f} s" for a, b in dropped) + ")")
+    for name, (a, b) in (meta.get("short_channels") or {}).items():
+        out.append(f"{path}: channel `{name}` is logged only from {a:.3f} to {b:.3f} s, so "
+                   "the log outside that is left out; leave the channel out of the channel "
+                   "map (if optional) or log it throughout")
     return out
 
 

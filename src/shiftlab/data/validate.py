@@ -219,7 +219,7 @@ def find_gap(t) -> tuple[int, float, float] | None:
     return int(i[0]) + 1, float(d[i[0]]), float(np.median(d))
 
 
-#: a run of at most this many samples that leaves both its neighbours and comes back ...
+#: a run of samples that leaves both its neighbours and comes back ...
 GLITCH_RUN = 3
 #: ... by more than this (per measured channel, its unit; at 100 Hz and faster, scaled
 #: up with the step below: :func:`glitch_floor`) is a logging glitch (a lost or "not
@@ -229,6 +229,15 @@ GLITCH_RUN = 3
 GLITCH_FLOOR = {**{c: 300.0 for c in SPEED_COLUMNS}, "propshaft_torque_Nm": 200.0,
                 "engine_torque_Nm": 200.0, "offgoing_pressure_bar": 5.0,
                 "oncoming_pressure_bar": 5.0}
+#: the longest run [samples] of any value counted per channel: a speed cannot jump and
+#: come back within 3 samples (inertia); a torque or pressure can in 2 (a 20 ms torque
+#: cut, a fast-fill pulse), so only single samples there, and the engine torque (an
+#: ECU's estimate, cut for a combustion or two) not at all.  Runs of exact zeros up to
+#: :data:`GLITCH_RUN` samples between neighbours above a quarter of the floor count on
+#: every channel: a lost frame read as 0, which no sensor with noise logs
+GLITCH_MAX_RUN = {**{c: GLITCH_RUN for c in SPEED_COLUMNS}, "propshaft_torque_Nm": 1,
+                  "engine_torque_Nm": 0, "offgoing_pressure_bar": 1,
+                  "oncoming_pressure_bar": 1}
 
 
 def glitch_floor(channel: str, dt: float) -> float | None:
@@ -238,38 +247,50 @@ def glitch_floor(channel: str, dt: float) -> float | None:
     return None if f is None else f * max(1.0, float(dt) / 0.01)
 
 
-def glitch_rows(x, floor: float) -> np.ndarray:
-    """First rows of the runs of 1..:data:`GLITCH_RUN` samples of ``x`` that depart from
-    both neighbours by more than ``floor`` (on one side) while the neighbours agree."""
+def glitch_rows(x, floor: float, max_run: int = GLITCH_RUN) -> np.ndarray:
+    """First rows of the glitches of ``x``.  A sample is off when it departs from the
+    median of the 2·:data:`GLITCH_RUN` + 1 samples around it by more than ``floor``; a
+    glitch is a run of 1..``max_run`` off samples each more than ``floor`` beyond both of
+    the run's neighbours (on one side), which agree within ``floor``/2, or a run of up to
+    :data:`GLITCH_RUN` exact zeros between neighbours above ``floor``/4 (a lost frame)."""
+    from scipy.ndimage import median_filter
+
     x = np.asarray(x, float)
-    n, hits = x.size, np.zeros(x.size, bool)
-    for L in range(1, GLITCH_RUN + 1):
-        if n < L + 2:
-            break
-        a, b = x[: n - L - 1], x[L + 1:]  # the samples before and after each run
-        run = np.stack([x[1 + k: n - L + k] for k in range(L)])
-        up = np.all(run - np.maximum(a, b) > floor, axis=0)
-        down = np.all(np.minimum(a, b) - run > floor, axis=0)
-        agree = np.abs(b - a) < 0.5 * floor
-        hits[1: n - L][(up | down) & agree] = True
-    return np.flatnonzero(hits & ~np.r_[False, hits[:-1]])  # a run's first row only
+    n = x.size
+    if n < 3:
+        return np.zeros(0, dtype=int)
+    dev = x - median_filter(x, size=2 * GLITCH_RUN + 1, mode="nearest")
+    off = (np.abs(dev) > floor) | ((x == 0.0) & (np.abs(dev) > 0.25 * floor))  # (lost: 0)
+    edges = np.flatnonzero(np.diff(np.r_[0, off.astype(int), 0]))
+    rows = []
+    for i, j in zip(edges[::2], edges[1::2], strict=True):  # runs [i, j) of off samples
+        if i == 0 or j == n or j - i > GLITCH_RUN:
+            continue  # at the record's ends, or too long to be a glitch
+        a, b, run = x[i - 1], x[j], x[i:j]
+        if abs(b - a) >= 0.5 * floor:
+            continue  # the signal moved across it: a step, not a glitch
+        zero = np.all(run == 0.0) and min(a, b) > 0.25 * floor
+        away = np.all(run - max(a, b) > floor) or np.all(min(a, b) - run > floor)
+        if zero or (j - i <= max_run and away):
+            rows.append(i)
+    return np.asarray(rows, dtype=int)
 
 
 def glitch_problem(channel: str, x, t, name: str | None = None,
                    csv: bool = False) -> str | None:
-    """The logging glitches of the canonical ``channel`` (file name ``name``) in words, or
-    None (none, or a channel not checked)."""
+    """The logging glitches of the canonical ``channel`` (called ``name`` in the file) in
+    words, or None (none, or a channel not checked)."""
     t = np.asarray(t, float)
     floor = glitch_floor(channel, np.median(np.diff(t)) if t.size > 1 else 0.01)
     if floor is None:
         return None
-    rows = glitch_rows(x, floor)
-    name = channel if name is None else name
+    rows = glitch_rows(x, floor, GLITCH_MAX_RUN.get(channel, GLITCH_RUN))
+    label = f"`{channel}`" if name in (None, channel) else f"`{name}` (read as `{channel}`)"
     if rows.size == 0:
         return None
     r = int(rows[0])
     more = f" (and {rows.size - 1} more)" if rows.size > 1 else ""
-    return (f"`{name}` jumps from {x[r - 1]:.6g} to {x[r]:.6g} and back at {where(r, csv)} (t "
+    return (f"{label} jumps from {x[r - 1]:.6g} to {x[r]:.6g} and back at {where(r, csv)} (t "
             f"= {t[r]:.6g} s){more}, faster than any shift moves it: a logging glitch (a "
             "lost or 'not available' frame); remove or interpolate those rows, or log "
             "without them")
@@ -432,8 +453,8 @@ def _pressure_problems(exp: Experiment, flagged: set, engine_Nm: float) -> list[
     return probs
 
 
-def plausibility(exp: Experiment, csv: bool = False,
-                 resampled: bool = False) -> list[str]:
+def plausibility(exp: Experiment, csv: bool = False, resampled: bool = False,
+                 glitches: bool = True) -> list[str]:
     """Physical sanity checks of canonical channels; a list of problems (empty if fine).
 
     Flags: speeds declared rpm that look like rad/s or rev/s (engine peak below 600 rpm;
@@ -527,7 +548,7 @@ def plausibility(exp: Experiment, csv: bool = False,
         if c in exp and float(np.max(np.abs(exp[c]))) > 20000.0:
             flagged.add(c)
             probs.append(f"`{c}` exceeds 20000 N*m; check its unit (N*m expected)")
-    for c in GLITCH_FLOOR:
+    for c in GLITCH_FLOOR if glitches else ():  # (an MDF log's: on its own samples)
         if c in exp and c not in flagged:
             g = glitch_problem(c, exp[c], exp.time, csv=csv)
             if g:
@@ -556,10 +577,11 @@ def plausibility(exp: Experiment, csv: bool = False,
 
 
 def check_plausibility(exp: Experiment, source: str, csv: bool = False,
-                       resampled: bool = False) -> None:
+                       resampled: bool = False, glitches: bool = True) -> None:
     """Raise DataError listing every :func:`plausibility` problem of ``exp``
-    (``resampled``: it is resampled next, so its time steps may vary)."""
-    probs = plausibility(exp, csv, resampled)
+    (``resampled``: it is resampled next, so its time steps may vary; ``glitches=False``:
+    the caller checked the file's own samples for logging glitches)."""
+    probs = plausibility(exp, csv, resampled, glitches)
     if probs:
         extra = "" if len(probs) == 1 else f" (and {len(probs) - 1} more: " + "; ".join(
             probs[1:]) + ")"
