@@ -235,6 +235,7 @@ def test_calibration_sidecar_describes_every_column(result, tmp_path):
     assert leads["engine_torque_reduction"] == pytest.approx(0.025)
     assert leads["oncoming_pressure_cmd_bar"] == pytest.approx(0.032)
     assert leads["engine_torque_Nm"] == 0.0 and leads["offgoing_pressure_cmd_bar"] == 0.0
+    assert "after the fill's end" in side["columns"]["oncoming_pressure_cmd_bar"]["lead_applies"]
     assert side["source"]["kind"] == "model optimum"
     assert side["mapping"]["throttle_pct"] == pytest.approx(30.0)
     r = copy.copy(result)
@@ -244,6 +245,7 @@ def test_calibration_sidecar_describes_every_column(result, tmp_path):
     assert side["axis"]["reduced_from"] is None
     leads = {c: d["lead_s"] for c, d in side["columns"].items()}
     assert leads["engine_torque_request_Nm"] == pytest.approx(0.05)
+    assert "boost's timing only" in side["columns"]["engine_torque_Nm"]["lead_applies"]
     assert leads["oncoming_pressure_cmd_bar"] == 0.0
     assert side["columns"]["engine_torque_raise"]["dcm_curve"] == "SHIFT12_ENG_TQ_RAISE"
 

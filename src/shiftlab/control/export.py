@@ -158,6 +158,14 @@ def raises(table) -> bool:
 def write_dcm(table, path, comments=()) -> Path:
     """Write the DCM-style text file (format in the module docstring); ``comments``: more
     header lines (``*`` comments)."""
+    from shiftlab.atomic import replace_atomic
+
+    text = dcm_text(table, comments)
+    return replace_atomic(Path(path), lambda f: f.write(text), mode="w")
+
+
+def dcm_text(table, comments=()) -> str:
+    """The DCM-style text of ``table`` (:func:`write_dcm`)."""
     lines = ["* shiftlab feedforward calibration (time since shift command)",
              "* curves are linear between their points; after the last, hold its value",
              *(f"* {c}" for c in comments), "KONSERVIERUNG_FORMAT 2.0", ""]
@@ -171,9 +179,7 @@ def write_dcm(table, path, comments=()) -> Path:
         w = np.asarray(table[col], float)
         lines += [f"KENNLINIE {name} {x.size}", f'  LANGNAME "{desc}"', '  EINHEIT_X "s"',
                   f'  EINHEIT_W "{unit}"', *_rows("ST/X", x), *_rows("WERT", w), "END", ""]
-    path = Path(path)
-    path.write_text("\n".join(lines))
-    return path
+    return "\n".join(lines)
 
 
 def read_dcm(path) -> dict[str, dict]:
@@ -286,15 +292,19 @@ def export_calibration(result, folder, mapping=None,
         notes = [f"axis: {len(tab)} of the commands' {n_full} points; linear interpolation "
                  "strays from the full curves by at most " + ", ".join(
                      f"{v:.3g} ({k})" for k, v in dev.items())]
-    pc = folder / "calibration.csv"
-    tab.to_csv(pc, index=False, float_format="%.6g")
     from .plant_eval import baseline_description
 
-    files = CalibrationFiles(pc, write_dcm(tab, folder / "calibration.dcm", comments=[
+    # all three made first, then each written whole (temp file, rename): a failure
+    # leaves no new table beside an earlier run's sidecar
+    csv = tab.to_csv(index=False, float_format="%.6g")
+    dcm = dcm_text(tab, comments=[
         f"on-coming fill and off-going pressure kept from {baseline_description(result)}",
-        *notes, *mapping_description(result, mapping)]))
-    side = calibration_sidecar(result, tab, mapping, n_full=n_full, deviation=dev)
-    replace_atomic(files.sidecar, lambda f: f.write(json_text(side) + "\n"), mode="w")
+        *notes, *mapping_description(result, mapping)])
+    side = json_text(calibration_sidecar(result, tab, mapping, n_full=n_full,
+                                         deviation=dev)) + "\n"
+    files = CalibrationFiles(folder / "calibration.csv", folder / "calibration.dcm")
+    for path, text in ((files.csv, csv), (files.dcm, dcm), (files.sidecar, side)):
+        replace_atomic(path, lambda f, text=text: f.write(text), mode="w")
     return files
 
 
@@ -330,6 +340,21 @@ def column_leads(result, mapping=None) -> dict[str, float]:
             "engine_torque_raise": m.request_lead_s}
 
 
+def lead_notes(result) -> dict[str, str]:
+    """Where each column's lead (:func:`column_leads`) applies, in words."""
+    if getattr(result, "feedforward", None):
+        boost = ("the boost's timing only: the map torque at the engine's speed and the "
+                 "reduction (lead 0) are not led")
+        return {"engine_torque_Nm": boost, "engine_torque_request_Nm": boost,
+                "engine_torque_raise": boost}
+    back = "; over the hand-back after the window blended into the baseline's (no lead)"
+    return {"oncoming_pressure_cmd_bar": "after the fill's end (up to it the baseline's fill,"
+                                         " no lead)" + back,
+            "engine_torque_reduction": "from the command to the window's end" + back,
+            "engine_torque_request_Nm": "where the profile raises the torque above the map",
+            "engine_torque_raise": "where the profile raises the torque above the map"}
+
+
 def calibration_sidecar(result, table, mapping=None, n_full: int | None = None,
                         deviation: dict | None = None) -> dict:
     """The JSON beside calibration.csv (``format`` "shiftlab-calibration"): per column its
@@ -343,7 +368,7 @@ def calibration_sidecar(result, table, mapping=None, n_full: int | None = None,
 
     m = mapping or CommandMapping.for_result(result)
     ff = getattr(result, "feedforward", None)
-    leads = column_leads(result, m)
+    leads, where = column_leads(result, m), lead_notes(result)
     x = np.asarray(table["time_since_shift_command_s"], float)
     cols = {}
     for c in table.columns:
@@ -352,6 +377,8 @@ def calibration_sidecar(result, table, mapping=None, n_full: int | None = None,
             curve = None  # written to the DCM only where the commands raise the torque
         cols[c] = {"unit": unit, "dcm_curve": curve, "lead_s": leads.get(c, 0.0),
                    "description": text}
+        if leads.get(c) and c in where:
+            cols[c]["lead_applies"] = where[c]
     return {
         "format": "shiftlab-calibration", "version": 1,
         "table": "calibration.csv", "dcm": "calibration.dcm",
