@@ -22,8 +22,24 @@ import tempfile
 
 import pytest
 
-_CACHE_ROOT = os.environ.get("SHIFTLAB_TEST_CACHE_DIR") or os.path.join(
-    tempfile.gettempdir(), f"shiftlab-test-cache-{os.getuid() if hasattr(os, 'getuid') else 0}")
+
+def _private_root() -> str:
+    """The kept cache root if it is this user's alone (a shared /tmp: another user could
+    have made it, and the Numba cache holds code that is loaded), else a fresh one."""
+    root = os.environ.get("SHIFTLAB_TEST_CACHE_DIR") or os.path.join(
+        tempfile.gettempdir(), f"shiftlab-test-cache-{os.getuid() if hasattr(os, 'getuid') else 0}")
+    try:
+        os.makedirs(root, mode=0o700, exist_ok=True)
+        st = os.lstat(root)
+        mine = not hasattr(os, "getuid") or (st.st_uid == os.getuid() and not st.st_mode & 0o022)
+        if mine and not os.path.islink(root):
+            return root
+    except OSError:
+        pass
+    return tempfile.mkdtemp(prefix="shiftlab-test-cache-")
+
+
+_CACHE_ROOT = _private_root()
 CACHE_DIRS = {kind: os.path.join(_CACHE_ROOT, kind) for kind in ("jax", "numba")}
 for _kind, _path in CACHE_DIRS.items():
     os.makedirs(_path, mode=0o700, exist_ok=True)

@@ -491,6 +491,6 @@ def test_a_stuck_model_input_is_said(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         prob = IdentificationProblem(TorqueConverter(), ex)
-    assert prob.notes == ["input `engine_torque` is constant over shift_001 (1 of 2 shifts): "
-                          "a stale frame or a dead sensor? The model cannot tell its effect "
-                          "from θ's constant terms there; check the channel"]
+    assert len(prob.notes) == 1 and prob.notes[0].startswith(
+        "input `engine_torque` is constant over shift_001 (1 of 2 shifts): a stale frame or a "
+        "dead sensor?")

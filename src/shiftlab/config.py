@@ -133,8 +133,10 @@ class DataOptions:
     in % of a reference; rate_hz: resampling rate [Hz] (unset: import resamples to 100
     Hz, identify and optimize keep a table's own rate and read MDF logs at 100 Hz);
     check_plausibility: false reads files whose values look implausible (wrong units, a
-    gap in a table's time axis) instead of refusing them (an MDF4 channel's gap is
-    refused either way, since resampling would invent its samples).  These keys reach
+    logging glitch, a gap in a table's time axis, which a table at its own rate keeps as
+    one long step) instead of refusing them (a gap is refused either way where the file
+    is resampled - rate_hz, import, MDF4 logs - since resampling would invent its
+    samples).  These keys reach
     every command that reads shift files; segment (cut 1-2 upshifts out of long logs,
     each stretch between logging gaps on its own) and before_s / after_s (the window
     around each shift command [s]) are import's, since identify and optimize take one

@@ -83,7 +83,8 @@ def constant_inputs(u, names, shifts) -> list[str]:
         if hit:
             out.append(f"input `{name}` is constant over {', '.join(hit[:4])}"
                        f"{' ...' if len(hit) > 4 else ''} ({len(hit)} of {len(shifts)} "
-                       "shifts): a stale frame or a dead sensor? The model cannot tell its "
+                       "shifts): a stale frame or a dead sensor? (or constant by design, a "
+                       "one-way clutch's off-going pressure) The model cannot tell its "
                        "effect from θ's constant terms there; check the channel")
     return out
 
