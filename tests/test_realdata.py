@@ -262,6 +262,17 @@ def test_resampled_span_is_set_by_the_measured_channels(tmp_path):
     with pytest.warns(UserWarning, match="channel `vehicle_speed_kmh` ends at t = 7.99"):
         cut = read_mdf(write_mdf(short, tmp_path / "short.mf4"))
     assert cut.time[-1] < 8.0
+    import json
+
+    from typer.testing import CliRunner
+
+    from shiftlab.cli import app
+
+    r = CliRunner().invoke(app, ["import", str(tmp_path / "short.mf4"), "--out",
+                                 str(tmp_path / "imp"), "--json"])  # said in --json too
+    assert r.exit_code == 0, r.output
+    assert any("`vehicle_speed_kmh` ends at t = 7.99" in w
+               for w in json.loads(r.stdout)["warnings"])
     gappy = _with_pauses(log, [(7.0, 13.0)])
     f = write_experiment(gappy, tmp_path / "gap.csv")
     with pytest.raises(DataError, match="gap of 6.* resampling would invent"):

@@ -37,18 +37,13 @@ def import_logs(
 ):
     """Convert logs to canonical shift files (one shift per file + JSON sidecar)."""
     import dataclasses
+    import warnings
 
     from shiftlab.config import load_config
-    from shiftlab.data import load_shift_files, write_experiment
-    from shiftlab.data.io import expand_paths
-    from shiftlab.data.load import DEFAULT_RATE_HZ, SUFFIXES, load_log_stretches
-    from shiftlab.data.segment import (
-        count_upshifts,
-        overlap_warnings,
-        segment_stretches,
-        stretch_notes,
-    )
-    from shiftlab.errors import ConfigError, DataError
+    from shiftlab.data import write_experiment
+    from shiftlab.data.load import DEFAULT_RATE_HZ
+    from shiftlab.data.segment import overlap_warnings
+    from shiftlab.errors import ConfigError
 
     if format not in ("csv", "parquet"):
         raise ConfigError(f"--format must be `csv` or `parquet`, got `{format}`")
@@ -67,6 +62,34 @@ def import_logs(
                 msg = msg.replace(f"`{key}`", f"{flag} (`{key}`)")
         raise ConfigError(msg) from None
     shifts, notes = [], []
+    with warnings.catch_warnings(record=True) as caught:  # the loaders' (a placed command,
+        warnings.simplefilter("always")  # a channel that ends the record): in --json too
+        _read(files, opts, shifts, notes)
+    notes[:0] = list(dict.fromkeys(str(w.message) for w in caught))
+    names = output_names(shifts, format)  # before the folder is made or written to
+    out = prepare_out(out, force)
+    refuse_existing([out / n for n in names], force)
+    written = [str(write_experiment(s, out / n, overwrite=force))
+               for s, n in zip(shifts, names, strict=True)]
+    said = notes + (overlap_warnings(shifts) if opts.segment else [])
+
+    def human():
+        for w in said:
+            typer.echo(f"warning: {w}", err=True)
+        typer.echo(f"wrote {len(written)} shift file(s) to {out}")
+
+    emit({"files": written, "shifts": len(written), "warnings": said}, json_out, human)
+
+
+def _read(files, opts, shifts: list, notes: list) -> None:
+    """The shifts of ``files`` (cut out of each log with ``opts.segment``) onto ``shifts``;
+    what reading them left out or noticed onto ``notes``."""
+    from shiftlab.data import load_shift_files
+    from shiftlab.data.io import expand_paths
+    from shiftlab.data.load import SUFFIXES, load_log_stretches
+    from shiftlab.data.segment import count_upshifts, segment_stretches, stretch_notes
+    from shiftlab.errors import DataError
+
     if opts.segment:  # each log as its stretches between logging gaps, then its shifts
         for path in expand_paths([str(f) for f in files], SUFFIXES):
             parts = load_log_stretches(path, **opts.loader_args())
@@ -88,19 +111,6 @@ def import_logs(
                              "upshifts, written as one file; pass --segment (or [data] "
                              "segment = true) to cut one file per shift")
             shifts.append(log)
-    names = output_names(shifts, format)  # before the folder is made or written to
-    out = prepare_out(out, force)
-    refuse_existing([out / n for n in names], force)
-    written = [str(write_experiment(s, out / n, overwrite=force))
-               for s, n in zip(shifts, names, strict=True)]
-    warnings = notes + (overlap_warnings(shifts) if opts.segment else [])
-
-    def human():
-        for w in warnings:
-            typer.echo(f"warning: {w}", err=True)
-        typer.echo(f"wrote {len(written)} shift file(s) to {out}")
-
-    emit({"files": written, "shifts": len(written), "warnings": warnings}, json_out, human)
 
 
 def register(app: typer.Typer) -> None:
