@@ -174,21 +174,17 @@ def _common_span(chans: dict, step_channels) -> tuple[float, float]:
     starts = {k: float(t[0]) for k, (t, _) in chans.items()}
     lo = max(starts.values())
     hi = min(ends.values()) if ends else max(float(t[-1]) for t, _ in chans.values())
-    if len(ends) > 1:
-        k = min(ends, key=ends.get)
-        rest = min(v for c, v in ends.items() if c != k)
-        if rest - hi > SHORT_CHANNEL_S:
-            warnings.warn(f"channel `{k}` ends at t = {hi:.6g} s, the others at {rest:.6g} s "
-                          "or later: the resampled record ends with it; leave it out of the "
-                          "channel map (if optional) or log it throughout", stacklevel=3)
-    if len(starts) > 1:
-        k = max(starts, key=starts.get)
-        rest = max(v for c, v in starts.items() if c != k)
-        if lo - rest > SHORT_CHANNEL_S:
-            warnings.warn(f"channel `{k}` starts at t = {lo:.6g} s, the others at {rest:.6g} "
-                          "s or earlier: the resampled record starts with it; leave it out "
-                          "of the channel map (if optional) or log it throughout",
-                          stacklevel=3)
+    for edge, times, sign, later in (("ends", ends, 1.0, "later"),
+                                     ("starts", starts, -1.0, "earlier")):
+        if len(times) < 2:
+            continue
+        k = min(times, key=lambda c: sign * times[c])  # the channel that sets the edge
+        rest = min((v for c, v in times.items() if c != k), key=lambda v: sign * v)
+        if sign * (rest - times[k]) > SHORT_CHANNEL_S:
+            warnings.warn(f"channel `{k}` {edge} at t = {times[k]:.6g} s, the others at "
+                          f"{rest:.6g} s or {later}: the resampled record {edge} with it; "
+                          "leave it out of the channel map (if optional) or log it "
+                          "throughout", stacklevel=3)
     return lo, hi
 
 
