@@ -300,6 +300,32 @@ def test_logger_jitter_is_resampled_not_refused(tmp_path):
     assert np.allclose(np.diff(back.time), 0.01)
 
 
+def test_pressure_commands_logged_on_change_are_held(tmp_path):
+    """A command logged on change (samples only where it changes: a 0.2 s ramp, then a
+    5 s hold) is held between its samples, exactly, in a log read whole and as stretches;
+    its holds were taken for logging gaps (refused whole, chopped with --segment)."""
+    from shiftlab.data.load import load_log_stretches
+    from shiftlab.data.segment import segment_stretches
+
+    log = drive_log(shift_times=(5.0, 15.0, 25.0), gear=True, noise=1.0)
+    t = log.time
+
+    def command(tt):
+        return 2.0 + 6.0 * np.where(tt % 10 >= 5, np.clip((tt % 10 - 5.0) / 0.2, 0, 1), 0.0)
+
+    c = command(t)
+    change = np.r_[0, np.flatnonzero(np.diff(c)) + 1]
+    sigs = {k: (t, log[k], "") for k in log.channels}
+    sigs["oncoming_pressure_cmd_bar"] = (t[change], c[change], "bar")
+    sigs["offgoing_pressure_cmd_bar"] = (t[change], 10.0 - c[change], "bar")
+    p = write_mdf(sigs, tmp_path / "onchange_cmd.mf4")
+    back = read_mdf(p, check_plausibility=False)
+    assert back.time[-1] == pytest.approx(t[-1])
+    np.testing.assert_allclose(back["oncoming_pressure_cmd_bar"], command(back.time), atol=1e-12)
+    parts = load_log_stretches(p, check_plausibility=False)
+    assert len(parts) == 1 and len(segment_stretches(parts)) == 3
+
+
 def test_write_mdf_refuses_overwrite(tmp_path):
     p = write_mdf(synthetic_shift(), tmp_path / "a.mf4")
     with pytest.raises(DataError, match="already exists"):

@@ -18,7 +18,7 @@ import numpy as np
 from shiftlab.data import validate as _validate
 from shiftlab.data.channel_map import ChannelMap
 from shiftlab.data.experiment import CANONICAL_COLUMNS, REQUIRED_COLUMNS, Experiment
-from shiftlab.data.resample import SHORT_CHANNEL_S, STEP_CHANNELS, resample
+from shiftlab.data.resample import SHORT_CHANNEL_S, on_change, resample
 from shiftlab.errors import DataError
 
 MDF_SUFFIXES = (".mf4", ".mdf", ".dat")
@@ -112,7 +112,7 @@ MIN_STRETCH_S = 0.2
 def _stretch_bounds(timed: dict, rate: float) -> tuple[list, list, dict]:
     """([a, b] of every stretch in which every channel is logged, [a, b] of the dropped
     ones, {channel: [first, last]} of the channels that start or end inside the others)."""
-    measured = {c: t for c, (t, _) in timed.items() if c not in STEP_CHANNELS}
+    measured = {c: t for c, (t, _) in timed.items() if not on_change(c, t, rate)}
     lo = min(float(t[0]) for t, _ in timed.values())
     hi = max(float(t[-1]) for t in measured.values())
     gaps, short = [], {}
@@ -155,7 +155,8 @@ def _read_mdf(path, channel_map, rate, check_plausibility, split) -> list[Experi
         _validate.check_finite(sname, x, src)
         _validate.check_finite(f"{sname}` time `t", t, src)
         _validate.check_time(t, f"{src}: channel `{sname}`")
-        gap = None if canon in STEP_CHANNELS else _validate.find_gap(t)  # gear: on change
+        held = on_change(canon, t, rate)  # the gear, a command logged on change: held
+        gap = None if held else _validate.find_gap(t)  # between its samples, no gap
         if gap is not None and not split:  # resampling would invent the missing samples
             r, step, med = gap
             raise DataError(
@@ -188,8 +189,8 @@ def _read_mdf(path, channel_map, rate, check_plausibility, split) -> list[Experi
                         f"is logged, lasts {MIN_STRETCH_S:g} s; log without gaps")
     out = []
     for i, (a, b) in enumerate(keep):
-        part = {c: (t, x) if c in STEP_CHANNELS else (t[(t >= a) & (t <= b)],
-                                                       x[(t >= a) & (t <= b)])
+        part = {c: (t, x) if on_change(c, t, rate) else (t[(t >= a) & (t <= b)],
+                                                          x[(t >= a) & (t <= b)])
                 for c, (t, x) in timed.items()}
         info = {"stretch": i, "stretch_s": [a, b]}
         if len(keep) > 1 or dropped or short:

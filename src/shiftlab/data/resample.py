@@ -126,21 +126,38 @@ def resample(exp_or_channels, rate: float = 100.0, *, t_start: float | None = No
             f"{type(exp_or_channels).__name__}"
         )
     chans = {k: _check(k, *tv) for k, tv in chans.items()}
-    _refuse_gaps(chans, step_channels)
-    lo, hi = _common_span(chans, step_channels)
+    held = {k for k, (t, _) in chans.items()
+            if on_change(k, t, rate, step_channels, command_channels)}
+    _refuse_gaps(chans, held)
+    lo, hi = _common_span(chans, held)
     if t_start is not None:
         lo = max(lo, float(t_start))
     if t_end is not None:
         hi = min(hi, float(t_end))
     grid = uniform_grid(lo, hi, rate)
     out = {
-        k: resample_channel(t, x, grid, rate, step=k in step_channels,
+        k: resample_channel(t, x, grid, rate, step=k in held,
                             antialias=antialias and k not in command_channels)
         for k, (t, x) in chans.items() if k != "_"
     }
     meta.update(metadata or {})
     meta["resample_rate_Hz"] = rate
     return Experiment(grid, out, meta, nm)
+
+
+def on_change(channel: str, t, rate: float | None = None, step_channels=STEP_CHANNELS,
+              command_channels=COMMAND_CHANNELS) -> bool:
+    """True for a channel held between its samples: a step channel (the gear), or a
+    command logged on change - a set value whose time steps have gaps (steps over
+    ``validate.GAP_FACTOR`` × its median): it holds between them (a ramp drawn across a
+    5 s hold would be invented), where a measured channel's gap is missing data.  A
+    command logged at a steady rate, however slow, is interpolated (a ramp sampled at
+    20 Hz is exact that way); ``rate`` is the grid's [Hz], for the callers' symmetry."""
+    from shiftlab.data.validate import find_gap
+
+    if channel in step_channels:
+        return True
+    return channel in command_channels and np.size(t) > 2 and find_gap(t) is not None
 
 
 def _refuse_gaps(chans: dict, step_channels) -> None:
@@ -188,5 +205,6 @@ def _common_span(chans: dict, step_channels) -> tuple[float, float]:
     return lo, hi
 
 
-__all__ = ["COMMAND_CHANNELS", "STEP_CHANNELS", "lowpass", "resample", "resample_channel",
+__all__ = ["COMMAND_CHANNELS", "STEP_CHANNELS", "lowpass", "on_change", "resample",
+           "resample_channel",
            "uniform_grid"]
