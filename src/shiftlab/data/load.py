@@ -22,7 +22,13 @@ from shiftlab.data.io import (
     read_sidecar,
     read_table,
 )
-from shiftlab.data.mdf import MDF_SUFFIXES, MIN_STRETCH_S, read_mdf, read_mdf_stretches
+from shiftlab.data.mdf import (
+    MDF_SUFFIXES,
+    MIN_STRETCH_S,
+    read_mdf,
+    read_mdf_stretches,
+    stretch_metadata,
+)
 from shiftlab.data.resample import resample
 from shiftlab.data.segment import locate_command
 from shiftlab.errors import ConfigError, DataError
@@ -179,11 +185,7 @@ def load_log_stretches(path, channel_map=None, rate: float | None = None,
     out = []
     for i, (a, b) in enumerate(keep):
         exp = whole.slice(a, b)
-        exp.metadata.update({"stretch": i, "stretch_s": [a, b]})
-        if len(keep) > 1 or dropped:
-            exp.metadata["stretches"] = len(keep)
-        if dropped:
-            exp.metadata["dropped_stretches_s"] = dropped
+        exp.metadata.update(stretch_metadata(i, [a, b], len(keep), dropped))
         out.append(exp if rate is None else resample(exp, rate))
     return out
 

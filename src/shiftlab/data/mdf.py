@@ -18,7 +18,7 @@ import numpy as np
 from shiftlab.data import validate as _validate
 from shiftlab.data.channel_map import ChannelMap
 from shiftlab.data.experiment import CANONICAL_COLUMNS, REQUIRED_COLUMNS, Experiment
-from shiftlab.data.resample import SHORT_CHANNEL_S, on_change, resample
+from shiftlab.data.resample import SHORT_CHANNEL_S, STEP_CHANNELS, on_change, resample
 from shiftlab.errors import DataError
 
 MDF_SUFFIXES = (".mf4", ".mdf", ".dat")
@@ -109,10 +109,12 @@ def read_mdf_stretches(path, channel_map: ChannelMap | dict | None = None,
 MIN_STRETCH_S = 0.2
 
 
-def _stretch_bounds(timed: dict, rate: float) -> tuple[list, list, dict]:
+def _stretch_bounds(timed: dict, held: set, rate: float) -> tuple[list, list, dict]:
     """([a, b] of every stretch in which every channel is logged, [a, b] of the dropped
-    ones, {channel: [first, last]} of the channels that start or end inside the others)."""
-    measured = {c: t for c, (t, _) in timed.items() if not on_change(c, t, rate)}
+    ones, {channel: [first, last]} of the channels that start or end inside the others);
+    ``held``: the channels held between their samples (:func:`~shiftlab.data.resample.
+    on_change`)."""
+    measured = {c: t for c, (t, _) in timed.items() if c not in held}
     lo = min(float(t[0]) for t, _ in timed.values())
     hi = max(float(t[-1]) for t in measured.values())
     gaps, short = [], {}
@@ -146,7 +148,7 @@ def _read_mdf(path, channel_map, rate, check_plausibility, split) -> list[Experi
         if c != "time_s" and c not in m.channels:
             raise DataError(cmap.missing_message(c, list(raw), src,
                                                  used=[v[0] for v in m.sources.values()]))
-    timed, glitches = {}, []
+    timed, glitches, held_set = {}, [], set()
     for canon, x in m.channels.items():
         if canon == "time_s":
             continue
@@ -155,8 +157,8 @@ def _read_mdf(path, channel_map, rate, check_plausibility, split) -> list[Experi
         _validate.check_finite(sname, x, src)
         _validate.check_finite(f"{sname}` time `t", t, src)
         _validate.check_time(t, f"{src}: channel `{sname}`")
-        held = on_change(canon, t, rate)  # the gear, a command logged on change: held
-        gap = None if held else _validate.find_gap(t)  # between its samples, no gap
+        held = on_change(canon, t)  # the gear, a command logged on change: held between
+        gap = None if held else _validate.find_gap(t)  # its samples, so no gap
         if gap is not None and not split:  # resampling would invent the missing samples
             r, step, med = gap
             raise DataError(
@@ -169,6 +171,8 @@ def _read_mdf(path, channel_map, rate, check_plausibility, split) -> list[Experi
         if g:  # resampling smears them; said after the unit checks (a unit slip first)
             glitches.append(g.replace("at row", "at sample", 1))
         timed[canon] = (t, x)
+        if held:
+            held_set.add(canon)
     meta = {
         "source": src,
         "channel_sources": {k: list(v) for k, v in m.sources.items()},
@@ -183,27 +187,39 @@ def _read_mdf(path, channel_map, rate, check_plausibility, split) -> list[Experi
         return _refuse_glitches([_checked(resample(timed, rate, name=path.stem,
                                                    metadata=meta), src, m,
                                           check_plausibility)], glitches, src)
-    keep, dropped, short = _stretch_bounds(timed, rate)
+    keep, dropped, short = _stretch_bounds(timed, held_set, rate)
     if not keep:
         raise DataError(f"{src}: no stretch between its logging gaps, in which every channel "
                         f"is logged, lasts {MIN_STRETCH_S:g} s; log without gaps")
     out = []
     for i, (a, b) in enumerate(keep):
-        part = {c: (t, x) if on_change(c, t, rate) else (t[(t >= a) & (t <= b)],
-                                                          x[(t >= a) & (t <= b)])
+        part = {c: (t, x) if c in held_set else (t[(t >= a) & (t <= b)],
+                                                   x[(t >= a) & (t <= b)])
                 for c, (t, x) in timed.items()}
-        info = {"stretch": i, "stretch_s": [a, b]}
-        if len(keep) > 1 or dropped or short:
-            info["stretches"] = len(keep)
-        if dropped:
-            info["dropped_stretches_s"] = dropped
-        if short:
-            info["short_channels"] = {m.sources[c][0]: v for c, v in short.items()}
+        info = stretch_metadata(i, [a, b], len(keep), dropped,
+                                {m.sources[c][0]: v for c, v in short.items()})
         exp = resample(part, rate, name=path.stem, metadata={**meta, **info},
-                       t_start=a, t_end=b)
+                       t_start=a, t_end=b, step_channels=STEP_CHANNELS | held_set)
         out.append(_checked(exp, f"{src} (its stretch {a:.6g}..{b:.6g} s)", m,
                             check_plausibility))
     return _refuse_glitches(out, glitches, src)
+
+
+def stretch_metadata(i: int, span: list, n_stretches: int, dropped: list,
+                     short: dict | None = None) -> dict:
+    """The metadata of stretch ``i`` (its [first, last] time ``span`` [s]) of a log read as
+    ``n_stretches`` (``dropped``: the [a, b] left out as too short; ``short``: file channel
+    -> [first, last] of those logged over less of the log); ``stretches`` only where the
+    log was split or something was left out (:func:`~shiftlab.data.segment.
+    stretch_notes` says it then)."""
+    info = {"stretch": i, "stretch_s": list(span)}
+    if n_stretches > 1 or dropped or short:
+        info["stretches"] = n_stretches
+    if dropped:
+        info["dropped_stretches_s"] = dropped
+    if short:
+        info["short_channels"] = short
+    return info
 
 
 def _refuse_glitches(out: list, glitches: list, src: str) -> list:

@@ -127,7 +127,7 @@ def resample(exp_or_channels, rate: float = 100.0, *, t_start: float | None = No
         )
     chans = {k: _check(k, *tv) for k, tv in chans.items()}
     held = {k for k, (t, _) in chans.items()
-            if on_change(k, t, rate, step_channels, command_channels)}
+            if on_change(k, t, step_channels, command_channels)}
     _refuse_gaps(chans, held)
     lo, hi = _common_span(chans, held)
     if t_start is not None:
@@ -145,14 +145,14 @@ def resample(exp_or_channels, rate: float = 100.0, *, t_start: float | None = No
     return Experiment(grid, out, meta, nm)
 
 
-def on_change(channel: str, t, rate: float | None = None, step_channels=STEP_CHANNELS,
+def on_change(channel: str, t, step_channels=STEP_CHANNELS,
               command_channels=COMMAND_CHANNELS) -> bool:
     """True for a channel held between its samples: a step channel (the gear), or a
     command logged on change - a set value whose time steps have gaps (steps over
     ``validate.GAP_FACTOR`` × its median): it holds between them (a ramp drawn across a
     5 s hold would be invented), where a measured channel's gap is missing data.  A
     command logged at a steady rate, however slow, is interpolated (a ramp sampled at
-    20 Hz is exact that way); ``rate`` is the grid's [Hz], for the callers' symmetry."""
+    20 Hz is exact that way)."""
     from shiftlab.data.validate import find_gap
 
     if channel in step_channels:

@@ -258,13 +258,15 @@ def segment_stretches(stretches, before: float = 0.5, after: float = 1.5,
     segs, first = [], 0
     for log in stretches:
         times, how = detect_upshifts(log, from_gear, to_gear, **detect_kw)
-        segs += _cut(log, times, how, before, after, f"{from_gear}{to_gear}", first)
+        segs += _cut(log, times, how, before, after, (from_gear, to_gear), first)
         first += len(times)
     return segs
 
 
-def _cut(log, times, how, before, after, tag, first) -> list[Experiment]:
-    """The segments of ``log`` around the commands ``times``, numbered from ``first``."""
+def _cut(log, times, how, before, after, gears, first) -> list[Experiment]:
+    """The segments of ``log`` around the commands ``times`` of the ``gears`` (from, to)
+    shift, numbered from ``first``."""
+    tag = f"{gears[0]}{gears[1]}"
     segs = []
     for k, tc in enumerate(times, start=first):
         t0, t1 = tc - before, tc + after
@@ -282,7 +284,7 @@ def _cut(log, times, how, before, after, tag, first) -> list[Experiment]:
             "source_log": log.name,
             "window_s": [float(t0), float(t1)],
             "window_truncated": bool(t0 < log.time[0] or t1 > log.time[-1]),
-            "shift": f"{tag[0]}-{tag[1:]}",
+            "shift": f"{gears[0]}-{gears[1]}",
         })
         # another shift in the window: its command, or its shift after a command just
         # before the window (identify then finds two upshifts in the file)

@@ -284,10 +284,10 @@ def glitch_problem(channel: str, x, t, name: str | None = None,
     floor = glitch_floor(channel, np.median(np.diff(t)) if t.size > 1 else 0.01)
     if floor is None:
         return None
-    rows = glitch_rows(x, floor, GLITCH_MAX_RUN.get(channel, GLITCH_RUN))
-    label = f"`{channel}`" if name in (None, channel) else f"`{name}` (read as `{channel}`)"
+    rows = glitch_rows(x, floor, GLITCH_MAX_RUN[channel])
     if rows.size == 0:
         return None
+    label = f"`{channel}`" if name in (None, channel) else f"`{name}` (read as `{channel}`)"
     r = int(rows[0])
     more = f" (and {rows.size - 1} more)" if rows.size > 1 else ""
     return (f"{label} jumps from {x[r - 1]:.6g} to {x[r]:.6g} and back at {where(r, csv)} (t "
