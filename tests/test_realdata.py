@@ -4,6 +4,7 @@ segmentation, and the whole chain log -> segments -> metrics."""
 from __future__ import annotations
 
 import gc
+import json
 import math
 
 import numpy as np
@@ -18,6 +19,7 @@ from shiftlab.data import (
     write_experiment,
     write_mdf,
 )
+from shiftlab.data.experiment import CANONICAL_COLUMNS
 from shiftlab.data.segment import detect_upshifts
 from shiftlab.errors import DataError
 from shiftlab.metrics import shift_quality
@@ -70,6 +72,40 @@ def test_mdf4_round_trip_mixed_rasters_and_units(tmp_path):
     q, q_ref = shift_quality(back), shift_quality(ref)
     assert q.shift_time_s == pytest.approx(q_ref.shift_time_s, abs=0.02)
     assert q.torque_dip_Nm == pytest.approx(q_ref.torque_dip_Nm, abs=15.0)
+
+
+def test_a_multi_raster_csv_reads_each_channel_at_its_own_samples(tmp_path):
+    """A CSV export of a multi-raster log (the 50 Hz channels hold a value every 20th row
+    of the 1000 Hz table, empty between) is refused with the advice to resample; with a
+    rate it reads as the MDF4 log of the same samples does."""
+    sig = _vendor_signals(synthetic_shift(fs=1000.0, t0=-0.5, t1=1.5))
+    tf = sig["EngSpeed"][0]
+    df = pd.DataFrame({"Time [s]": tf})
+    for name, (t, x, unit) in sig.items():
+        col = np.full(tf.size, np.nan)
+        col[np.searchsorted(tf, t - 1e-9)] = x
+        df[f"{name} [{unit}]"] = col
+    p = tmp_path / "rasters.csv"
+    df.to_csv(p, index=False, float_format="%.17g")
+    with pytest.raises(DataError, match=r"`EngTorque \[N.m\]` holds a value in every 20th "
+                                        r"row only.*`shiftlab import` does"):
+        load_shift_files(p)
+    [csv] = load_shift_files(p, rate=100.0)
+    mdf = read_mdf(write_mdf(sig, tmp_path / "log.mf4"), rate=100.0)
+    np.testing.assert_allclose(csv.time, mdf.time, rtol=0, atol=1e-12)
+    for c in mdf.channels:
+        np.testing.assert_allclose(csv[c], mdf[c], rtol=1e-9, atol=1e-9, err_msg=c)
+    assert csv.metadata["raster_rates_hz"]["EngTorque [N.m]"] == pytest.approx(50.0)
+    assert "EngSpeed [1/min]" not in csv.metadata["raster_rates_hz"]
+    wrong = df.rename(columns={"ClutchPressure_Oncoming [kPa]": "ClutchPressure_Oncoming [bar]"})
+    wrong.to_csv(p, index=False, float_format="%.17g")  # checked once resampled
+    with pytest.raises(DataError, match=r"rasters.csv \(resampled\).*oncoming_pressure_bar"):
+        load_shift_files(p, rate=100.0)
+    df.loc[300:400, "EngTorque [N.m]"] = np.nan  # 0.1 s of one channel lost: not a raster
+    df.to_csv(p, index=False, float_format="%.17g")
+    with pytest.raises(DataError, match=r"`EngTorque \[N.m\]` \(read as `engine_torque_Nm`\) "
+                                        "has a gap of 0.14 s"):
+        load_shift_files(p, rate=100.0)
 
 
 def test_mdf4_exact_for_canonical_experiment(tmp_path):
@@ -358,6 +394,62 @@ def test_user_csv_with_vendor_names_and_header_units(tmp_path):
     assert "Comment" in back.metadata["unmapped_channels"]
     [r50] = load_shift_files(p, cmap, rate=50.0)
     assert r50.dt == pytest.approx(0.02)
+    assert r50.metadata["source_rate_Hz"] == pytest.approx(100.0)
+    with pytest.warns(UserWarning, match="resampled to 400 Hz, but no measured channel is "
+                                         "logged faster than 100 Hz"):
+        load_shift_files(p, cmap, rate=400.0)
+
+
+def _with_units_row(df, units, path, **kw):
+    """``df`` written as a logger exports it: header, units row, data."""
+    head = pd.DataFrame([units], columns=df.columns)
+    pd.concat([head.astype(object), df.astype(object)]).to_csv(path, index=False, **kw)
+
+
+def test_a_units_row_under_the_header_declares_the_units(tmp_path):
+    """INCA/CANape-style CSV: a units row under the header converts each channel (the
+    lines quoted in messages count it), a `-` cell declares none, a canonical file's
+    units row converts like its sidecar and may not contradict it."""
+    exp = synthetic_shift(noise=1.0)
+    df = pd.DataFrame({
+        "Time": exp.time, "EngSpeed": exp["engine_speed_rpm"],
+        "TurbineSpeed": exp["turbine_speed_rpm"] / RPM_PER_RAD_S,
+        "n_out": exp["propshaft_speed_rpm"], "T_prop": exp["propshaft_torque_Nm"],
+        "EngTorque": exp["engine_torque_Nm"], "p_off": exp["offgoing_pressure_bar"] * 100.0,
+        "p_on": exp["oncoming_pressure_bar"], "Counter": np.arange(exp.time.size)})
+    units = ["s", "1/min", "rad/s", "rpm", "[Nm]", "N.m", "kPa", "bar", "-"]
+    for kw in ({}, {"sep": ";", "decimal": ","}):
+        p = tmp_path / "units_row.csv"
+        _with_units_row(df, units, p, float_format="%.17g", **kw)
+        [back] = load_shift_files(p)
+        for c in exp.channels:
+            if c in back:
+                np.testing.assert_allclose(back[c], exp[c], rtol=1e-12, atol=1e-9,
+                                           err_msg=c)
+        assert "turbine_speed_rpm" not in back.metadata.get("assumed_units", {})
+    bad = df.astype(object)
+    bad.loc[7, "EngSpeed"] = "ERR"
+    _with_units_row(bad, units, p)
+    with pytest.raises(DataError, match=r"`EngSpeed` has text 'ERR' at row 7 \(line 10\)"):
+        load_shift_files(p)
+    _with_units_row(df, ["s", "rpm", "rad/s", "rpm", "Nm", "Nm", "kPa", "bar", "sheep"], p)
+    [back] = load_shift_files(p)  # an unknown unit on an unmapped channel does not matter
+    assert "Counter" in back.metadata["unmapped_channels"]
+
+    can = exp.to_frame()
+    cu = ["kPa" if c == "oncoming_pressure_bar" else CANONICAL_COLUMNS.get(c, "-")
+          for c in can.columns]
+    can["oncoming_pressure_bar"] = can["oncoming_pressure_bar"] * 100.0
+    q = tmp_path / "canonical.csv"
+    _with_units_row(can, cu, q, float_format="%.17g")
+    [back] = load_shift_files(q)
+    np.testing.assert_allclose(back["oncoming_pressure_bar"], exp["oncoming_pressure_bar"],
+                               rtol=1e-12, atol=1e-12)
+    q.with_name(q.name + ".json").write_text(
+        json.dumps({"units": {"oncoming_pressure_bar": "bar"}}))
+    with pytest.raises(DataError, match="`oncoming_pressure_bar` is in `kPa` by the file's "
+                                        "units row and in `bar` by its sidecar"):
+        load_shift_files(q)
 
 
 def test_semicolon_decimal_comma_csv_reads_as_the_comma_one(tmp_path):

@@ -62,6 +62,39 @@ def csv_header(path) -> tuple[dict, list[str]]:
     return dialect, [c.strip() for c in names]
 
 
+#: a units-row cell that declares no unit (a gear, a flag, a counter)
+NO_UNIT = ("", "-", "--", "\u2013", "\u2014", "[]", "[-]", "()")
+
+
+def csv_units_row(path, dialect: dict, names) -> dict[str, str] | None:
+    """A units row under the header (what INCA, CANape and many loggers export: ``rpm;
+    Nm; bar; ...``) as {column: unit}, or None.  It is one when none of its cells is a
+    number and at least one is a unit shiftlab knows (bare or in brackets, ``[rpm]``);
+    cells such as ``-`` declare none (:data:`NO_UNIT`).  Unknown units are kept: the
+    channel map names one that a mapped channel needs."""
+    import csv
+
+    with open(path, newline="", encoding="utf-8", errors="replace") as f:
+        f.readline()
+        line = f.readline()
+    if not line.strip():
+        return None
+    cells = [c.strip() for c in next(csv.reader([line], delimiter=dialect["sep"]), [])]
+    units, known = {}, False
+    for name, cell in zip(names, cells, strict=False):
+        try:
+            float(cell.replace(",", ".") if dialect["decimal"] == "," else cell)
+            return None  # a number: a data row
+        except ValueError:
+            pass
+        unit = cell[1:-1].strip() if cell[:1] + cell[-1:] in ("[]", "()") else cell
+        if cell in NO_UNIT or unit in NO_UNIT:
+            continue
+        units[name] = unit
+        known = known or _units.is_known(unit)
+    return units if known else None
+
+
 def _refuse_duplicate_columns(path: Path, names) -> None:
     """A CSV header naming one column twice (pandas would rename the second ``name.1``
     and the first would be used silently)."""
@@ -199,8 +232,15 @@ def _check_command_in_file(exp: Experiment, path) -> None:
             "(or import the whole log with `shiftlab import --segment`)")
 
 
-def read_table(path) -> tuple[pd.DataFrame, bool]:
-    """Read a CSV or Parquet file as a DataFrame (no checks); (frame, is_csv)."""
+def read_table(path) -> tuple[pd.DataFrame, int]:
+    """Read a CSV or Parquet file as a DataFrame (no checks); (frame, header lines): the
+    CSV's lines before its data (1, or 2 with a units row), 0 for Parquet.  Its units
+    row is :func:`read_table_units`'s."""
+    return read_table_units(path)[:2]
+
+
+def read_table_units(path) -> tuple[pd.DataFrame, int, dict[str, str]]:
+    """(frame, header lines, {column: unit} of a CSV's units row, else {}); no checks."""
     path = Path(path)
     if not path.exists():
         raise DataError(f"{path}: no such file")
@@ -208,8 +248,10 @@ def read_table(path) -> tuple[pd.DataFrame, bool]:
     if fmt == "csv":
         dialect, names = csv_header(path)
         _refuse_duplicate_columns(path, names)  # the header alone, before the parse
+        units = csv_units_row(path, dialect, names)
+        skip = {"skiprows": [1]} if units is not None else {}
         try:
-            df = pd.read_csv(path, skipinitialspace=True, **dialect, **_ROUND_TRIP)
+            df = pd.read_csv(path, skipinitialspace=True, **dialect, **skip, **_ROUND_TRIP)
         except pd.errors.EmptyDataError:
             raise DataError(
                 f"{path}: the file is empty; expected a header line with the column names "
@@ -219,7 +261,7 @@ def read_table(path) -> tuple[pd.DataFrame, bool]:
             why = " ".join(str(e).split())  # pandas' message spans lines
             raise DataError(f"{path}: not a readable CSV file ({why}); expected comma-"
                             "separated columns with one header line") from None
-        return df, True
+        return df, 1 + bool(skip), units or {}
     import pyarrow as pa
 
     if path.stat().st_size == 0:
@@ -231,7 +273,21 @@ def read_table(path) -> tuple[pd.DataFrame, bool]:
             f"{path}: not a readable Parquet file ({type(e).__name__}: {e}); it may be "
             "truncated or corrupt: write it again"
         ) from None
-    return df, False
+    return df, 0, {}
+
+
+def row_units(path, side: dict, row: dict) -> dict[str, str]:
+    """The sidecar's units with a CSV units row's: one that the two declare differently
+    is a DataError naming both."""
+    units = dict(side.get("units", {}))
+    for c, u in row.items():
+        v = units.get(c)
+        if v is not None and _units.is_known(u) and _units.is_known(v) \
+                and _units.normalize_unit(u) != _units.normalize_unit(v):
+            raise DataError(f"{path}: column `{c}` is in `{u}` by the file's units row and in "
+                            f"`{v}` by its sidecar ({sidecar_path(path).name}); correct one")
+        units.setdefault(c, u)
+    return units
 
 
 def read_experiment(path, check_plausibility: bool = True,
@@ -246,12 +302,12 @@ def read_experiment(path, check_plausibility: bool = True,
     resamples it next, so jittered or mixed time steps pass).
     """
     path = Path(path)
-    df, csv = read_table(path)
+    df, csv, row = read_table_units(path)
     side = read_sidecar(path)
     src = str(path)
     df.columns = [str(c).strip() for c in df.columns]
     df = _validate.check_table(df, src, csv)
-    units = dict(side.get("units", {}))
+    units = row_units(path, side, row)
     for c in df.columns:
         u = units.get(c)
         cu = CANONICAL_COLUMNS.get(c)
@@ -260,7 +316,8 @@ def read_experiment(path, check_plausibility: bool = True,
         try:
             df[c] = _units.convert(df[c].to_numpy(), u, cu)
         except DataError as e:
-            raise DataError(f"{sidecar_path(path)}: column `{c}`: {e}") from None
+            said = sidecar_path(path) if c in side.get("units", {}) else f"{path} (units row)"
+            raise DataError(f"{said}: column `{c}`: {e}") from None
         units[c] = cu
     meta = dict(side.get("metadata", {}))
     meta["source"] = src

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from shiftlab.data import validate as _validate
 from shiftlab.data.channel_map import ChannelMap
 from shiftlab.data.experiment import CANONICAL_COLUMNS, REQUIRED_COLUMNS, Experiment
@@ -20,7 +22,8 @@ from shiftlab.data.io import (
     expand_paths,
     read_experiment,
     read_sidecar,
-    read_table,
+    read_table_units,
+    row_units,
 )
 from shiftlab.data.mdf import (
     MDF_SUFFIXES,
@@ -46,26 +49,49 @@ def _as_map(channel_map) -> ChannelMap | None:
     return ChannelMap.from_dict(dict(channel_map))
 
 
+#: what to do with a table channel logged at a slower raster (validate.raster_stride)
+RASTER_HINT = ("resample the file, which reads each channel at its own samples: "
+               "`shiftlab import` does (at `--rate`, 100 Hz unless told), identify and "
+               "optimize with `[data] rate_hz` in the --config TOML (Python: rate=...)")
+
+
 def read_mapped_table(path, channel_map: ChannelMap | None = None,
-                      check_plausibility: bool = True, resampled: bool = False) -> Experiment:
+                      check_plausibility: bool = True, resampled: bool = False,
+                      rasters: bool = False) -> Experiment:
     """Read a CSV/Parquet table with user channel names through a ChannelMap
-    (``resampled``: it is resampled next, so jittered or mixed time steps pass)."""
+    (``resampled``: it is resampled next, so jittered or mixed time steps pass).
+
+    ``rasters`` (it is resampled next): a channel logged at a slower raster than the table
+    (empty cells between its samples, :func:`~shiftlab.data.validate.raster_stride`)
+    keeps its empty cells as NaN, for :func:`resample_table` to read it at its own
+    samples; ``metadata["raster_rates_hz"]`` names them, and the plausibility checks wait
+    for the resampled record (the glitch check runs here, on each channel's own samples).
+    Without it such a channel is refused with that advice."""
     path = Path(path)
     src = str(path)
     cmap = channel_map or ChannelMap()
-    df, csv = read_table(path)
+    df, csv, row = read_table_units(path)
     side = read_sidecar(path)
     df.columns = [str(c).strip() for c in df.columns]
     _validate.check_rows(len(df), src)
     df = _validate.numeric_frame(df, src, csv)
-    m = cmap.apply({c: df[c].to_numpy() for c in df.columns}, side.get("units"), src)
+    m = cmap.apply({c: df[c].to_numpy() for c in df.columns}, row_units(path, side, row),
+                   src)
     for c in REQUIRED_COLUMNS:
         if c not in m.channels:
             raise DataError(cmap.missing_message(c, df.columns, src,
                                                  used=[v[0] for v in m.sources.values()]))
+    t = m.channels["time_s"]
+    strides = {}
     for canon, x in m.channels.items():
-        _validate.check_finite(m.sources[canon][0], x, src, csv)
-    _validate.check_time(m.channels["time_s"], src, csv)
+        name = m.sources[canon][0]
+        k = _validate.raster_stride(x) if rasters and canon != "time_s" else None
+        if k:
+            strides[canon] = k
+            continue
+        _validate.check_finite(name, x, src, csv,
+                               raster_hint="" if rasters or canon == "time_s" else RASTER_HINT)
+    _validate.check_time(t, src, csv)
     meta = dict(side.get("metadata", {}))
     meta.update({
         "source": src,
@@ -74,11 +100,41 @@ def read_mapped_table(path, channel_map: ChannelMap | None = None,
     })
     if m.assumed:
         meta["assumed_units"] = {c: CANONICAL_COLUMNS[c] for c in m.assumed}
+    if strides:
+        rate = 1.0 / float(np.median(np.diff(t)))
+        meta["raster_rates_hz"] = {m.sources[c][0]: rate / k for c, k in strides.items()}
     chans = {k: v for k, v in m.channels.items() if k != "time_s"}
-    exp = Experiment(m.channels["time_s"], chans, meta, str(side.get("name", path.stem)))
-    if check_plausibility:
+    exp = Experiment(t, chans, meta, str(side.get("name", path.stem)))
+    if check_plausibility and strides:  # on each channel's own samples; the rest later
+        glitches = [g.replace("at row", "at sample", 1) for c, x in chans.items()
+                    for ok in [~np.isnan(x)]
+                    if (g := _validate.glitch_problem(c, x[ok], t[ok], m.sources[c][0]))]
+        _validate.refuse_glitches([], glitches, src)
+    elif check_plausibility:
         _validate.check_plausibility(exp, src, csv, resampled)
     return exp
+
+
+def resample_table(exp: Experiment, rate: float, check_plausibility: bool = True,
+                   ) -> Experiment:
+    """A table's Experiment resampled to ``rate`` [Hz]: a multi-raster one (NaN between a
+    channel's samples, ``metadata["raster_rates_hz"]``) from each channel's own samples,
+    then checked for plausibility (:func:`read_mapped_table` left that to here)."""
+    if "raster_rates_hz" not in exp.metadata:
+        return resample(exp, rate)
+    timed = {c: (exp.time[ok], x[ok]) for c, x in exp.channels.items()
+             for ok in [~np.isnan(x)]}
+    src = exp.metadata.get("source", exp.name)
+    try:
+        out = resample(timed, rate, name=exp.name, metadata=exp.metadata)
+    except DataError as e:  # (a gap in a channel's own samples; resample names no file)
+        msg = str(e)
+        for c, (name, _) in exp.metadata.get("channel_sources", {}).items():
+            msg = msg.replace(f"channel `{c}`", f"channel `{name}` (read as `{c}`)")
+        raise DataError(f"{src}: {msg}") from None
+    if check_plausibility:
+        _validate.check_plausibility(out, f"{src} (resampled)", glitches=False)
+    return out
 
 
 def _is_canonical(path: Path) -> bool:
@@ -124,9 +180,12 @@ def load_shift_file(path, channel_map=None, rate: float | None = None,
     """Load one shift file (CSV, Parquet or MDF4); resample to ``rate`` [Hz] if given.
 
     MDF logs are always resampled (to :data:`DEFAULT_RATE_HZ` when ``rate`` is None),
-    because their channels have their own rasters.  ``locate``: a file that gives no shift
-    command time gets one at the on-coming clutch's fill start, with a warning
-    (:func:`~shiftlab.data.segment.locate_command`); False for a drive log to be
+    because their channels have their own rasters; so, with ``rate``, are the channels of
+    a table exported from a multi-raster log (empty cells between a slower channel's
+    samples, :func:`read_mapped_table`).  A CSV's units row under the header declares
+    its columns' units (:func:`~shiftlab.data.io.csv_units_row`).  ``locate``: a file
+    that gives no shift command time gets one at the on-coming clutch's fill start, with
+    a warning (:func:`~shiftlab.data.segment.locate_command`); False for a drive log to be
     segmented.
     """
     path = Path(path)
@@ -141,18 +200,21 @@ def load_shift_file(path, channel_map=None, rate: float | None = None,
             f"{path}: unsupported file type `{path.suffix}`; supported: "
             + ", ".join(SUFFIXES)
         )
-    exp = _read_table(path, cmap, check_plausibility, resampled=rate is not None)
+    exp = _read_table(path, cmap, check_plausibility, resampled=rate is not None,
+                      rasters=rate is not None)
     if rate is not None:
-        exp = resample(exp, rate)
+        exp = resample_table(exp, rate, check_plausibility)
     return locate_command(exp) if locate else exp
 
 
-def _read_table(path: Path, cmap, check_plausibility: bool, resampled: bool) -> Experiment:
+def _read_table(path: Path, cmap, check_plausibility: bool, resampled: bool,
+                rasters: bool = False) -> Experiment:
     """A CSV/Parquet shift table: canonical (its sidecar's units) or through ``cmap``."""
     if _is_canonical(path):  # shiftlab's own columns (and sidecar): no map applies
         _refuse_map_of_canonical(path, cmap)
         return read_experiment(path, check_plausibility, resampled=resampled)
-    return read_mapped_table(path, cmap, check_plausibility, resampled=resampled)
+    return read_mapped_table(path, cmap, check_plausibility, resampled=resampled,
+                             rasters=rasters)
 
 
 def load_log_stretches(path, channel_map=None, rate: float | None = None,
@@ -173,7 +235,8 @@ def load_log_stretches(path, channel_map=None, rate: float | None = None,
     if path.suffix.lower() not in TABLE_SUFFIXES:
         raise DataError(f"{path}: unsupported file type `{path.suffix}`; supported: "
                         + ", ".join(SUFFIXES))
-    whole = _read_table(path, cmap, check_plausibility, resampled=True)  # (gaps: cut here)
+    whole = _read_table(path, cmap, check_plausibility, resampled=True,  # (gaps: cut here)
+                        rasters=rate is not None)
     t = whole.time
     cuts = [0, *(int(i) + 1 for i in _validate.gap_indices(t)), t.size]
     parts = [(float(t[a]), float(t[b - 1])) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
@@ -186,7 +249,7 @@ def load_log_stretches(path, channel_map=None, rate: float | None = None,
     for i, (a, b) in enumerate(keep):
         exp = whole.slice(a, b)
         exp.metadata.update(stretch_metadata(i, [a, b], len(keep), dropped))
-        out.append(exp if rate is None else resample(exp, rate))
+        out.append(exp if rate is None else resample_table(exp, rate, check_plausibility))
     return out
 
 
@@ -210,4 +273,4 @@ def loader_fingerprint(channel_map=None, rate: float | None = None) -> dict:
 
 
 __all__ = ["load_log_stretches", "load_shift_file", "load_shift_files", "loader_fingerprint",
-           "read_mapped_table"]
+           "read_mapped_table", "resample_table"]

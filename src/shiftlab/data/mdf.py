@@ -184,7 +184,7 @@ def _read_mdf(path, channel_map, rate, check_plausibility, split) -> list[Experi
         meta["unit_overrides"] = {k: {"file": f, "config": c}
                                   for k, (f, c) in m.overridden.items()}
     if not split:
-        return _refuse_glitches([_checked(resample(timed, rate, name=path.stem,
+        return _validate.refuse_glitches([_checked(resample(timed, rate, name=path.stem,
                                                    metadata=meta), src, m,
                                           check_plausibility)], glitches, src)
     keep, dropped, short = _stretch_bounds(timed, held_set, rate)
@@ -202,7 +202,7 @@ def _read_mdf(path, channel_map, rate, check_plausibility, split) -> list[Experi
                        t_start=a, t_end=b, step_channels=STEP_CHANNELS | held_set)
         out.append(_checked(exp, f"{src} (its stretch {a:.6g}..{b:.6g} s)", m,
                             check_plausibility))
-    return _refuse_glitches(out, glitches, src)
+    return _validate.refuse_glitches(out, glitches, src)
 
 
 def stretch_metadata(i: int, span: list, n_stretches: int, dropped: list,
@@ -220,17 +220,6 @@ def stretch_metadata(i: int, span: list, n_stretches: int, dropped: list,
     if short:
         info["short_channels"] = short
     return info
-
-
-def _refuse_glitches(out: list, glitches: list, src: str) -> list:
-    """``out``, unless the log's own samples have logging glitches (then a DataError)."""
-    if glitches:
-        more = f" (and {len(glitches) - 1} more channel(s): " + "; ".join(glitches[1:]) + ")" \
-            if len(glitches) > 1 else ""
-        raise DataError(f"{src}: channel {glitches[0]}{more}; to read it anyway set `[data] "
-                        "check_plausibility = false` in the --config TOML (Python: "
-                        "check_plausibility=False)")
-    return out
 
 
 def _checked(exp: Experiment, src: str, m, check_plausibility: bool) -> Experiment:

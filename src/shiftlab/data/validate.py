@@ -56,9 +56,10 @@ MAX_CLUTCH_NM_PER_BAR = 200.0
 PRESSURE_COMMAND_FACTOR = 5.0
 
 
-def where(row: int, csv: bool) -> str:
-    """'row r' (0-based data row), plus the file line for CSV files."""
-    return f"row {row} (line {row + 2})" if csv else f"row {row}"
+def where(row: int, csv: bool | int) -> str:
+    """'row r' (0-based data row), plus the file line for CSV files (``csv``: the lines
+    before the data, True for the header alone, 2 with a units row; 0 for Parquet)."""
+    return f"row {row} (line {row + 1 + int(csv)})" if csv else f"row {row}"
 
 
 def numeric_frame(df: pd.DataFrame, source: str, csv: bool = False) -> pd.DataFrame:
@@ -79,10 +80,13 @@ def numeric_frame(df: pd.DataFrame, source: str, csv: bool = False) -> pd.DataFr
             bad = num.isna() & s.notna()
             if bad.any():
                 r = int(np.flatnonzero(bad.to_numpy())[0])
+                units = (" If that line names units: shiftlab reads a units row under the "
+                         "header when its cells are units it knows (rpm, N*m, bar, s, ...) "
+                         "or `-`; correct its spelling") if csv and r == 0 else ""
                 raise DataError(
                     f"{source}: column `{c}` has text {s.iloc[r]!r} at {where(r, csv)}; "
                     "every value must be a number (use an empty cell for a missing value, "
-                    "then fix or drop that row)"
+                    f"then fix or drop that row).{units}"
                 )
             s = num
         out[c] = s.to_numpy(dtype=float)
@@ -125,13 +129,36 @@ def _runs(mask: np.ndarray) -> tuple[int, int, int]:
     return first, last, int(idx.size)
 
 
-def check_finite(name: str, values: np.ndarray, source: str, csv: bool = False) -> None:
+def raster_stride(values: np.ndarray) -> int | None:
+    """Every how many rows a channel logged at a slower raster than the table holds a
+    value (a multi-raster export: empty cells between its samples), or None: when every
+    non-finite cell is empty (NaN), at least two cells hold values, and the median step
+    between them is 2 rows or more.  (A gap in its own samples is then resampling's to
+    refuse, in seconds.)"""
+    x = np.asarray(values, float)
+    ok = ~np.isnan(x)
+    if ok.all() or ok.sum() < 2 or not np.isfinite(x[ok]).all():
+        return None
+    med = float(np.median(np.diff(np.flatnonzero(ok))))
+    return int(round(med)) if med >= 2 else None
+
+
+def check_finite(name: str, values: np.ndarray, source: str, csv: bool = False,
+                 raster_hint: str = "") -> None:
+    """Every value finite, else a DataError naming the rows (``raster_hint``: what to do
+    with a channel at a slower raster, :func:`raster_stride`; empty: not offered)."""
     bad = ~np.isfinite(values)
     if bad.any():
         a, b, n = _runs(bad)
         rows = f"rows {a}-{b}" if b > a else where(a, csv)
         kind = "NaN/empty" if np.isnan(values[a]) else "infinite"
         more = f" ({n} non-finite values in total)" if n > b - a + 1 else ""
+        k = raster_stride(values) if raster_hint else None
+        if k:
+            raise DataError(
+                f"{source}: channel `{name}` holds a value in every {k}th row only, empty "
+                f"between (first at {rows}): it was logged at a slower raster than the "
+                f"table (a multi-raster export); {raster_hint}")
         raise DataError(
             f"{source}: channel `{name}` is {kind} at {rows}{more}; fill the gap "
             "(e.g. interpolate) or cut those rows before loading"
@@ -294,6 +321,17 @@ def glitch_problem(channel: str, x, t, name: str | None = None,
             f"= {t[r]:.6g} s){more}, faster than any shift moves it: a logging glitch (a "
             "lost or 'not available' frame); remove or interpolate those rows, or log "
             "without them")
+
+
+def refuse_glitches(out: list, glitches: list, src: str) -> list:
+    """``out``, unless the log's own samples have logging glitches (then a DataError)."""
+    if glitches:
+        more = f" (and {len(glitches) - 1} more channel(s): " + "; ".join(glitches[1:]) + ")" \
+            if len(glitches) > 1 else ""
+        raise DataError(f"{src}: channel {glitches[0]}{more}; to read it anyway set `[data] "
+                        "check_plausibility = false` in the --config TOML (Python: "
+                        "check_plausibility=False)")
+    return out
 
 
 def check_excitation(values: np.ndarray, names, source: str) -> None:
