@@ -74,6 +74,20 @@ def test_identify_reads_data_section_as_import_does(shift, tmp_path):
     np.testing.assert_allclose(t, imported.time_from_command[:t.size], atol=1e-9)
 
 
+def test_identify_says_what_the_loader_noticed(shift, tmp_path):
+    """A loader warning (here: a grid faster than the log, so its samples in between are
+    interpolated) is in identify's warnings (which its summary prints) and result.json's."""
+    _, vendor = shift
+    cfg = _config(tmp_path, "[data]\nrate_hz = 250.0\n"
+                            "channel_map = { EngSpd = [\"engine_speed_rpm\", \"rad/s\"] }\n")
+    fit = tmp_path / "fit"
+    r = run("identify", "--config", cfg, "--train", vendor, "--max-iter", 1, "--out", fit,
+            "--json")
+    said = "resampled to 250 Hz, but no measured channel is logged faster than 100 Hz"
+    assert any(said in w for w in json.loads(r.stdout)["warnings"])
+    assert any(said in w for w in json.loads((fit / "result.json").read_text())["warnings"])
+
+
 def test_reference_torque_alone_is_applied(tmp_path, shift):
     """`reference_torque_Nm` without a channel map still converts a torque logged in %."""
     import pandas as pd

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -139,8 +140,13 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
             raise ConfigError(f"{p}: no such file; check the path")
         if p.is_dir():
             raise ConfigError(f"{p}: is a folder; pass its shift files, e.g. {p}/*.csv")
-    tr = [load_shift_file(p, channel_map, rate, check_plausibility) for p in train]
-    va = [load_shift_file(p, channel_map, rate, check_plausibility) for p in validate]
+    with warnings.catch_warnings(record=True) as caught:  # kept in the result (the CLI
+        warnings.simplefilter("always")  # prints the result's warnings, not Python's)
+        tr = [load_shift_file(p, channel_map, rate, check_plausibility) for p in train]
+        va = [load_shift_file(p, channel_map, rate, check_plausibility) for p in validate]
+    loaded = list(dict.fromkeys(str(w.message) for w in caught))
+    for w in loaded:  # (a Python caller still sees them as warnings)
+        warnings.warn(w, stacklevel=2)
     for e, p in zip(tr + va, train + validate, strict=True):
         e.name = p.name
         refuse_drive_log(e, p)
@@ -174,6 +180,7 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
                                backend=backend)
     res.train = [str(p) for p in train]
     res.validate = [str(p) for p in validate]
+    res.warnings[:0] = [w for w in loaded if w not in res.warnings]
     if out is not None:
         from shiftlab.cli.common import prepare_out
 
