@@ -769,6 +769,8 @@ def test_calibration_without_logged_commands_keeps_the_plant_nominal(tmp_path, s
                       dict(veh.metadata), "bare")
     _, res = _optimize_files(tmp_path, bare, "bare")
     assert res.baseline_commands == {} and res.baseline_source == ""
+    said = json.loads((tmp_path / "bare" / "control.json").read_text())["baseline_description"]
+    assert said == "the plant's nominal calibration (no logged pressure commands)"
     tab = calibration_table(res)
     tau = tab["time_since_shift_command_s"].to_numpy()
     np.testing.assert_allclose(tab["offgoing_pressure_cmd_bar"],
@@ -830,6 +832,8 @@ def test_plant_shift_baseline_is_its_exact_commands(tmp_path, shift, monkeypatch
     assert tuned.feedforward and tuned.baseline_source == "" and not tuned.baseline_commands
     words = baseline_description(tuned)  # the baseline, not the feedforward replacing it
     assert words.startswith("the plant's nominal calibration") and "replaces" in words
+    assert json.loads((tmp_path / "tuned" / "control.json").read_text())[
+        "baseline_description"] == words  # control.json tells the two "" apart
     veh = _vehicle_shift(shift)
     half = Experiment(veh.time, {k: v for k, v in veh.channels.items()
                                  if k != "oncoming_pressure_cmd_bar"}, dict(veh.metadata))
