@@ -99,7 +99,8 @@ def test_a_multi_raster_csv_reads_each_channel_at_its_own_samples(tmp_path):
     assert "EngSpeed [1/min]" not in csv.metadata["raster_rates_hz"]
     wrong = df.rename(columns={"ClutchPressure_Oncoming [kPa]": "ClutchPressure_Oncoming [bar]"})
     wrong.to_csv(p, index=False, float_format="%.17g")  # checked once resampled
-    with pytest.raises(DataError, match=r"rasters.csv \(resampled\).*oncoming_pressure_bar"):
+    with pytest.raises(DataError,
+                       match=r"rasters.csv \(resampled to 100 Hz\).*oncoming_pressure_bar"):
         load_shift_files(p, rate=100.0)
     df.loc[300:400, "EngTorque [N.m]"] = np.nan  # 0.1 s of one channel lost: not a raster
     df.to_csv(p, index=False, float_format="%.17g")

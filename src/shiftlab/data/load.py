@@ -133,7 +133,8 @@ def resample_table(exp: Experiment, rate: float, check_plausibility: bool = True
             msg = msg.replace(f"channel `{c}`", f"channel `{name}` (read as `{c}`)")
         raise DataError(f"{src}: {msg}") from None
     if check_plausibility:
-        _validate.check_plausibility(out, f"{src} (resampled)", glitches=False)
+        _validate.check_plausibility(out, f"{src} (resampled to {rate:g} Hz)",
+                                     glitches=False)
     return out
 
 

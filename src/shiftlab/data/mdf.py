@@ -185,7 +185,8 @@ def _read_mdf(path, channel_map, rate, check_plausibility, split) -> list[Experi
                                   for k, (f, c) in m.overridden.items()}
     if not split:
         return _validate.refuse_glitches([_checked(resample(timed, rate, name=path.stem,
-                                                   metadata=meta), src, m,
+                                                   metadata=meta),
+                                          f"{src} (resampled to {rate:g} Hz)", m,
                                           check_plausibility)], glitches, src)
     keep, dropped, short = _stretch_bounds(timed, held_set, rate)
     if not keep:
@@ -200,8 +201,8 @@ def _read_mdf(path, channel_map, rate, check_plausibility, split) -> list[Experi
                                 {m.sources[c][0]: v for c, v in short.items()})
         exp = resample(part, rate, name=path.stem, metadata={**meta, **info},
                        t_start=a, t_end=b, step_channels=STEP_CHANNELS | held_set)
-        out.append(_checked(exp, f"{src} (its stretch {a:.6g}..{b:.6g} s)", m,
-                            check_plausibility))
+        label = f"{src} (its stretch {a:.6g}..{b:.6g} s, resampled to {rate:g} Hz)"
+        out.append(_checked(exp, label, m, check_plausibility))
     return _validate.refuse_glitches(out, glitches, src)
 
 
