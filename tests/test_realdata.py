@@ -99,9 +99,22 @@ def test_a_multi_raster_csv_reads_each_channel_at_its_own_samples(tmp_path):
     assert "EngSpeed [1/min]" not in csv.metadata["raster_rates_hz"]
     wrong = df.rename(columns={"ClutchPressure_Oncoming [kPa]": "ClutchPressure_Oncoming [bar]"})
     wrong.to_csv(p, index=False, float_format="%.17g")  # checked once resampled
-    with pytest.raises(DataError,
-                       match=r"rasters.csv \(resampled to 100 Hz\).*oncoming_pressure_bar"):
+    with pytest.raises(DataError, match=r"rasters.csv: `oncoming_pressure_bar` reaches 1400 "
+                                        "bar.*look like kPa"):  # (the table, as a whole)
         load_shift_files(p, rate=100.0)
+    ms = df.rename(columns={"Time [s]": "Time [ms]"})
+    ms.to_csv(p, index=False, float_format="%.17g")  # its time checks see the file's steps
+    with pytest.raises(DataError, match="rasters.csv: .*time"):
+        load_shift_files(p, rate=100.0)
+    cmd = df.copy()  # a pressure command logged on change: held between its values
+    cmd["p_cmd [bar]"] = np.nan
+    cmd.loc[[0, 500, 900], "p_cmd [bar]"] = [0.0, 5.0, 2.0]
+    cmd.to_csv(p, index=False, float_format="%.17g")
+    [held] = load_shift_files(p, ChannelMap({"p_cmd": "oncoming_pressure_cmd_bar"}), rate=100.0)
+    got = held["oncoming_pressure_cmd_bar"]
+    want = np.select([held.time < tf[500], held.time < tf[900]], [0.0, 5.0], 2.0)
+    np.testing.assert_array_equal(got, want)
+    assert held.metadata["logged_on_change"] == ["p_cmd [bar]"]
     df.loc[300:400, "EngTorque [N.m]"] = np.nan  # 0.1 s of one channel lost: not a raster
     df.to_csv(p, index=False, float_format="%.17g")
     with pytest.raises(DataError, match=r"`EngTorque \[N.m\]` \(read as `engine_torque_Nm`\) "
@@ -418,10 +431,12 @@ def test_a_units_row_under_the_header_declares_the_units(tmp_path):
         "n_out": exp["propshaft_speed_rpm"], "T_prop": exp["propshaft_torque_Nm"],
         "EngTorque": exp["engine_torque_Nm"], "p_off": exp["offgoing_pressure_bar"] * 100.0,
         "p_on": exp["oncoming_pressure_bar"], "Counter": np.arange(exp.time.size)})
-    units = ["s", "1/min", "rad/s", "rpm", "[Nm]", "N.m", "kPa", "bar", "-"]
-    for kw in ({}, {"sep": ";", "decimal": ","}):
+    units = ["s", "1/min", "rad/s", "rpm", "[Nm]", "N.m", "kPa", "bar", "1"]
+    for sep, dec in ((",", "."), (";", ",")):
         p = tmp_path / "units_row.csv"
-        _with_units_row(df, units, p, float_format="%.17g", **kw)
+        _with_units_row(df.map(lambda v, d=dec: f"{v:.17g}".replace(".", d)), units, p,
+                        sep=sep)
+        assert ("0,5" in p.read_text()) == (dec == ",")  # (decimal commas under units)
         [back] = load_shift_files(p)
         for c in exp.channels:
             if c in back:
@@ -436,6 +451,12 @@ def test_a_units_row_under_the_header_declares_the_units(tmp_path):
     _with_units_row(df, ["s", "rpm", "rad/s", "rpm", "Nm", "Nm", "kPa", "bar", "sheep"], p)
     [back] = load_shift_files(p)  # an unknown unit on an unmapped channel does not matter
     assert "Counter" in back.metadata["unmapped_channels"]
+    _with_units_row(df.rename(columns={"EngSpeed": "EngSpeed [rpm]"}), units, p)
+    load_shift_files(p)  # rpm in the header, 1/min in the row: the same unit
+    _with_units_row(df.rename(columns={"EngSpeed": "EngSpeed [rad/s]"}), units, p)
+    with pytest.raises(DataError, match=r"`EngSpeed \[rad/s\]` is in `rad/s` by its header "
+                                        "and in `1/min` by the file's units row"):
+        load_shift_files(p)
 
     can = exp.to_frame()
     cu = ["kPa" if c == "oncoming_pressure_bar" else CANONICAL_COLUMNS.get(c, "-")

@@ -44,19 +44,21 @@ def sidecar_path(path) -> Path:
 
 
 def csv_header(path) -> tuple[dict, list[str]]:
-    """(``sep``/``decimal`` for pandas, the column names) of a CSV file from its first two
+    """(``sep``/``decimal`` for pandas, the column names) of a CSV file from its first
     lines: comma-separated with decimal points, or - as a spreadsheet set to a
     decimal-comma locale writes it - semicolon-separated (tab-separated likewise) with
-    decimal commas where the numbers have them."""
+    decimal commas where the numbers of its first data lines have them (the second line,
+    or the third under a units row)."""
     import csv
     import re
 
     with open(path, newline="", encoding="utf-8", errors="replace") as f:
-        header, first = f.readline(), f.readline()
+        header, first, second = f.readline(), f.readline(), f.readline()
     dialect = {"sep": ",", "decimal": "."}
     for sep in (";", "\t"):
         if sep in header and "," not in header:
-            dialect = {"sep": sep, "decimal": "," if re.search(r"\d,\d", first) else "."}
+            comma = re.search(r"\d,\d", first + second) is not None
+            dialect = {"sep": sep, "decimal": "," if comma else "."}
             break
     names = next(csv.reader([header], delimiter=dialect["sep"]), [])
     return dialect, [c.strip() for c in names]
@@ -68,10 +70,11 @@ NO_UNIT = ("", "-", "--", "\u2013", "\u2014", "[]", "[-]", "()")
 
 def csv_units_row(path, dialect: dict, names) -> dict[str, str] | None:
     """A units row under the header (what INCA, CANape and many loggers export: ``rpm;
-    Nm; bar; ...``) as {column: unit}, or None.  It is one when none of its cells is a
-    number and at least one is a unit shiftlab knows (bare or in brackets, ``[rpm]``);
-    cells such as ``-`` declare none (:data:`NO_UNIT`).  Unknown units are kept: the
-    channel map names one that a mapped channel needs."""
+    Nm; bar; ...``) as {column: unit}, or None.  It is one when at least one of its cells
+    is a unit shiftlab knows other than ``1`` (bare or in brackets, ``[rpm]``) and none is
+    a number but ``1`` (dimensionless); cells such as ``-`` declare none
+    (:data:`NO_UNIT`).  Unknown units are kept: the channel map refuses one on a channel
+    it maps, by name, and ignores one on a channel it does not."""
     import csv
 
     with open(path, newline="", encoding="utf-8", errors="replace") as f:
@@ -82,16 +85,17 @@ def csv_units_row(path, dialect: dict, names) -> dict[str, str] | None:
     cells = [c.strip() for c in next(csv.reader([line], delimiter=dialect["sep"]), [])]
     units, known = {}, False
     for name, cell in zip(names, cells, strict=False):
-        try:
-            float(cell.replace(",", ".") if dialect["decimal"] == "," else cell)
-            return None  # a number: a data row
-        except ValueError:
-            pass
         unit = cell[1:-1].strip() if cell[:1] + cell[-1:] in ("[]", "()") else cell
+        if unit != "1":
+            try:
+                float(cell.replace(",", ".") if dialect["decimal"] == "," else cell)
+                return None  # a number: a data row
+            except ValueError:
+                pass
         if cell in NO_UNIT or unit in NO_UNIT:
             continue
         units[name] = unit
-        known = known or _units.is_known(unit)
+        known = known or (unit != "1" and _units.is_known(unit))
     return units if known else None
 
 
@@ -277,15 +281,28 @@ def read_table_units(path) -> tuple[pd.DataFrame, int, dict[str, str]]:
 
 
 def row_units(path, side: dict, row: dict) -> dict[str, str]:
-    """The sidecar's units with a CSV units row's: one that the two declare differently
-    is a DataError naming both."""
+    """The sidecar's units with a CSV units row's: a column that the two, or the row and
+    its header (``EngSpeed [rpm]``), declare in different units is a DataError naming
+    both."""
+    from shiftlab.data.channel_map import split_header_unit
+
+    def same(a, b):  # (rpm and 1/min are one unit; an unknown one only as spelled)
+        if not (_units.is_known(a) and _units.is_known(b)):
+            return a.strip() == b.strip()
+        try:
+            return abs(_units.convert(1.0, a, b, reference=1.0) - 1.0) < 1e-12
+        except DataError:  # (another dimension)
+            return False
+
     units = dict(side.get("units", {}))
     for c, u in row.items():
-        v = units.get(c)
-        if v is not None and _units.is_known(u) and _units.is_known(v) \
-                and _units.normalize_unit(u) != _units.normalize_unit(v):
+        v, head = units.get(c), split_header_unit(c)[1]
+        if v is not None and not same(u, str(v)):
             raise DataError(f"{path}: column `{c}` is in `{u}` by the file's units row and in "
                             f"`{v}` by its sidecar ({sidecar_path(path).name}); correct one")
+        if head is not None and not same(u, head):
+            raise DataError(f"{path}: column `{c}` is in `{head}` by its header and in `{u}` "
+                            "by the file's units row; correct one")
         units.setdefault(c, u)
     return units
 

@@ -10,6 +10,7 @@ segmented as its stretches between logging gaps.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +33,7 @@ from shiftlab.data.mdf import (
     read_mdf_stretches,
     stretch_metadata,
 )
-from shiftlab.data.resample import resample
+from shiftlab.data.resample import COMMAND_CHANNELS, STEP_CHANNELS, resample
 from shiftlab.data.segment import locate_command
 from shiftlab.errors import ConfigError, DataError
 
@@ -61,12 +62,13 @@ def read_mapped_table(path, channel_map: ChannelMap | None = None,
     """Read a CSV/Parquet table with user channel names through a ChannelMap
     (``resampled``: it is resampled next, so jittered or mixed time steps pass).
 
-    ``rasters`` (it is resampled next): a channel logged at a slower raster than the table
-    (empty cells between its samples, :func:`~shiftlab.data.validate.raster_stride`)
-    keeps its empty cells as NaN, for :func:`resample_table` to read it at its own
-    samples; ``metadata["raster_rates_hz"]`` names them, and the plausibility checks wait
-    for the resampled record (the glitch check runs here, on each channel's own samples).
-    Without it such a channel is refused with that advice."""
+    ``rasters`` (it is resampled next): a channel with empty cells between its samples,
+    logged at a slower raster than the table (:func:`~shiftlab.data.validate.
+    raster_stride`) or on change (the gear, a pressure command), keeps them as NaN for
+    :func:`resample_table` to read it at its own samples (``metadata["raster_rates_hz"]``
+    and ``["logged_on_change"]`` name them).  The table is checked for plausibility as a
+    whole, those channels filled in between their samples, and a slower channel's glitches
+    on its own samples.  Without ``rasters`` such a channel is refused with that advice."""
     path = Path(path)
     src = str(path)
     cmap = channel_map or ChannelMap()
@@ -82,15 +84,20 @@ def read_mapped_table(path, channel_map: ChannelMap | None = None,
             raise DataError(cmap.missing_message(c, df.columns, src,
                                                  used=[v[0] for v in m.sources.values()]))
     t = m.channels["time_s"]
-    strides = {}
+    sparse = {}  # canonical -> "raster" / "on change": empty cells between its samples
     for canon, x in m.channels.items():
         name = m.sources[canon][0]
-        k = _validate.raster_stride(x) if rasters and canon != "time_s" else None
-        if k:
-            strides[canon] = k
+        how = None if canon == "time_s" else _sparse(canon, x)
+        if how and rasters:
+            sparse[canon] = how
             continue
-        _validate.check_finite(name, x, src, csv,
-                               raster_hint="" if rasters or canon == "time_s" else RASTER_HINT)
+        if how:
+            k = _validate.raster_stride(x)
+            said = (f"holds a value in every {k}th row only, empty between: it was logged at "
+                    "a slower raster than the table (a multi-raster export)" if how == "raster"
+                    else "is empty between its values: it was logged on change")
+            raise DataError(f"{src}: channel `{name}` {said}; {RASTER_HINT}")
+        _validate.check_finite(name, x, src, csv)
     _validate.check_time(t, src, csv)
     meta = dict(side.get("metadata", {}))
     meta.update({
@@ -100,41 +107,104 @@ def read_mapped_table(path, channel_map: ChannelMap | None = None,
     })
     if m.assumed:
         meta["assumed_units"] = {c: CANONICAL_COLUMNS[c] for c in m.assumed}
-    if strides:
-        rate = 1.0 / float(np.median(np.diff(t)))
-        meta["raster_rates_hz"] = {m.sources[c][0]: rate / k for c, k in strides.items()}
+    if m.overridden:  # the config's unit replaced the one the file declares
+        meta["unit_overrides"] = {k: {"file": f, "config": c}
+                                  for k, (f, c) in m.overridden.items()}
+    if sparse:
+        rate = (t.size - 1) / float(t[-1] - t[0])
+        meta["raster_rates_hz"] = {
+            m.sources[c][0]: rate / _validate.raster_stride(m.channels[c])
+            for c, how in sparse.items() if how == "raster"}
+        meta["logged_on_change"] = [m.sources[c][0] for c, h in sparse.items()
+                                    if h == "on change"]
     chans = {k: v for k, v in m.channels.items() if k != "time_s"}
     exp = Experiment(t, chans, meta, str(side.get("name", path.stem)))
-    if check_plausibility and strides:  # on each channel's own samples; the rest later
-        glitches = [g.replace("at row", "at sample", 1) for c, x in chans.items()
-                    for ok in [~np.isnan(x)]
+    if check_plausibility:
+        _validate.check_plausibility(_filled(exp, sparse), src, csv, resampled)
+        glitches = [g.replace("at row", "at sample", 1) for c, how in sparse.items()
+                    if how == "raster" for x in [chans[c]] for ok in [~np.isnan(x)]
                     if (g := _validate.glitch_problem(c, x[ok], t[ok], m.sources[c][0]))]
-        _validate.refuse_glitches([], glitches, src)
-    elif check_plausibility:
-        _validate.check_plausibility(exp, src, csv, resampled)
+        _validate.refuse_glitches([], glitches, src)  # (its own samples: as an MDF log's)
     return exp
 
 
-def resample_table(exp: Experiment, rate: float, check_plausibility: bool = True,
-                   ) -> Experiment:
-    """A table's Experiment resampled to ``rate`` [Hz]: a multi-raster one (NaN between a
-    channel's samples, ``metadata["raster_rates_hz"]``) from each channel's own samples,
-    then checked for plausibility (:func:`read_mapped_table` left that to here)."""
-    if "raster_rates_hz" not in exp.metadata:
-        return resample(exp, rate)
-    timed = {c: (exp.time[ok], x[ok]) for c, x in exp.channels.items()
-             for ok in [~np.isnan(x)]}
+def _sparse(canon: str, x) -> str | None:
+    """How a table channel with empty cells (NaN) between its values was logged: "on
+    change" (the gear, a pressure command or torque request: held between them),
+    "raster" (a slower raster than the table's, :func:`~shiftlab.data.validate.
+    raster_stride`), or None (no empty cells, or missing data)."""
+    x = np.asarray(x, float)
+    ok = ~np.isnan(x)
+    if ok.all() or not ok.any() or not np.isfinite(x[ok]).all():
+        return None
+    if canon in STEP_CHANNELS or canon in COMMAND_CHANNELS:
+        return "on change"
+    return "raster" if _validate.raster_stride(x) else None
+
+
+def _filled(exp: Experiment, sparse: dict) -> Experiment:
+    """``exp`` with its sparse channels filled between their samples (held on change,
+    else linear; their first and last values outward), for the plausibility checks."""
+    if not sparse:
+        return exp
+    ch = dict(exp.channels)
+    for c, how in sparse.items():
+        x = ch[c]
+        ok = np.flatnonzero(~np.isnan(x))
+        if how == "on change":
+            i = np.maximum.accumulate(np.where(~np.isnan(x), np.arange(x.size), ok[0]))
+            ch[c] = x[i]
+        else:
+            ch[c] = np.interp(exp.time, exp.time[ok], x[ok])
+    return Experiment(exp.time, ch, dict(exp.metadata), exp.name)
+
+
+def resample_table(exp: Experiment, rate: float, span=None) -> Experiment:
+    """A table's Experiment resampled to ``rate`` [Hz] (``span``: only its [a, b] [s]).
+    Channels with empty cells (NaN, :func:`read_mapped_table` with ``rasters``) are read
+    at their own samples: one logged on change is held (its value from before ``span``
+    included), one at a slower raster is interpolated; one that holds fewer than two
+    samples in the span is a DataError (:func:`thin_channels` finds them first)."""
+    a, b = (float(exp.time[0]), float(exp.time[-1])) if span is None else span
+    if not any(np.isnan(x).any() for x in exp.channels.values()):
+        return resample(exp if span is None else exp.slice(a, b), rate)
     src = exp.metadata.get("source", exp.name)
+    names = {c: v[0] for c, v in exp.metadata.get("channel_sources", {}).items()}
+    timed, held = {}, set()
+    for c, x in exp.channels.items():
+        ok = ~np.isnan(x)
+        t, v = exp.time[ok], x[ok]
+        if c in STEP_CHANNELS or (c in COMMAND_CHANNELS and not ok.all()):
+            held.add(c)  # (one value alone: held to the end)
+            t, v = (np.r_[t, max(t[-1], b) + 1.0], np.r_[v, v]) if t.size == 1 else (t, v)
+        else:
+            inside = (t >= a) & (t <= b)
+            t, v = t[inside], v[inside]
+            if t.size < 2:
+                raise DataError(f"{src}: channel `{names.get(c, c)}` holds {t.size} sample(s) "
+                                f"in t = {a:.6g}..{b:.6g} s; log it there or cut the record")
+        timed[c] = (t, v)
     try:
-        out = resample(timed, rate, name=exp.name, metadata=exp.metadata)
+        return resample(timed, rate, name=exp.name, metadata=exp.metadata, t_start=a,
+                        t_end=b, step_channels=STEP_CHANNELS | held)
     except DataError as e:  # (a gap in a channel's own samples; resample names no file)
         msg = str(e)
-        for c, (name, _) in exp.metadata.get("channel_sources", {}).items():
+        for c, name in names.items():
             msg = msg.replace(f"channel `{c}`", f"channel `{name}` (read as `{c}`)")
         raise DataError(f"{src}: {msg}") from None
-    if check_plausibility:
-        _validate.check_plausibility(out, f"{src} (resampled to {rate:g} Hz)",
-                                     glitches=False)
+
+
+def thin_channels(exp: Experiment, a: float, b: float) -> list[str]:
+    """The file names of ``exp``'s slower-raster channels with fewer than two samples in
+    [a, b] [s] (a stretch that cannot be resampled)."""
+    names = {c: v[0] for c, v in exp.metadata.get("channel_sources", {}).items()}
+    out = []
+    for c, x in exp.channels.items():
+        if c in STEP_CHANNELS or c in COMMAND_CHANNELS or not np.isnan(x).any():
+            continue
+        inside = (exp.time >= a) & (exp.time <= b) & ~np.isnan(x)
+        if inside.sum() < 2:
+            out.append(names.get(c, c))
     return out
 
 
@@ -204,7 +274,7 @@ def load_shift_file(path, channel_map=None, rate: float | None = None,
     exp = _read_table(path, cmap, check_plausibility, resampled=rate is not None,
                       rasters=rate is not None)
     if rate is not None:
-        exp = resample_table(exp, rate, check_plausibility)
+        exp = resample_table(exp, rate)
     return locate_command(exp) if locate else exp
 
 
@@ -242,15 +312,21 @@ def load_log_stretches(path, channel_map=None, rate: float | None = None,
     cuts = [0, *(int(i) + 1 for i in _validate.gap_indices(t)), t.size]
     parts = [(float(t[a]), float(t[b - 1])) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
     keep = [p for p in parts if p[1] - p[0] >= MIN_STRETCH_S]
+    dropped = [list(p) for p in parts if p not in keep and p[1] > p[0]]  # (too short)
+    for a, b in list(keep) if rate is not None else ():
+        thin = thin_channels(whole, a, b)
+        if thin:  # (a slower channel's samples: too few to resample it there)
+            keep.remove((a, b))
+            warnings.warn(f"{path}: its stretch {a:.6g}..{b:.6g} s is left out: channel "
+                          f"`{thin[0]}` holds fewer than 2 samples there", stacklevel=2)
     if not keep:
-        raise DataError(f"{path}: no stretch between its time gaps lasts {MIN_STRETCH_S:g} s; "
-                        "log without gaps")
-    dropped = [list(p) for p in parts if p not in keep and p[1] > p[0]]
+        raise DataError(f"{path}: no stretch between its time gaps lasts {MIN_STRETCH_S:g} s "
+                        "with every channel logged in it; log without gaps")
     out = []
     for i, (a, b) in enumerate(keep):
-        exp = whole.slice(a, b)
+        exp = whole.slice(a, b) if rate is None else resample_table(whole, rate, (a, b))
         exp.metadata.update(stretch_metadata(i, [a, b], len(keep), dropped))
-        out.append(exp if rate is None else resample_table(exp, rate, check_plausibility))
+        out.append(exp)
     return out
 
 

@@ -128,7 +128,8 @@ def resample(exp_or_channels, rate: float = 100.0, *, t_start: float | None = No
     chans = {k: _check(k, *tv) for k, tv in chans.items()}
     held = {k for k, (t, _) in chans.items()
             if on_change(k, t, step_channels, command_channels)}
-    source = _source_rate(chans, held | set(command_channels), rate)
+    source = _source_rate(chans, held | set(command_channels), rate,
+                          (metadata or {}).get("source", meta.get("source", nm)))
     _refuse_gaps(chans, held)
     lo, hi = _common_span(chans, held)
     if t_start is not None:
@@ -152,21 +153,21 @@ def resample(exp_or_channels, rate: float = 100.0, *, t_start: float | None = No
 UPSAMPLE_FACTOR = 1.5
 
 
-def _source_rate(chans: dict, not_measured, rate: float) -> float | None:
+def _source_rate(chans: dict, not_measured, rate: float, source: str) -> float | None:
     """The sample rate [Hz] of the fastest measured channel (None: none measured), with a
     warning when ``rate`` exceeds it by :data:`UPSAMPLE_FACTOR`: the grid's samples in
     between are interpolated, they add no information, and a fit that counts them as
     independent measurements reports confidence intervals too narrow."""
     import warnings
 
-    rates = [1.0 / float(np.median(np.diff(t))) for k, (t, _) in chans.items()
-             if k not in not_measured and k != "_"]
+    rates = [(t.size - 1) / float(t[-1] - t[0]) for k, (t, _) in chans.items()
+             if k not in not_measured and k != "_"]  # (mean rate: a jittered one is exact)
     if not rates:
         return None
     fastest = max(rates)
     if rate > UPSAMPLE_FACTOR * fastest:
         warnings.warn(
-            f"resampled to {rate:g} Hz, but no measured channel is logged faster than "
+            f"{source}: resampled to {rate:g} Hz, but no measured channel is logged faster than "
             f"{fastest:.4g} Hz: the samples in between are interpolated, add no information "
             "and make a fit's confidence intervals too narrow; resample to the log's rate "
             f"(`--rate {fastest:.4g}` for import, `[data] rate_hz` in the --config TOML; "

@@ -143,22 +143,13 @@ def raster_stride(values: np.ndarray) -> int | None:
     return int(round(med)) if med >= 2 else None
 
 
-def check_finite(name: str, values: np.ndarray, source: str, csv: bool = False,
-                 raster_hint: str = "") -> None:
-    """Every value finite, else a DataError naming the rows (``raster_hint``: what to do
-    with a channel at a slower raster, :func:`raster_stride`; empty: not offered)."""
+def check_finite(name: str, values: np.ndarray, source: str, csv: bool = False) -> None:
     bad = ~np.isfinite(values)
     if bad.any():
         a, b, n = _runs(bad)
         rows = f"rows {a}-{b}" if b > a else where(a, csv)
         kind = "NaN/empty" if np.isnan(values[a]) else "infinite"
         more = f" ({n} non-finite values in total)" if n > b - a + 1 else ""
-        k = raster_stride(values) if raster_hint else None
-        if k:
-            raise DataError(
-                f"{source}: channel `{name}` holds a value in every {k}th row only, empty "
-                f"between (first at {rows}): it was logged at a slower raster than the "
-                f"table (a multi-raster export); {raster_hint}")
         raise DataError(
             f"{source}: channel `{name}` is {kind} at {rows}{more}; fill the gap "
             "(e.g. interpolate) or cut those rows before loading"

@@ -144,9 +144,10 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
         warnings.simplefilter("always")  # prints the result's warnings, not Python's)
         tr = [load_shift_file(p, channel_map, rate, check_plausibility) for p in train]
         va = [load_shift_file(p, channel_map, rate, check_plausibility) for p in validate]
-    loaded = list(dict.fromkeys(str(w.message) for w in caught))
-    for w in loaded:  # (a Python caller still sees them as warnings)
-        warnings.warn(w, stacklevel=2)
+    loaded = list(dict.fromkeys(str(w.message) for w in caught
+                                if w.category is UserWarning))  # (shiftlab's; not a library's)
+    for w in caught:  # (a Python caller still sees every one as a warning)
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     for e, p in zip(tr + va, train + validate, strict=True):
         e.name = p.name
         refuse_drive_log(e, p)
