@@ -2,6 +2,7 @@
 evaluate -> report, plus config; every command's --json output parses."""
 
 import json
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -84,6 +85,12 @@ def test_whole_pipeline_through_the_cli(tmp_path):
     assert len(res["theta"]) == 38 and set(res["fit"]) >= {"train", "validate"}
     assert (fit / "fig3_identification.png").stat().st_size > 10_000  # figures to show
     assert (fit / "convergence.png").is_file()
+    r = run("validate", "--fit", fit, "--validate", files[1], "--out", tmp_path / "val",
+            "--json")  # the fit on a shift validated later: the score identify gave it
+    v = json.loads(r.stdout)
+    name = Path(files[1]).name
+    assert v["validate"][name] == pytest.approx(res["fit"]["validate"][name], abs=1e-9)
+    assert (tmp_path / "val" / "validation.json").is_file()
 
     cfg = tmp_path / "run.toml"
     cfg.write_text("[control]\nmax_iter = 3\n")

@@ -921,3 +921,44 @@ def test_identification_gradient_with_substeps_matches_central_differences(tc_cl
     _, grad = v.fun_grad(z)
     fd = central_difference(v.fun, z, rel_step=1e-6)
     assert rel_error(grad, fd) <= 1e-6, rel_error(grad, fd)
+
+
+def test_a_fit_validated_later_scores_as_identify_validate_does(tmp_path):
+    """`validate_files` on a result.json gives a held-out shift exactly the score
+    `identify --validate` gave it (first-sample start, the engine-torque gain calibrated
+    on its pre-command window with the fit's channel weights and prior), names a training
+    shift given as held-out, and says when an older result.json lacks the calibration's
+    record."""
+    import json
+
+    from shiftlab import plant
+    from shiftlab.data import write_experiment
+    from shiftlab.errors import DataError
+    from shiftlab.identify.api import identify_files
+    from shiftlab.identify.heldout import validate_files
+    from shiftlab.identify.options import IdentifyOptions
+
+    files = [write_experiment(e, tmp_path / f"s{i}.csv")
+             for i, e in enumerate(plant.ensemble(4, seed=1))]
+    fit = tmp_path / "fit"
+    res = identify_files(files[:3], files[3:], out=fit, options=IdentifyOptions(max_iter=2))
+    assert res.nuisance["inputs"] == ["engine_torque"]  # the gain calibration is exercised
+    v = validate_files(fit, [files[3], files[0]], out=tmp_path / "val")
+    for c, f in res.fit["validate"]["s3.csv"].items():
+        assert v["validate"]["s3.csv"][c] == pytest.approx(f, abs=1e-9)
+    assert v["gains"]["s3.csv"]["engine_torque"] == pytest.approx(
+        res.nuisance["validate"]["s3.csv"]["engine_torque"], rel=1e-12)
+    assert any("s0.csv has the same data as the fit's training shift" in w
+               for w in v["warnings"])
+    saved = json.loads((tmp_path / "val" / "validation.json").read_text())
+    assert saved["validate"]["s3.csv"] == pytest.approx(v["validate"]["s3.csv"])
+    assert (tmp_path / "val" / "validation_s3.png").stat().st_size > 10_000
+    d = json.loads((fit / "result.json").read_text())  # as written before the record
+    del d["nuisance"]["channel_weights"], d["nuisance"]["n_train"]
+    (fit / "result.json").write_text(json.dumps(d))
+    old = validate_files(fit, [files[3]])
+    assert any("predates the record" in w for w in old["warnings"])
+    d["options"]["from_the_future"] = 1
+    (fit / "result.json").write_text(json.dumps(d))
+    with pytest.raises(DataError, match="options from_the_future are not ones this"):
+        validate_files(fit, [files[3]])

@@ -151,5 +151,64 @@ def _profile_end(bound, why) -> str:
                    "unbounded": " (unbounded)"}.get(why, "")
 
 
+@handle_errors
+def validate(
+    fit: list[Path] = typer.Option(..., "--fit", help="the fit: result.json or the folder "
+                                   "`identify --out` wrote"),
+    validate: list[Path] = typer.Option(..., "--validate", help="held-out shift files"),
+    out: Path = typer.Option(None, "--out", help="output folder (validation.json, one "
+                             "figure per shift); default: print only"),
+    config: Path = typer.Option(None, "--config",
+                                help="TOML file: its \\[data] section (channel names, units, "
+                                     "rate_hz) as `identify` reads it"),
+    force: bool = typer.Option(False, "--force", help="overwrite an existing validation"),
+    json_out: bool = typer.Option(False, "--json", help="print the validation JSON on stdout"),
+):
+    """Validate an identified model on shifts it has not seen: each VALIDATE shift is
+    simulated with the fit's θ from its first samples (its engine-torque gain calibrated
+    on its pre-command window where the fit estimated gains), as `identify --validate`
+    scores held-out shifts; NRMSE fit % and RMSE per channel."""
+    from shiftlab.config import DataOptions, load_section
+    from shiftlab.errors import ConfigError
+    from shiftlab.identify.heldout import validate_files
+
+    if len(fit) != 1:
+        raise ConfigError(f"--fit takes one result, got {len(fit)}; validate each fit on "
+                          "its own")
+    data = load_section(config, "data", DataOptions)
+    import warnings
+
+    with warnings.catch_warnings():  # the summary prints the warnings itself
+        warnings.simplefilter("ignore")
+        v = validate_files(fit[0], validate, out, force=force, **data.loader_args())
+    emit(v, json_out, lambda: _print_validation(v, out))
+
+
+def _print_validation(v: dict, out) -> None:
+    from rich.markup import escape
+    from rich.table import Table
+
+    from shiftlab.cli.common import console
+    from shiftlab.identify.metrics import fit_text
+
+    t = Table(title=escape(f"{v['model']} fit {v['fit']} on {len(v['shifts'])} held-out "
+                           "shift(s)"))
+    for c in ("shift", "channel", "fit %", "RMSE"):
+        t.add_column(c, justify="right" if c in ("fit %", "RMSE") else "left")
+    for shift, chans in v["metrics"].items():
+        for c, m in chans.items():
+            t.add_row(escape(shift), escape(c), fit_text(m["fit"]).replace(" %", ""),
+                      escape(f"{m['rmse']:.3g} {m['unit']}"))
+    console.print(t)
+    if v["gains"]:  # each shift's, calibrated on its pre-command window
+        said = ", ".join(f"{s} {g:.4g}" for s, gs in v["gains"].items() for g in gs.values())
+        console.print(escape(f"engine-torque gains (pre-command window): {said}"))
+    for w in v["warnings"]:
+        console.print(f"[yellow]warning:[/] {escape(w)}")
+    if out is not None:
+        console.print(f"wrote {escape(str(Path(out) / 'validation.json'))}")
+
+
 def register(app):
     app.command("identify")(identify)
+    app.command("validate")(validate)

@@ -3,6 +3,7 @@
 >>> prob = IdentificationProblem(TorqueConverter(), train_experiments)
 >>> res = fit(prob, validate=[held_out])          # equation-error start, Gauss-Newton (LM)
 >>> res.theta, res.fit["validate"], res.ci
+>>> validate_files("fit/result.json", ["later_shift.csv"])   # a saved fit, validated later
 """
 
 from shiftlab.identify.fit import (
@@ -13,6 +14,7 @@ from shiftlab.identify.fit import (
     start_point,
     validation,
 )
+from shiftlab.identify.heldout import validate_experiments, validate_files
 from shiftlab.identify.initial import equation_error
 from shiftlab.identify.metrics import autocorrelation, channel_metrics, nrmse_fit, rmse_physical
 from shiftlab.identify.nuisance import InputGainModel, calibrate_pre_window
@@ -37,5 +39,5 @@ __all__ = [
     "autocorrelation", "brent_line_search", "channel_metrics", "equation_error", "evaluate",
     "first_sample_states", "fit", "gauss_newton_covariance", "make_optimizer", "nrmse_fit",
     "profile_ci", "rmse_physical", "start_point", "validation", "InputGainModel",
-    "calibrate_pre_window",
+    "calibrate_pre_window", "validate_experiments", "validate_files",
 ]

@@ -35,6 +35,59 @@ def build_model(name: str, model_options: dict | None = None):
 LATER_OPTIONS = {"offgoing": "capacity", "nuisance_fit": "joint", "geodesic": False}
 
 
+def problem_from_options(o: IdentifyOptions, experiments, nuisance=None,
+                         backend=None) -> IdentificationProblem:
+    """The IdentificationProblem that ``shiftlab identify`` fits under options ``o``
+    (``nuisance``: the per-shift gain inputs, else ``o.nuisance``)."""
+    model = build_model(o.model, o.model_options())
+    bounds = {k: tuple(v) for k, v in o.bounds.items()}
+    return IdentificationProblem(
+        model, experiments, measured=o.measured, scales=o.scales(),
+        Q="auto" if o.weighting == "variance" else 1.0, weights=o.weights, R0=o.R0,
+        Rbar=o.Rbar, fixed=o.fixed or None, bounds=bounds, estimate_q0=o.estimate_q0,
+        substeps=o.substeps, savgol_window=o.savgol_window,
+        nuisance=o.nuisance if nuisance is None else list(nuisance),
+        nuisance_weight=o.nuisance_weight, nuisance_fit=o.nuisance_fit,
+        input_delay_s=o.input_delay_s or None,
+        stability=o.stability, stability_weight=o.stability_weight,
+        stability_margin=o.stability_margin, torque_path=o.torque_path, backend=backend)
+
+
+def load_shifts(paths, channel_map=None, rate: float | None = None,
+                check_plausibility: bool = True) -> tuple[list, list[str]]:
+    """(Experiments named by their file names, what the loader noticed) of shift files,
+    one shift per file: a missing file, a folder or a drive log is a ConfigError /
+    DataError naming it.  The loader's own warnings (UserWarning) are returned, and
+    still raised as warnings for a Python caller."""
+    from shiftlab.data import load_shift_file
+    from shiftlab.data.load import _as_map
+    from shiftlab.data.segment import refuse_drive_log
+
+    channel_map = _as_map(channel_map)  # a ChannelMap, a plain dict, or None
+    for p in paths:
+        if not p.exists():
+            raise ConfigError(f"{p}: no such file; check the path")
+        if p.is_dir():
+            raise ConfigError(f"{p}: is a folder; pass its shift files, e.g. {p}/*.csv")
+    with warnings.catch_warnings(record=True) as caught:  # kept in the result (the CLI
+        warnings.simplefilter("always")  # prints the result's warnings, not Python's)
+        exps = [load_shift_file(p, channel_map, rate, check_plausibility) for p in paths]
+    said = list(dict.fromkeys(str(w.message) for w in caught
+                              if w.category is UserWarning))  # (shiftlab's; not a library's)
+    for w in caught:  # (a Python caller still sees every one as a warning)
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    for e, p in zip(exps, paths, strict=True):
+        e.name = p.name
+        refuse_drive_log(e, p)
+    seen = {}
+    for p in paths:
+        if p.name in seen:
+            raise ConfigError(f"{seen[p.name]} and {p} share the file name `{p.name}`, "
+                              "which keys the fit metrics; rename one of them")
+        seen[p.name] = p
+    return exps, said
+
+
 def identify_experiments(train, validate=(), options: IdentifyOptions | None = None,
                          callback=None, theta0=None, checkpoint=None,
                          resume=None, backend=None) -> FitResult:
@@ -46,17 +99,7 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
     o = options or IdentifyOptions()
     # "auto" resolved by the number of shifts: result.json records the steps taken
     o = dataclasses.replace(o, geodesic=resolve_geodesic(o.geodesic, len(train)))
-    model = build_model(o.model, o.model_options())
-    bounds = {k: tuple(v) for k, v in o.bounds.items()}
-    prob = IdentificationProblem(
-        model, train, measured=o.measured, scales=o.scales(),
-        Q="auto" if o.weighting == "variance" else 1.0, weights=o.weights, R0=o.R0,
-        Rbar=o.Rbar, fixed=o.fixed or None, bounds=bounds, estimate_q0=o.estimate_q0,
-        substeps=o.substeps, savgol_window=o.savgol_window, nuisance=o.nuisance,
-        nuisance_weight=o.nuisance_weight, nuisance_fit=o.nuisance_fit,
-        input_delay_s=o.input_delay_s or None,
-        stability=o.stability, stability_weight=o.stability_weight,
-        stability_margin=o.stability_margin, torque_path=o.torque_path, backend=backend)
+    prob = problem_from_options(o, train, backend=backend)
     if o.nuisance_fit == "pre_window" and not prob.nuisance:
         raise ConfigError(
             "`nuisance_fit = \"pre_window\"` calibrates per-shift gains, and this run has "
@@ -127,37 +170,15 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
     reads files whose values look implausible - the CLI passes its ``[data]`` section's
     (:meth:`shiftlab.config.DataOptions.loader_args`).
     """
-    from shiftlab.data import load_shift_file
     from shiftlab.data.load import _as_map, loader_fingerprint
-    from shiftlab.data.segment import refuse_drive_log
 
     channel_map = _as_map(channel_map)  # a ChannelMap, a plain dict, or None
     train, validate = _expand_patterns(train), _expand_patterns(validate)
     if not train:
         raise ConfigError("no training files; pass --train FILE...")
-    for p in train + validate:
-        if not p.exists():
-            raise ConfigError(f"{p}: no such file; check the path")
-        if p.is_dir():
-            raise ConfigError(f"{p}: is a folder; pass its shift files, e.g. {p}/*.csv")
-    with warnings.catch_warnings(record=True) as caught:  # kept in the result (the CLI
-        warnings.simplefilter("always")  # prints the result's warnings, not Python's)
-        tr = [load_shift_file(p, channel_map, rate, check_plausibility) for p in train]
-        va = [load_shift_file(p, channel_map, rate, check_plausibility) for p in validate]
-    loaded = list(dict.fromkeys(str(w.message) for w in caught
-                                if w.category is UserWarning))  # (shiftlab's; not a library's)
-    for w in caught:  # (a Python caller still sees every one as a warning)
-        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-    for e, p in zip(tr + va, train + validate, strict=True):
-        e.name = p.name
-        refuse_drive_log(e, p)
-    for files in (train, validate):
-        seen = {}
-        for p in files:
-            if p.name in seen:
-                raise ConfigError(f"{seen[p.name]} and {p} share the file name `{p.name}`, "
-                                  "which keys the fit metrics; rename one of them")
-            seen[p.name] = p
+    tr, loaded = load_shifts(train, channel_map, rate, check_plausibility)
+    va, more = load_shifts(validate, channel_map, rate, check_plausibility)
+    loaded += [w for w in more if w not in loaded]
     ck, state = None, None
     if out is not None and checkpoint or resume is not None:
         from shiftlab.checkpoint import Checkpoint, fingerprint

@@ -750,6 +750,9 @@ def _nuisance_info(problem, q0, vq0, vnames) -> dict:
     out = {"inputs": list(problem.nuisance), "weight": problem.nuisance_weight,
            "sigma": problem.nuisance_sigma, "fit": problem.nuisance_fit,
            "protocol": PROTOCOL_PRE_WINDOW if problem.gains_follow else PROTOCOL,
+           # what a held-out shift's calibration weighs its channels and prior with
+           "channel_weights": problem.calibration[0].tolist(),
+           "n_train": problem.calibration[1],
            "train": d(q0, problem.names)}
     if vq0 is not None:
         out["validate"] = d(vq0, vnames)

@@ -534,11 +534,25 @@ class IdentificationProblem:
         from shiftlab.identify.nuisance import pre_window_gains
 
         d = self if data is None else data
+        q, n_train = self.calibration
         return pre_window_gains(
-            d.model, theta, q0, d.t, d.u, d.y, np.diag(self.Q),
+            d.model, theta, q0, d.t, d.u, d.y, q,
             weight=self.nuisance_weight, sigma=self.nuisance_sigma,
-            n_train=self.n_experiments, substeps=d.substeps, meas_idx=d.meas_idx,
+            n_train=n_train, substeps=d.substeps, meas_idx=d.meas_idx,
             failed=failed, derivatives=derivatives)
+
+    #: (channel weights (m,), training shifts) the pre-window calibration uses, where they
+    #: are not this problem's own: a fit's, for its held-out shifts validated later
+    #: (:mod:`shiftlab.identify.heldout`); None: ``diag(Q)`` and ``n_experiments``
+    calibration_from: tuple | None = None
+
+    @property
+    def calibration(self) -> tuple[np.ndarray, int]:
+        """(channel weights, training-shift count) of :meth:`pre_window_gains`."""
+        if self.calibration_from is not None:
+            q, n = self.calibration_from
+            return np.asarray(q, float), int(n)
+        return np.diag(self.Q), self.n_experiments
 
     def chain_q0(self, jt, jq, dq):
         """∂ŷ/∂θ with the :attr:`follow_idx` q0 entries set from θ: jt + ∂ŷ/∂q_f ·
