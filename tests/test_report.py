@@ -82,3 +82,18 @@ def test_report_lists_results_in_the_order_the_run_wrote_them(tmp_path):
                                      "identify_combined/fig3_identification.png")]
     assert order == sorted(order)
     assert page.index("<h3>identify_torque_converter") < page.index("<h3>identify_combined")
+
+
+def test_report_shows_a_validation_on_later_shifts(tmp_path):
+    """`shiftlab validate`'s validation.json gets its own section: fit % per held-out
+    shift and channel, the calibrated gains, the warnings."""
+    run = tmp_path / "run"
+    (run / "val").mkdir(parents=True)
+    (run / "val" / "validation.json").write_text(json.dumps({
+        "fit": "fit/result.json", "model": "torque-converter",
+        "validate": {"s7.csv": {"engine_speed": 81.25, "turbine_speed": 77.5}},
+        "gains": {"s7.csv": {"engine_torque": 0.9875}},
+        "warnings": ["s7.csv: engine-torque gain calibration: held at 1"]}))
+    page = write_report(run).read_text()
+    assert "Validation on later shifts" in page and "81.25" in page and "0.9875" in page
+    assert "held at 1" in page

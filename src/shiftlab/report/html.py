@@ -1,7 +1,7 @@
 """``shiftlab report DIR``: one self-contained HTML file from a run folder.
 
 Reads what the run wrote (``config.toml``, ``data_summary.json``, ``*/result.json``,
-``*/control.json``, ``*/evaluation.json`` and every PNG figure) and writes
+``*/validation.json``, ``*/control.json``, ``*/evaluation.json`` and every PNG figure) and writes
 ``DIR/report.html`` with the figures embedded (base64), so the file can be mailed as is;
 each figure follows the section of the step that wrote it (the folder of its result), and
 the results of one kind appear in the order the run wrote them.
@@ -94,6 +94,24 @@ def _fit_section(name: str, res: dict) -> str:
                    "fitted; unbounded: a flat direction of the cost)</summary>"
                    + table(rows) + "</details>")
     for w in res.get("warnings") or []:
+        out.append(f"<p class=warn>{html.escape(str(w))}</p>")
+    return "\n".join(out)
+
+
+def _validation_section(name: str, v: dict) -> str:
+    """``shiftlab validate``'s validation.json: a saved fit scored on later shifts."""
+    out = [f"<h3>{html.escape(name)}: fit <code>{html.escape(str(v.get('fit')))}</code> "
+           f"(model <code>{html.escape(str(v.get('model')))}</code>)</h3>"]
+    per = v.get("validate") or {}
+    if per:
+        rows = [{"shift": f, **dict(ch)} for f, ch in per.items()]
+        out.append("<p>NRMSE fit [%] — held-out shifts</p>" + table(rows))
+    gains = v.get("gains") or {}
+    if gains:
+        rows = [{"shift": f, **dict(g)} for f, g in gains.items()]
+        out.append("<p>engine-torque gains, calibrated on each shift's pre-command "
+                   "window</p>" + table(rows))
+    for w in v.get("warnings") or []:
         out.append(f"<p class=warn>{html.escape(str(w))}</p>")
     return "\n".join(out)
 
@@ -213,6 +231,8 @@ def write_report(run_dir, out: Path | None = None, title: str = "shiftlab report
         parts.append("<h2>Data</h2>" + table(shifts))
         parts += figures_of(run)
     for heading, name, section in (("Identification", "result.json", _fit_section),
+                                   ("Validation on later shifts", "validation.json",
+                                    _validation_section),
                                    ("Feedforward optimization", "control.json",
                                     _control_section),
                                    ("Evaluation on the plant", "evaluation.json",
