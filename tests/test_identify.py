@@ -926,9 +926,10 @@ def test_identification_gradient_with_substeps_matches_central_differences(tc_cl
 def test_a_fit_validated_later_scores_as_identify_validate_does(tmp_path):
     """`validate_files` on a result.json gives a held-out shift exactly the score
     `identify --validate` gave it (first-sample start, the engine-torque gain calibrated
-    on its pre-command window with the fit's channel weights and prior), names a training
-    shift given as held-out, and says when an older result.json lacks the calibration's
-    record."""
+    on its pre-command window with the fit's channel weights and prior; also for a
+    pre_window fit, whose q0 rule "auto" resolved by the fit's shift count), names a
+    training shift given as held-out, refuses a hand-edited θ by name, and says when an
+    older result.json lacks its `setup`."""
     import json
 
     from shiftlab import plant
@@ -940,24 +941,31 @@ def test_a_fit_validated_later_scores_as_identify_validate_does(tmp_path):
 
     files = [write_experiment(e, tmp_path / f"s{i}.csv")
              for i, e in enumerate(plant.ensemble(4, seed=1))]
-    fit = tmp_path / "fit"
-    res = identify_files(files[:3], files[3:], out=fit, options=IdentifyOptions(max_iter=2))
-    assert res.nuisance["inputs"] == ["engine_torque"]  # the gain calibration is exercised
-    v = validate_files(fit, [files[3], files[0]], out=tmp_path / "val")
-    for c, f in res.fit["validate"]["s3.csv"].items():
-        assert v["validate"]["s3.csv"][c] == pytest.approx(f, abs=1e-9)
-    assert v["gains"]["s3.csv"]["engine_torque"] == pytest.approx(
-        res.nuisance["validate"]["s3.csv"]["engine_torque"], rel=1e-12)
+    for nf in ("joint", "pre_window"):
+        fit = tmp_path / f"fit_{nf}"
+        res = identify_files(files[:3], files[3:], out=fit, options=IdentifyOptions(
+            max_iter=2 if nf == "joint" else 1, nuisance_fit=nf))
+        assert res.nuisance["inputs"] == ["engine_torque"]  # the calibration is exercised
+        v = validate_files(fit, [files[3], files[0]], out=tmp_path / f"val_{nf}")
+        for c, f in res.fit["validate"]["s3.csv"].items():
+            assert v["validate"]["s3.csv"][c] == pytest.approx(f, abs=1e-9), (nf, c)
+        assert v["gains"]["s3.csv"]["engine_torque"] == pytest.approx(
+            res.nuisance["validate"]["s3.csv"]["engine_torque"], rel=1e-12)
     assert any("s0.csv has the same data as the fit's training shift" in w
                for w in v["warnings"])
-    saved = json.loads((tmp_path / "val" / "validation.json").read_text())
+    saved = json.loads((tmp_path / "val_pre_window" / "validation.json").read_text())
     assert saved["validate"]["s3.csv"] == pytest.approx(v["validate"]["s3.csv"])
-    assert (tmp_path / "val" / "validation_s3.png").stat().st_size > 10_000
-    d = json.loads((fit / "result.json").read_text())  # as written before the record
-    del d["nuisance"]["channel_weights"], d["nuisance"]["n_train"]
+    assert (tmp_path / "val_pre_window" / "validation_s3.csv.png").stat().st_size > 10_000
+    d = json.loads((fit / "result.json").read_text())
+    bad = json.loads(json.dumps(d))
+    bad["theta"]["theta5"] = "x"
+    (fit / "result.json").write_text(json.dumps(bad))
+    with pytest.raises(DataError, match="θ `theta5` is 'x', not a finite number"):
+        validate_files(fit, [files[3]])
+    del d["setup"]  # as written before the record
     (fit / "result.json").write_text(json.dumps(d))
     old = validate_files(fit, [files[3]])
-    assert any("predates the record" in w for w in old["warnings"])
+    assert any("predates its `setup` record" in w for w in old["warnings"])
     d["options"]["from_the_future"] = 1
     (fit / "result.json").write_text(json.dumps(d))
     with pytest.raises(DataError, match="options from_the_future are not ones this"):

@@ -191,8 +191,8 @@ def _print_validation(v: dict, out) -> None:
     from shiftlab.cli.common import console
     from shiftlab.identify.metrics import fit_text
 
-    t = Table(title=escape(f"{v['model']} fit {v['fit']} on {len(v['shifts'])} held-out "
-                           "shift(s)"))
+    t = Table(title=escape(f"{v['model']} fit {v['fit']} ({v['fit_status']}) on "
+                           f"{len(v['shifts'])} held-out shift(s)"))
     for c in ("shift", "channel", "fit %", "RMSE"):
         t.add_column(c, justify="right" if c in ("fit %", "RMSE") else "left")
     for shift, chans in v["metrics"].items():

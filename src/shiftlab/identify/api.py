@@ -53,6 +53,14 @@ def problem_from_options(o: IdentifyOptions, experiments, nuisance=None,
         stability_margin=o.stability_margin, torque_path=o.torque_path, backend=backend)
 
 
+def _check_paths(paths) -> None:
+    for p in paths:
+        if not p.exists():
+            raise ConfigError(f"{p}: no such file; check the path")
+        if p.is_dir():
+            raise ConfigError(f"{p}: is a folder; pass its shift files, e.g. {p}/*.csv")
+
+
 def load_shifts(paths, channel_map=None, rate: float | None = None,
                 check_plausibility: bool = True) -> tuple[list, list[str]]:
     """(Experiments named by their file names, what the loader noticed) of shift files,
@@ -64,11 +72,7 @@ def load_shifts(paths, channel_map=None, rate: float | None = None,
     from shiftlab.data.segment import refuse_drive_log
 
     channel_map = _as_map(channel_map)  # a ChannelMap, a plain dict, or None
-    for p in paths:
-        if not p.exists():
-            raise ConfigError(f"{p}: no such file; check the path")
-        if p.is_dir():
-            raise ConfigError(f"{p}: is a folder; pass its shift files, e.g. {p}/*.csv")
+    _check_paths(paths)
     with warnings.catch_warnings(record=True) as caught:  # kept in the result (the CLI
         warnings.simplefilter("always")  # prints the result's warnings, not Python's)
         exps = [load_shift_file(p, channel_map, rate, check_plausibility) for p in paths]
@@ -176,6 +180,7 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
     train, validate = _expand_patterns(train), _expand_patterns(validate)
     if not train:
         raise ConfigError("no training files; pass --train FILE...")
+    _check_paths(train + validate)  # every path before any file is read
     tr, loaded = load_shifts(train, channel_map, rate, check_plausibility)
     va, more = load_shifts(validate, channel_map, rate, check_plausibility)
     loaded += [w for w in more if w not in loaded]
@@ -203,6 +208,7 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
     res.train = [str(p) for p in train]
     res.validate = [str(p) for p in validate]
     res.warnings[:0] = [w for w in loaded if w not in res.warnings]
+    res.loader = loader_fingerprint(channel_map, rate)  # what validate reads files with
     if out is not None:
         from shiftlab.cli.common import prepare_out
 

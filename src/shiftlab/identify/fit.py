@@ -460,7 +460,7 @@ def _objective(problem: IdentificationProblem, theta, via_residuals: bool) -> fl
     return v.residual_fun(z) if via_residuals else v.fun(z)
 
 
-def _model_options(model) -> dict:
+def structural_options(model) -> dict:
     """A model's structural options for result.json (Combined's; {} for other models)."""
     from shiftlab.models import Combined
 
@@ -630,7 +630,8 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
         q0={exp.name: dict(zip(model.state_names, map(float, q0[e]), strict=True))
             for e, exp in enumerate(problem.experiments)},
         digests={exp.name: exp.digest() for exp in problem.experiments},
-        model_options=_model_options(problem.base_model),
+        setup=problem.setup(),
+        model_options=structural_options(problem.base_model),
         nuisance=_nuisance_info(problem, q0, vq0, vnames), stability=stab,
         cost=float(res.fun), cost_start=float(J0), grad_norm=float(np.linalg.norm(res.jac)),
         iterations=int(res.nit), nfev=int(res.nfev), status=res.status.value,
@@ -750,9 +751,6 @@ def _nuisance_info(problem, q0, vq0, vnames) -> dict:
     out = {"inputs": list(problem.nuisance), "weight": problem.nuisance_weight,
            "sigma": problem.nuisance_sigma, "fit": problem.nuisance_fit,
            "protocol": PROTOCOL_PRE_WINDOW if problem.gains_follow else PROTOCOL,
-           # what a held-out shift's calibration weighs its channels and prior with
-           "channel_weights": problem.calibration[0].tolist(),
-           "n_train": problem.calibration[1],
            "train": d(q0, problem.names)}
     if vq0 is not None:
         out["validate"] = d(vq0, vnames)

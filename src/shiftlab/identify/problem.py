@@ -546,6 +546,19 @@ class IdentificationProblem:
     #: (:mod:`shiftlab.identify.heldout`); None: ``diag(Q)`` and ``n_experiments``
     calibration_from: tuple | None = None
 
+    def setup(self) -> dict:
+        """What simulating and scoring a shift under this problem takes, in result.json's
+        ``setup``: a fit's held-out shifts validated later are scored under it
+        (:mod:`shiftlab.identify.heldout`; the model and scales are recorded apart)."""
+        q, n = self.calibration
+        return {"measured": list(self.measured), "substeps": self.substeps,
+                "savgol_window": self.savgol_window,
+                "input_delay_s": dict(self.input_delay_s),
+                "estimate_q0": self.estimate_q0, "nuisance": list(self.nuisance),
+                "nuisance_weight": self.nuisance_weight,
+                "nuisance_sigma": self.nuisance_sigma, "nuisance_fit": self.nuisance_fit,
+                "calibration_weights": [float(x) for x in q], "n_train": n}
+
     @property
     def calibration(self) -> tuple[np.ndarray, int]:
         """(channel weights, training-shift count) of :meth:`pre_window_gains`."""

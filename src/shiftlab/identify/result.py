@@ -100,6 +100,12 @@ class FitResult:
     #: shift name -> :meth:`Experiment.digest` of the training shifts (a later user of
     #: ``q0`` checks it is the same shift, not only the same name)
     digests: dict = field(default_factory=dict)
+    #: the problem's settings a shift is simulated and scored under (measured channels,
+    #: substeps, input delays, q0 rule, gain inputs and their calibration's weights):
+    #: :meth:`IdentificationProblem.setup`; empty in result.json files written before it
+    setup: dict = field(default_factory=dict)
+    #: how ``identify_files`` read the files: {"channel_map", "rate_hz"} where given
+    loader: dict = field(default_factory=dict)
     #: the model's structural options (Combined: {"offgoing": "capacity" | "load_share",
     #: "return_spring": normalized});
     #: empty in result.json files written before they existed (= the defaults)
@@ -177,6 +183,10 @@ class FitResult:
                             "result.json that `shiftlab identify` wrote") from None
         except IsADirectoryError:
             raise DataError(f"{path}: is a folder; pass a fit's result.json") from None
+        if not isinstance(d, dict):
+            raise DataError(f"{path}: a JSON {type(d).__name__}, not the object a fit's "
+                            "result.json holds; pass the result.json `shiftlab identify` "
+                            "wrote")
         npz = path.with_suffix(".npz")
         arrays = {}
         if npz.exists():
