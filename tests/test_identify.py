@@ -970,3 +970,17 @@ def test_a_fit_validated_later_scores_as_identify_validate_does(tmp_path):
     (fit / "result.json").write_text(json.dumps(d))
     with pytest.raises(DataError, match="options from_the_future are not ones this"):
         validate_files(fit, [files[3]])
+
+
+def test_a_long_record_is_said_to_be_fitted_whole(tmp_path):
+    """A shift file holding seconds of steady driving around its shift is fitted whole;
+    identify and validate say so (and how to cut the window), a shift-sized one is not."""
+    from shiftlab import plant
+    from shiftlab.data import write_experiment
+    from shiftlab.identify.api import load_shifts
+
+    long_, short = (plant.ensemble(1, seed=0, t_before=0.5, t_after=a)[0] for a in (3.0, 0.9))
+    _, said = load_shifts([write_experiment(long_, tmp_path / "long.csv"),
+                           write_experiment(short, tmp_path / "short.csv")])
+    assert len(said) == 1 and "long.csv: its record runs -0.5 to 3 s" in said[0]
+    assert "import --segment" in said[0]

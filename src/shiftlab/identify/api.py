@@ -53,6 +53,11 @@ def problem_from_options(o: IdentifyOptions, experiments, nuisance=None,
         stability_margin=o.stability_margin, torque_path=o.torque_path, backend=backend)
 
 
+#: a shift file whose record is longer than this [s] is said to be fitted whole (the
+#: window import cuts is 1.2 s: 0.3 s before, 0.9 s after the command)
+LONG_RECORD_S = 3.0
+
+
 def _check_paths(paths) -> None:
     for p in paths:
         if not p.exists():
@@ -83,6 +88,12 @@ def load_shifts(paths, channel_map=None, rate: float | None = None,
     for e, p in zip(exps, paths, strict=True):
         e.name = p.name
         refuse_drive_log(e, p)
+        tau = e.time_from_command
+        if tau[-1] - tau[0] > LONG_RECORD_S:  # fitted whole: steady driving weighs in
+            said.append(f"{p}: its record runs {tau[0]:.3g} to {tau[-1]:.3g} s around its "
+                        "shift command, and all of it is fitted and scored, steady driving "
+                        "as much as the shift; cut the shift's window out of it "
+                        "(`shiftlab import --segment`, `--before`/`--after`)")
     seen = {}
     for p in paths:
         if p.name in seen:
