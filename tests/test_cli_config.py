@@ -72,6 +72,12 @@ def test_identify_reads_data_section_as_import_does(shift, tmp_path):
     t = np.load(fit / "result.npz")["t"]
     np.testing.assert_allclose(np.diff(t), 0.02, rtol=1e-9)
     np.testing.assert_allclose(t, imported.time_from_command[:t.size], atol=1e-9)
+    # validate reads a later shift as the fit read its own: the fit's rate and channel map
+    r = run("validate", "--fit", fit, "--validate", vendor, "--json")  # (EngSpd: rad/s)
+    v = json.loads(r.stdout)
+    assert any("read at the fit's 50 Hz" in w for w in v["warnings"])
+    assert any("the fit's channel map" in w for w in v["warnings"])
+    assert v["fit_status"] == "max_iter" and v["validate"]["vendor.csv"]["engine_speed"] > 0
 
 
 def test_identify_says_what_the_loader_noticed(shift, tmp_path):

@@ -934,7 +934,7 @@ def test_a_fit_validated_later_scores_as_identify_validate_does(tmp_path):
 
     from shiftlab import plant
     from shiftlab.data import write_experiment
-    from shiftlab.errors import DataError
+    from shiftlab.errors import DataError, ShiftlabError
     from shiftlab.identify.api import identify_files
     from shiftlab.identify.heldout import validate_files
     from shiftlab.identify.options import IdentifyOptions
@@ -956,6 +956,11 @@ def test_a_fit_validated_later_scores_as_identify_validate_does(tmp_path):
     saved = json.loads((tmp_path / "val_pre_window" / "validation.json").read_text())
     assert saved["validate"]["s3.csv"] == pytest.approx(v["validate"]["s3.csv"])
     assert (tmp_path / "val_pre_window" / "validation_s3.csv.png").stat().st_size > 10_000
+    with pytest.raises(ShiftlabError, match="validation.json already exists; pass --force"):
+        validate_files(fit, [files[3]], out=tmp_path / "val_pre_window")
+    validate_files(fit, [files[2]], out=tmp_path / "val_pre_window", force=True)
+    assert sorted(f.name for f in (tmp_path / "val_pre_window").glob("*.png")) == [
+        "validation_s2.csv.png"]  # the earlier run's figures are not taken for this one's
     d = json.loads((fit / "result.json").read_text())
     bad = json.loads(json.dumps(d))
     bad["theta"]["theta5"] = "x"

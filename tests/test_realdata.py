@@ -104,17 +104,38 @@ def test_a_multi_raster_csv_reads_each_channel_at_its_own_samples(tmp_path):
         load_shift_files(p, rate=100.0)
     ms = df.rename(columns={"Time [s]": "Time [ms]"})
     ms.to_csv(p, index=False, float_format="%.17g")  # its time checks see the file's steps
-    with pytest.raises(DataError, match="rasters.csv: .*time"):
+    with pytest.raises(DataError, match="rasters.csv: `time_s` spans 2 ms .*probably in s "
+                                        "declared as ms"):
         load_shift_files(p, rate=100.0)
-    cmd = df.copy()  # a pressure command logged on change: held between its values
-    cmd["p_cmd [bar]"] = np.nan
-    cmd.loc[[0, 500, 900], "p_cmd [bar]"] = [0.0, 5.0, 2.0]
+    cmd = df.copy()  # a pressure command logged on change (a value in every row of its
+    cmd["p_cmd [bar]"] = np.nan  # ramps, none in its holds): held between its values
+    rows = [0, *range(480, 501), *range(900, 906)]
+    cmd.loc[rows, "p_cmd [bar]"] = np.r_[0.0, np.linspace(0.0, 5.0, 21), np.linspace(5, 2, 6)]
     cmd.to_csv(p, index=False, float_format="%.17g")
     [held] = load_shift_files(p, ChannelMap({"p_cmd": "oncoming_pressure_cmd_bar"}), rate=100.0)
-    got = held["oncoming_pressure_cmd_bar"]
-    want = np.select([held.time < tf[500], held.time < tf[900]], [0.0, 5.0], 2.0)
-    np.testing.assert_array_equal(got, want)
+    own_t, own_v = tf[rows], cmd.loc[rows, "p_cmd [bar]"].to_numpy()
+    want = own_v[np.searchsorted(own_t, held.time + 1e-9, side="right") - 1]
+    np.testing.assert_array_equal(held["oncoming_pressure_cmd_bar"], want)
     assert held.metadata["logged_on_change"] == ["p_cmd [bar]"]
+    ramp = df.copy()  # a command at a steady slower rate (every 20th row): interpolated
+    ramp["p_cmd [bar]"] = np.nan
+    ramp.loc[::20, "p_cmd [bar]"] = np.linspace(0.0, 10.0, ramp.loc[::20].shape[0])
+    ramp.to_csv(p, index=False, float_format="%.17g")
+    [lin] = load_shift_files(p, ChannelMap({"p_cmd": "oncoming_pressure_cmd_bar"}), rate=100.0)
+    want = np.interp(lin.time, tf[::20], ramp["p_cmd [bar]"].to_numpy()[::20])
+    np.testing.assert_allclose(lin["oncoming_pressure_cmd_bar"], want, atol=1e-12)
+    assert "p_cmd [bar]" in lin.metadata["raster_rates_hz"]
+    # import --segment: a stretch a slower or held channel has no samples for is left out
+    two = pd.concat([df, df.assign(**{"Time [s]": df["Time [s]"] + 5.0})], ignore_index=True)
+    two["Gear"] = np.nan
+    two.loc[len(df) + 10, "Gear"] = 2.0  # the gear logged only in the second stretch
+    two.to_csv(p, index=False, float_format="%.17g")
+    from shiftlab.data.load import load_log_stretches
+
+    with pytest.warns(UserWarning, match=r"its stretch -0.5..1.5 s is left out: channel "
+                                         "`Gear` holds fewer than 2 samples"):
+        parts = load_log_stretches(p, rate=100.0)
+    assert [e.metadata["stretch_s"] for e in parts] == [[4.5, 6.5]]
     df.loc[300:400, "EngTorque [N.m]"] = np.nan  # 0.1 s of one channel lost: not a raster
     df.to_csv(p, index=False, float_format="%.17g")
     with pytest.raises(DataError, match=r"`EngTorque \[N.m\]` \(read as `engine_torque_Nm`\) "

@@ -228,6 +228,8 @@ class ControlResult:
         return m[m.find("the model trajectory"):] if "the model trajectory" in m else m
 
     def to_dict(self) -> dict:
+        from .plant_eval import baseline_description
+
         d = {
             "cost_initial": self.cost_initial, "cost_final": self.cost_final,
             "iterations": self.iterations, "status": self.status, "message": self.message,
@@ -245,7 +247,7 @@ class ControlResult:
             "state_names": list(self.state_names), "model_options": dict(self.model_options),
             "fits": list(self.fits), "baseline_commands": dict(self.baseline_commands),
             "baseline_source": self.baseline_source,
-            "baseline_description": _baseline_words(self),  # (read: derived, not stored)
+            "baseline_description": baseline_description(self),  # (derived; not read)
             "operating_point": dict(self.operating_point),
             "command_mapping": dict(self.command_mapping),
         }
@@ -520,13 +522,3 @@ def result_from_x(problem, x, x0, J0, Jf, history, nit, status, message, optimiz
         knots={"engine_torque_rate": problem.knots[0], "oncoming_clutch": problem.knots[1]},
         breakdown=bd, state_names=tuple(problem.model.state_names),
         model_options=dict(problem.model_options))
-
-
-def _baseline_words(result) -> str:
-    """What the exported commands keep and evaluate compares with, in words (control.json's
-    ``baseline_description``: ``baseline_source`` is "" both for a plant-tuned feedforward
-    and for the plant's nominal calibration)."""
-    from .plant_eval import baseline_description
-
-    return baseline_description(result)
-

@@ -236,15 +236,16 @@ def _check_command_in_file(exp: Experiment, path) -> None:
             "(or import the whole log with `shiftlab import --segment`)")
 
 
-def read_table(path) -> tuple[pd.DataFrame, int]:
-    """Read a CSV or Parquet file as a DataFrame (no checks); (frame, header lines): the
-    CSV's lines before its data (1, or 2 with a units row), 0 for Parquet.  Its units
-    row is :func:`read_table_units`'s."""
-    return read_table_units(path)[:2]
+def read_table(path) -> tuple[pd.DataFrame, bool]:
+    """Read a CSV or Parquet file as a DataFrame (no checks); (frame, is_csv).  A CSV's
+    units row is left out (:func:`read_table_units` returns it, and the header lines)."""
+    df, lines, _ = read_table_units(path)
+    return df, bool(lines)
 
 
 def read_table_units(path) -> tuple[pd.DataFrame, int, dict[str, str]]:
-    """(frame, header lines, {column: unit} of a CSV's units row, else {}); no checks."""
+    """(frame, header lines: the CSV's lines before its data - 1, or 2 with a units row;
+    0 for Parquet -, {column: unit} of a CSV's units row, else {}); no checks."""
     path = Path(path)
     if not path.exists():
         raise DataError(f"{path}: no such file")

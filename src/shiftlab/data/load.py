@@ -33,7 +33,13 @@ from shiftlab.data.mdf import (
     read_mdf_stretches,
     stretch_metadata,
 )
-from shiftlab.data.resample import COMMAND_CHANNELS, STEP_CHANNELS, resample
+from shiftlab.data.resample import (
+    COMMAND_CHANNELS,
+    STEP_CHANNELS,
+    mean_rate,
+    on_change,
+    resample,
+)
 from shiftlab.data.segment import locate_command
 from shiftlab.errors import ConfigError, DataError
 
@@ -87,7 +93,7 @@ def read_mapped_table(path, channel_map: ChannelMap | None = None,
     sparse = {}  # canonical -> "raster" / "on change": empty cells between its samples
     for canon, x in m.channels.items():
         name = m.sources[canon][0]
-        how = None if canon == "time_s" else _sparse(canon, x)
+        how = None if canon == "time_s" else _sparse(canon, t, x)
         if how and rasters:
             sparse[canon] = how
             continue
@@ -111,7 +117,7 @@ def read_mapped_table(path, channel_map: ChannelMap | None = None,
         meta["unit_overrides"] = {k: {"file": f, "config": c}
                                   for k, (f, c) in m.overridden.items()}
     if sparse:
-        rate = (t.size - 1) / float(t[-1] - t[0])
+        rate = mean_rate(t)
         meta["raster_rates_hz"] = {
             m.sources[c][0]: rate / _validate.raster_stride(m.channels[c])
             for c, how in sparse.items() if how == "raster"}
@@ -128,16 +134,24 @@ def read_mapped_table(path, channel_map: ChannelMap | None = None,
     return exp
 
 
-def _sparse(canon: str, x) -> str | None:
+def _held(canon: str, t, x) -> bool:
+    """Whether a table channel with empty cells is held between its values: the gear, or
+    a command logged on change (gaps between its own samples, :func:`~shiftlab.data.
+    resample.on_change`); a command at a steady slower rate is interpolated."""
+    return canon in STEP_CHANNELS or (canon in COMMAND_CHANNELS
+                                      and on_change(canon, t[~np.isnan(x)]))
+
+
+def _sparse(canon: str, t, x) -> str | None:
     """How a table channel with empty cells (NaN) between its values was logged: "on
-    change" (the gear, a pressure command or torque request: held between them),
-    "raster" (a slower raster than the table's, :func:`~shiftlab.data.validate.
-    raster_stride`), or None (no empty cells, or missing data)."""
+    change" (:func:`_held`), "raster" (a slower raster than the table's,
+    :func:`~shiftlab.data.validate.raster_stride`), or None (no empty cells, or missing
+    data)."""
     x = np.asarray(x, float)
     ok = ~np.isnan(x)
     if ok.all() or not ok.any() or not np.isfinite(x[ok]).all():
         return None
-    if canon in STEP_CHANNELS or canon in COMMAND_CHANNELS:
+    if _held(canon, t, x):
         return "on change"
     return "raster" if _validate.raster_stride(x) else None
 
@@ -174,7 +188,7 @@ def resample_table(exp: Experiment, rate: float, span=None) -> Experiment:
     for c, x in exp.channels.items():
         ok = ~np.isnan(x)
         t, v = exp.time[ok], x[ok]
-        if c in STEP_CHANNELS or (c in COMMAND_CHANNELS and not ok.all()):
+        if c in STEP_CHANNELS or (not ok.all() and _held(c, exp.time, x)):
             held.add(c)  # (one value alone: held to the end)
             t, v = (np.r_[t, max(t[-1], b) + 1.0], np.r_[v, v]) if t.size == 1 else (t, v)
         else:
@@ -195,15 +209,20 @@ def resample_table(exp: Experiment, rate: float, span=None) -> Experiment:
 
 
 def thin_channels(exp: Experiment, a: float, b: float) -> list[str]:
-    """The file names of ``exp``'s slower-raster channels with fewer than two samples in
-    [a, b] [s] (a stretch that cannot be resampled)."""
+    """The file names of ``exp``'s channels with empty cells that [a, b] [s] cannot be
+    resampled for: one held between its values with none at or before ``b``, another
+    with fewer than two samples in [a, b]."""
     names = {c: v[0] for c, v in exp.metadata.get("channel_sources", {}).items()}
     out = []
     for c, x in exp.channels.items():
-        if c in STEP_CHANNELS or c in COMMAND_CHANNELS or not np.isnan(x).any():
+        ok = ~np.isnan(x)
+        if ok.all():
             continue
-        inside = (exp.time >= a) & (exp.time <= b) & ~np.isnan(x)
-        if inside.sum() < 2:
+        if c in STEP_CHANNELS or _held(c, exp.time, x):
+            thin = not (ok & (exp.time <= b)).any()
+        else:
+            thin = (ok & (exp.time >= a) & (exp.time <= b)).sum() < 2
+        if thin:
             out.append(names.get(c, c))
     return out
 

@@ -149,6 +149,13 @@ def resample(exp_or_channels, rate: float = 100.0, *, t_start: float | None = No
     return Experiment(grid, out, meta, nm)
 
 
+def mean_rate(t) -> float:
+    """The mean sample rate [Hz] of increasing times ``t`` [s] (of a jittered log: its
+    nominal rate, where 1 / median step is off by the jitter)."""
+    t = np.asarray(t, float)
+    return (t.size - 1) / float(t[-1] - t[0])
+
+
 #: a grid this many times faster than the fastest measured channel is said (upsampling)
 UPSAMPLE_FACTOR = 1.5
 
@@ -160,8 +167,7 @@ def _source_rate(chans: dict, not_measured, rate: float, source: str) -> float |
     independent measurements reports confidence intervals too narrow."""
     import warnings
 
-    rates = [(t.size - 1) / float(t[-1] - t[0]) for k, (t, _) in chans.items()
-             if k not in not_measured and k != "_"]  # (mean rate: a jittered one is exact)
+    rates = [mean_rate(t) for k, (t, _) in chans.items() if k not in not_measured and k != "_"]
     if not rates:
         return None
     fastest = max(rates)
@@ -235,6 +241,6 @@ def _common_span(chans: dict, step_channels) -> tuple[float, float]:
     return lo, hi
 
 
-__all__ = ["COMMAND_CHANNELS", "STEP_CHANNELS", "lowpass", "on_change", "resample",
+__all__ = ["COMMAND_CHANNELS", "STEP_CHANNELS", "lowpass", "mean_rate", "on_change", "resample",
            "resample_channel",
            "uniform_grid"]

@@ -82,7 +82,7 @@ def numeric_frame(df: pd.DataFrame, source: str, csv: bool = False) -> pd.DataFr
                 r = int(np.flatnonzero(bad.to_numpy())[0])
                 units = (" If that line names units: shiftlab reads a units row under the "
                          "header when its cells are units it knows (rpm, N*m, bar, s, ...) "
-                         "or `-`; correct its spelling") if csv and r == 0 else ""
+                         "or `-`; correct its spelling") if csv == 1 and r == 0 else ""
                 raise DataError(
                     f"{source}: column `{c}` has text {s.iloc[r]!r} at {where(r, csv)}; "
                     "every value must be a number (use an empty cell for a missing value, "
@@ -131,10 +131,10 @@ def _runs(mask: np.ndarray) -> tuple[int, int, int]:
 
 def raster_stride(values: np.ndarray) -> int | None:
     """Every how many rows a channel logged at a slower raster than the table holds a
-    value (a multi-raster export: empty cells between its samples), or None: when every
-    non-finite cell is empty (NaN), at least two cells hold values, and the median step
-    between them is 2 rows or more.  (A gap in its own samples is then resampling's to
-    refuse, in seconds.)"""
+    value (a multi-raster export: empty cells between its samples): the median step
+    between its values, where every non-finite cell is empty (NaN), at least two hold
+    values and that step is 2 rows or more; else None.  (A gap in its own samples is
+    then resampling's to refuse, in seconds.)"""
     x = np.asarray(values, float)
     ok = ~np.isnan(x)
     if ok.all() or ok.sum() < 2 or not np.isfinite(x[ok]).all():

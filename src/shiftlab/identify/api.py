@@ -82,7 +82,8 @@ def load_shifts(paths, channel_map=None, rate: float | None = None,
         warnings.simplefilter("always")  # prints the result's warnings, not Python's)
         exps = [load_shift_file(p, channel_map, rate, check_plausibility) for p in paths]
     said = list(dict.fromkeys(str(w.message) for w in caught
-                              if w.category is UserWarning))  # (shiftlab's; not a library's)
+                              if w.category is UserWarning))  # (plain: not a library's
+    # DeprecationWarning and the like, which are no news about the data)
     for w in caught:  # (a Python caller still sees every one as a warning)
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     for e, p in zip(exps, paths, strict=True):
@@ -157,7 +158,7 @@ def identify_experiments(train, validate=(), options: IdentifyOptions | None = N
     return res
 
 
-def _expand_patterns(paths) -> list[Path]:
+def expand_shift_paths(paths) -> list[Path]:
     """Paths, with glob patterns a shell left unexpanded (quoted ``"shifts/*.csv"``)
     expanded by :func:`shiftlab.data.io.expand_paths` (sorted; a pattern that matches
     nothing is named); a folder stays itself (refused by the caller with a hint)."""
@@ -188,7 +189,7 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
     from shiftlab.data.load import _as_map, loader_fingerprint
 
     channel_map = _as_map(channel_map)  # a ChannelMap, a plain dict, or None
-    train, validate = _expand_patterns(train), _expand_patterns(validate)
+    train, validate = expand_shift_paths(train), expand_shift_paths(validate)
     if not train:
         raise ConfigError("no training files; pass --train FILE...")
     _check_paths(train + validate)  # every path before any file is read

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shiftlab.errors import DataError
+from shiftlab.errors import DataError, ShiftlabError
 from shiftlab.identify.result import FitResult
 
 #: at most this many per-shift figures are written (the first shifts; a warning says so)
@@ -113,13 +113,16 @@ def _problem(result: FitResult, exps, source: str, warn: list):
             model = build_model(result.model, result.model_options or {})
         except TypeError as e:
             raise _bad(source, f"its `model_options` are not the model's ({e})") from None
-        prob = IdentificationProblem(
-            model, exps, measured=s["measured"], scales=sc, Q=1.0,
-            substeps=s["substeps"], savgol_window=s["savgol_window"],
-            input_delay_s=s["input_delay_s"] or None, estimate_q0=s["estimate_q0"],
-            nuisance=s["nuisance"], nuisance_weight=s["nuisance_weight"],
-            nuisance_sigma=s["nuisance_sigma"], nuisance_fit=s["nuisance_fit"],
-            stability="none")
+        try:
+            prob = IdentificationProblem(
+                model, exps, measured=s["measured"], scales=sc, Q=1.0,
+                substeps=s["substeps"], savgol_window=s["savgol_window"],
+                input_delay_s=s["input_delay_s"] or None, estimate_q0=s["estimate_q0"],
+                nuisance=s["nuisance"], nuisance_weight=s["nuisance_weight"],
+                nuisance_sigma=s["nuisance_sigma"], nuisance_fit=s["nuisance_fit"],
+                stability="none")
+        except (ShiftlabError, TypeError, ValueError) as e:  # (values from the file)
+            raise _bad(source, f"its `setup` does not make a problem ({e})") from None
         prob.calibration_from = (s["calibration_weights"], s["n_train"])
         return prob
     # a result.json from before `setup`: its options (defaults where it recorded none)
@@ -140,9 +143,10 @@ def _problem(result: FitResult, exps, source: str, warn: list):
         prob.calibration_from = (q * n / n_train, n_train)
     warn.append("this result.json predates its `setup` record: the shifts are scored under "
                 "its recorded options (defaults where it has none: a fit made through the "
-                "Python API records few) and their gains calibrated with these shifts' own "
-                "channel variances, so the scores can differ from identify --validate's; "
-                "fit again to record it")
+                "Python API records few) and, where it has gains, calibrated with the first "
+                "held-out shift's channel variances, so the scores can differ from identify "
+                "--validate's (and the gains with the order of the files); fit again to "
+                "record it")
     return prob
 
 
@@ -211,11 +215,12 @@ def validate_files(fit, files, out=None, channel_map=None, check_plausibility: b
     model vs measurement, the first :data:`MAX_FIGURES`).  Returns the JSON content
     (``files``: what was written)."""
     from shiftlab.control.fits import fit_json_path
-    from shiftlab.identify.api import _expand_patterns, load_shifts
+    from shiftlab.data.channel_map import ChannelMap
+    from shiftlab.identify.api import expand_shift_paths, load_shifts
 
     path = fit_json_path(fit)
     result = FitResult.load(path)
-    paths = _expand_patterns(files)
+    paths = expand_shift_paths(files)
     if not paths:
         raise DataError("no shifts to validate on; pass --validate FILE...")
     if out is not None:
@@ -230,6 +235,19 @@ def validate_files(fit, files, out=None, channel_map=None, check_plausibility: b
         notes.append(f"the shifts are read at the fit's {rate:g} Hz (its [data] rate_hz)")
     elif rate is not None and isinstance(fit_rate, (int, float)) and rate != fit_rate:
         notes.append(f"the shifts are read at {rate:g} Hz, the fit's at {fit_rate:g} Hz")
+    fit_map = loader.get("channel_map")
+    given = None if channel_map is None else ChannelMap.from_dict(dict(channel_map)) \
+        if not isinstance(channel_map, ChannelMap) else channel_map
+    if given is None and isinstance(fit_map, dict):
+        try:
+            channel_map = ChannelMap.from_dict(fit_map)
+        except (ShiftlabError, TypeError, ValueError) as e:
+            raise _bad(str(path), f"its `loader.channel_map` is not a channel map ({e})") \
+                from None
+        notes.append("the shifts are read with the fit's channel map ([data] of its "
+                     "--config); pass --config to read them another way")
+    elif given is not None and isinstance(fit_map, dict) and given.to_dict() != fit_map:
+        notes.append("the shifts are read with another channel map than the fit's")
     exps, said = load_shifts(paths, channel_map, rate, check_plausibility)
     v = validate_experiments(result, exps, str(path))
     v["warnings"][:0] = said + notes
