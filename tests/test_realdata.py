@@ -133,7 +133,7 @@ def test_a_multi_raster_csv_reads_each_channel_at_its_own_samples(tmp_path):
     from shiftlab.data.load import load_log_stretches
 
     with pytest.warns(UserWarning, match=r"its stretch -0.5..1.5 s is left out: channel "
-                                         "`Gear` holds fewer than 2 samples"):
+                                         "`Gear` has too few samples there"):
         parts = load_log_stretches(p, rate=100.0)
     assert [e.metadata["stretch_s"] for e in parts] == [[4.5, 6.5]]
     df.loc[300:400, "EngTorque [N.m]"] = np.nan  # 0.1 s of one channel lost: not a raster

@@ -337,7 +337,9 @@ def load_log_stretches(path, channel_map=None, rate: float | None = None,
         if thin:  # (a slower channel's samples: too few to resample it there)
             keep.remove((a, b))
             warnings.warn(f"{path}: its stretch {a:.6g}..{b:.6g} s is left out: channel "
-                          f"`{thin[0]}` holds fewer than 2 samples there", stacklevel=2)
+                          f"`{thin[0]}` has too few samples there to be resampled (a "
+                          "slower channel needs 2 in it, a held one a value by its end)",
+                          stacklevel=2)
     if not keep:
         raise DataError(f"{path}: no stretch between its time gaps lasts {MIN_STRETCH_S:g} s "
                         "with every channel logged in it; log without gaps")
