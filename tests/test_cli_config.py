@@ -2,6 +2,7 @@
 reaches import, identify and optimize alike, and a command-line flag beats the file."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -75,8 +76,8 @@ def test_identify_reads_data_section_as_import_does(shift, tmp_path):
     # validate reads a later shift as the fit read its own: the fit's rate and channel map
     r = run("validate", "--fit", fit, "--validate", vendor, "--json")  # (EngSpd: rad/s)
     v = json.loads(r.stdout)
-    assert any("read at the fit's 50 Hz" in w for w in v["warnings"])
-    assert any("the fit's channel map" in w for w in v["warnings"])
+    assert any("read at the fit's 50 Hz" in w for w in v["notes"])
+    assert any("the fit's channel map" in w for w in v["notes"])
     assert v["fit_status"] == "max_iter" and v["validate"]["vendor.csv"]["engine_speed"] > 0
 
 
@@ -143,3 +144,21 @@ def test_identify_model_flag_beats_the_config(given, shift, tmp_path):
         args += ["--model", "torque-converter", "--config", cfg]
     res = json.loads(run(*args).stdout)
     assert res["model"] == "torque-converter" and len(res["theta"]) == 18
+
+
+def test_import_window_without_segment(shift, tmp_path):
+    """--before/--after cut a file's record to that window around its command without
+    --segment too (they were ignored there, yet identify's window error advised them)."""
+    import pandas as pd
+
+    canonical, _ = shift
+    r = run("import", canonical, "--before", 0.1, "--after", 0.5, "--out", tmp_path / "w",
+            "--json")
+    written = json.loads(r.stdout)["files"][0]
+    df = pd.read_csv(written)
+    tc = json.loads(Path(written + ".json").read_text())["metadata"].get("command_time_s", 0.0)
+    assert df["time_s"].iloc[0] == pytest.approx(tc - 0.1) and len(df) == 61
+    r = run("import", canonical, "--before", 2.0, "--out", tmp_path / "w2", "--json")
+    assert any("ends inside the window (before the command)" in w
+               for w in json.loads(r.stdout)["warnings"])
+

@@ -961,7 +961,15 @@ def test_a_fit_validated_later_scores_as_identify_validate_does(tmp_path):
     validate_files(fit, [files[2]], out=tmp_path / "val_pre_window", force=True)
     assert sorted(f.name for f in (tmp_path / "val_pre_window").glob("*.png")) == [
         "validation_s2.csv.png"]  # the earlier run's figures are not taken for this one's
+    with pytest.raises(DataError, match="holds a validation .validation.json., not a fit"):
+        validate_files(tmp_path / "val_pre_window", [files[3]])
     d = json.loads((fit / "result.json").read_text())
+    shaky = json.loads(json.dumps(d))
+    shaky["stability"] = {"blocks": [{"states": ["engine_speed"], "max_real_eig_1_s": 6.5}]}
+    (fit / "result.json").write_text(json.dumps(shaky))
+    said = validate_files(fit, [files[3]])
+    assert any("unstable at its training states (max Re λ = +6.5 1/s)" in w
+               for w in said["warnings"]) and said["notes"] == []
     bad = json.loads(json.dumps(d))
     bad["theta"]["theta5"] = "x"
     (fit / "result.json").write_text(json.dumps(bad))

@@ -95,8 +95,8 @@ def test_a_multi_raster_csv_reads_each_channel_at_its_own_samples(tmp_path):
     np.testing.assert_allclose(csv.time, mdf.time, rtol=0, atol=1e-12)
     for c in mdf.channels:
         np.testing.assert_allclose(csv[c], mdf[c], rtol=1e-9, atol=1e-9, err_msg=c)
-    assert csv.metadata["raster_rates_hz"]["EngTorque [N.m]"] == pytest.approx(50.0)
-    assert "EngSpeed [1/min]" not in csv.metadata["raster_rates_hz"]
+    assert csv.metadata["raster_rates_Hz"]["EngTorque [N.m]"] == pytest.approx(50.0)
+    assert "EngSpeed [1/min]" not in csv.metadata["raster_rates_Hz"]
     wrong = df.rename(columns={"ClutchPressure_Oncoming [kPa]": "ClutchPressure_Oncoming [bar]"})
     wrong.to_csv(p, index=False, float_format="%.17g")  # checked once resampled
     with pytest.raises(DataError, match=r"rasters.csv: `oncoming_pressure_bar` reaches 1400 "
@@ -124,7 +124,7 @@ def test_a_multi_raster_csv_reads_each_channel_at_its_own_samples(tmp_path):
     [lin] = load_shift_files(p, ChannelMap({"p_cmd": "oncoming_pressure_cmd_bar"}), rate=100.0)
     want = np.interp(lin.time, tf[::20], ramp["p_cmd [bar]"].to_numpy()[::20])
     np.testing.assert_allclose(lin["oncoming_pressure_cmd_bar"], want, atol=1e-12)
-    assert "p_cmd [bar]" in lin.metadata["raster_rates_hz"]
+    assert "p_cmd [bar]" in lin.metadata["raster_rates_Hz"]
     # import --segment: a stretch a slower or held channel has no samples for is left out
     two = pd.concat([df, df.assign(**{"Time [s]": df["Time [s]"] + 5.0})], ignore_index=True)
     two["Gear"] = np.nan
@@ -493,6 +493,19 @@ def test_a_units_row_under_the_header_declares_the_units(tmp_path):
     with pytest.raises(DataError, match="`oncoming_pressure_bar` is in `kPa` by the file's "
                                         "units row and in `bar` by its sidecar"):
         load_shift_files(q)
+
+
+def test_a_turbine_faster_than_the_engine_is_a_unit_slip(tmp_path):
+    """rad/s read as rev/s (2π too fast) is no decade slip, but a turbine 5.8× the
+    engine is impossible: refused, naming the file channel to declare."""
+    exp = synthetic_shift(noise=1.0)
+    df = exp.to_frame().rename(columns={"turbine_speed_rpm": "TurbineSpeed"})
+    df["TurbineSpeed"] = exp["turbine_speed_rpm"] / RPM_PER_RAD_S
+    p = tmp_path / "revs.csv"
+    df.to_csv(p, index=False)
+    with pytest.raises(DataError, match=r"`turbine_speed_rpm` peaks at .* x the engine's .*"
+                                        r"\{ TurbineSpeed = \"unit\" \}"):
+        load_shift_files(p, ChannelMap({"TurbineSpeed": ("turbine_speed_rpm", "rev/s")}))
 
 
 def test_semicolon_decimal_comma_csv_reads_as_the_comma_one(tmp_path):

@@ -203,6 +203,8 @@ def _print_validation(v: dict, out) -> None:
     if v["gains"]:  # each shift's, calibrated on its pre-command window
         said = ", ".join(f"{s} {g:.4g}" for s, gs in v["gains"].items() for g in gs.values())
         console.print(escape(f"engine-torque gains (pre-command window): {said}"))
+    for w in v.get("notes", ()):
+        console.print(f"note: {escape(w)}")
     for w in v["warnings"]:
         console.print(f"[yellow]warning:[/] {escape(w)}")
     if out is not None:

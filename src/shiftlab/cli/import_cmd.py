@@ -64,7 +64,7 @@ def import_logs(
     shifts, notes = [], []
     with warnings.catch_warnings(record=True) as caught:  # the loaders' (a placed command,
         warnings.simplefilter("always")  # a channel that ends the record): in --json too
-        _read(files, opts, shifts, notes)
+        _read(files, opts, shifts, notes, window=before is not None or after is not None)
     notes[:0] = list(dict.fromkeys(str(w.message) for w in caught))
     names = output_names(shifts, format)  # before the folder is made or written to
     out = prepare_out(out, force)
@@ -81,9 +81,10 @@ def import_logs(
     emit({"files": written, "shifts": len(written), "warnings": said}, json_out, human)
 
 
-def _read(files, opts, shifts: list, notes: list) -> None:
+def _read(files, opts, shifts: list, notes: list, window: bool = False) -> None:
     """The shifts of ``files`` (cut out of each log with ``opts.segment``) onto ``shifts``;
-    what reading them left out or noticed onto ``notes``."""
+    what reading them left out or noticed onto ``notes``.  ``window`` (--before/--after
+    given) without ``segment``: each file is cut to that window around its command."""
     from shiftlab.data import load_shift_files
     from shiftlab.data.io import expand_paths
     from shiftlab.data.load import SUFFIXES, load_log_stretches
@@ -110,6 +111,21 @@ def _read(files, opts, shifts: list, notes: list) -> None:
                 notes.append(f"{log.metadata.get('source', log.name)}: holds {n} 1-2 "
                              "upshifts, written as one file; pass --segment (or [data] "
                              "segment = true) to cut one file per shift")
+            if window:  # the window asked for, around the file's one command
+                tc = log.command_time
+                cut = log.slice(tc - opts.before_s - 1e-6, tc + opts.after_s + 1e-6)
+                if cut.time.size < 2:
+                    raise DataError(f"{log.metadata.get('source', log.name)}: the window "
+                                    f"{-opts.before_s:g}..{opts.after_s:g} s around its "
+                                    f"command (t = {tc:.6g} s) holds no samples")
+                short = [w for w, lack in (("before", cut.time[0] - (tc - opts.before_s)),
+                                           ("after", (tc + opts.after_s) - cut.time[-1]))
+                         if lack > 1.5 / float(opts.rate_hz)]
+                if short:
+                    notes.append(f"{log.metadata.get('source', log.name)}: its record ends "
+                                 f"inside the window ({' and '.join(short)} the command): "
+                                 "written as long as it is")
+                log = cut
             shifts.append(log)
 
 

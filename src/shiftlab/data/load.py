@@ -58,8 +58,8 @@ def _as_map(channel_map) -> ChannelMap | None:
 
 #: what to do with a table channel logged at a slower raster (validate.raster_stride)
 RASTER_HINT = ("resample the file, which reads each channel at its own samples: "
-               "`shiftlab import` does (at `--rate`, 100 Hz unless told), identify and "
-               "optimize with `[data] rate_hz` in the --config TOML (Python: rate=...)")
+               "`shiftlab import` does (at `--rate`, 100 Hz unless told), identify, validate "
+               "and optimize with `[data] rate_hz` in the --config TOML (Python: rate=...)")
 
 
 def read_mapped_table(path, channel_map: ChannelMap | None = None,
@@ -71,7 +71,7 @@ def read_mapped_table(path, channel_map: ChannelMap | None = None,
     ``rasters`` (it is resampled next): a channel with empty cells between its samples,
     logged at a slower raster than the table (:func:`~shiftlab.data.validate.
     raster_stride`) or on change (the gear, a pressure command), keeps them as NaN for
-    :func:`resample_table` to read it at its own samples (``metadata["raster_rates_hz"]``
+    :func:`resample_table` to read it at its own samples (``metadata["raster_rates_Hz"]``
     and ``["logged_on_change"]`` name them).  The table is checked for plausibility as a
     whole, those channels filled in between their samples, and a slower channel's glitches
     on its own samples.  Without ``rasters`` such a channel is refused with that advice."""
@@ -102,7 +102,10 @@ def read_mapped_table(path, channel_map: ChannelMap | None = None,
             said = (f"holds a value in every {k}th row only, empty between: it was logged at "
                     "a slower raster than the table (a multi-raster export)" if how == "raster"
                     else "is empty between its values: it was logged on change")
-            raise DataError(f"{src}: channel `{name}` {said}; {RASTER_HINT}")
+            more = [m.sources[c][0] for c, y in m.channels.items()
+                    if c not in ("time_s", canon) and _sparse(c, t, y)]
+            also = f" (so are {', '.join(f'`{n}`' for n in more)})" if more else ""
+            raise DataError(f"{src}: channel `{name}` {said}{also}; {RASTER_HINT}")
         _validate.check_finite(name, x, src, csv)
     _validate.check_time(t, src, csv)
     meta = dict(side.get("metadata", {}))
@@ -118,7 +121,7 @@ def read_mapped_table(path, channel_map: ChannelMap | None = None,
                                   for k, (f, c) in m.overridden.items()}
     if sparse:
         rate = mean_rate(t)
-        meta["raster_rates_hz"] = {
+        meta["raster_rates_Hz"] = {
             m.sources[c][0]: rate / _validate.raster_stride(m.channels[c])
             for c, how in sparse.items() if how == "raster"}
         meta["logged_on_change"] = [m.sources[c][0] for c, h in sparse.items()

@@ -22,6 +22,8 @@ kept; its metadata records ``event_index``, ``command_time_s``, ``detection`` an
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from shiftlab.data.experiment import Experiment
@@ -150,19 +152,26 @@ def locate_command(exp: Experiment) -> Experiment:
         if t[0] >= 0.0 and col is not None:
             warnings.warn(f"{src}: no `command_time_s` in the file, its time axis does not run "
                           "from before 0, and no on-coming fill was found to place the shift "
-                          "command: it is taken at t = 0, with no samples before it; put "
-                          "`command_time_s` in its sidecar to set it", stacklevel=3)
+                          "command: it is taken at t = 0, with no samples before it; "
+                          + command_hint(src), stacklevel=3)
         return exp
     how = (f"the fill start of `{col}` (its crossing of {FILL_START_BAR:g} bar)"
            if col == "oncoming_pressure_cmd_bar" else
            f"the start of the rise of the measured `{col}`")
     warnings.warn(f"{src}: no `command_time_s` in the file and its time axis does not run "
-                  f"from before 0: the shift command is placed at t = {tc:.4f} s, {how}; put "
-                  "`command_time_s` in its sidecar to set it", stacklevel=3)
+                  f"from before 0: the shift command is placed at t = {tc:.4f} s, {how}; "
+                  + command_hint(src), stacklevel=3)
     meta = {**md, "command_time_s": float(tc), "command_time_located": True,
             "command_time_source": f"{how}, placed by shiftlab (the file gave no command "
                                    "time)"}
     return Experiment(t, exp.channels, meta, exp.name)
+
+
+def command_hint(source) -> str:
+    """How to give a file's shift command time: its sidecar, by name and structure."""
+    side = Path(str(source)).name + ".json"
+    return (f"to set it, write the sidecar {side} beside the file: "
+            '`{"metadata": {"command_time_s": <t [s] on its time axis>}}`')
 
 
 def detect_upshifts(log: Experiment, from_gear: int = 1, to_gear: int = 2, *,

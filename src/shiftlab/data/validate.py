@@ -352,6 +352,12 @@ def check_table(df: pd.DataFrame, source: str, csv: bool = False, required=None)
     return df
 
 
+def _unit_hint(exp: Experiment, c: str) -> str:
+    """:data:`UNIT_HINT` with the file's name of channel ``c`` where a map read it."""
+    src = exp.metadata.get("channel_sources", {}).get(c)
+    return UNIT_HINT.replace("<file channel>", str(src[0])) if src else UNIT_HINT
+
+
 def _probable_speed_unit(peak: float) -> str:
     if 500.0 <= peak * 60.0 / (2.0 * np.pi) <= 9000.0:
         return f"rad/s ({peak * 60.0 / (2.0 * np.pi):.0f} rpm if so)"
@@ -518,7 +524,7 @@ def plausibility(exp: Experiment, csv: bool = False, resampled: bool = False,
         flagged.add("engine_speed_rpm")
         probs.append(
             f"`engine_speed_rpm` never exceeds {eng:.4g} rpm, below idle; the values look "
-            f"like {_probable_speed_unit(eng)}: " + UNIT_HINT
+            f"like {_probable_speed_unit(eng)}: " + _unit_hint(exp, "engine_speed_rpm")
         )
     # reference speed each channel is compared with, and the largest plausible ratio:
     # turbine <= engine under power (rad/s would give ~9.5); propshaft >= turbine / 2.393
@@ -535,7 +541,7 @@ def plausibility(exp: Experiment, csv: bool = False, resampled: bool = False,
             probs.append(
                 f"`{c}` peaks at {p:.4g} rpm while `{ref}` reaches {q:.4g} rpm "
                 f"(ratio {q / p:.3g}); the values look like {_probable_speed_unit(p)}: "
-                + UNIT_HINT
+                + _unit_hint(exp, c)
             )
     # too fast against the turbine: no forward gear drives the propshaft above ~1.5 x the
     # turbine (overdrive 0.677), peak against peak; a unit slip between the two gives
@@ -549,6 +555,18 @@ def plausibility(exp: Experiment, csv: bool = False, resampled: bool = False,
             f"{q:.4g} rpm, which no forward gear gives (at most ~1.5 x); one of the two "
             "has the wrong unit (rpm declared for rad/s, or the other way round): "
             + UNIT_HINT
+        )
+    # too fast against the engine: the converter's turbine runs at most a little above
+    # the engine (coasting: < 1.2 x); rad/s read as rev/s gives 2 pi x, rpm as rad/s 9.5 x
+    p, q = peak.get("turbine_speed_rpm"), peak.get("engine_speed_rpm")
+    if (p is not None and q is not None and q >= 600.0 and p > 2.0 * q
+            and not flagged & {"turbine_speed_rpm", "engine_speed_rpm"}):
+        flagged.add("turbine_speed_rpm")
+        probs.append(
+            f"`turbine_speed_rpm` peaks at {p:.4g} rpm, {p / q:.3g} x the engine's {q:.4g} "
+            "rpm, which a torque converter never gives (at most ~1.2 x, coasting); one of "
+            "the two has the wrong unit (e.g. rad/s declared as rev/s, or rpm as rad/s): "
+            + _unit_hint(exp, "turbine_speed_rpm")
         )
     for c, p in peak.items():
         if p > 15000.0:

@@ -196,6 +196,9 @@ def identify_files(train, validate=(), out=None, options: IdentifyOptions | None
     tr, loaded = load_shifts(train, channel_map, rate, check_plausibility)
     va, more = load_shifts(validate, channel_map, rate, check_plausibility)
     loaded += [w for w in more if w not in loaded]
+    placed = [f"{e.metadata.get('source', '')}: no `command_time_s`" for e in tr + va
+              if e.metadata.get("command_time_located")]  # (the fit says those itself)
+    loaded = [w for w in loaded if not any(w.startswith(p) for p in placed)]
     ck, state = None, None
     if out is not None and checkpoint or resume is not None:
         from shiftlab.checkpoint import Checkpoint, fingerprint

@@ -7,6 +7,7 @@ import warnings
 
 import numpy as np
 
+from shiftlab.data.segment import command_hint
 from shiftlab.device import cancel_on_error
 from shiftlab.errors import ConfigError
 from shiftlab.identify.metrics import channel_metrics, fit_text
@@ -555,8 +556,8 @@ def fit(problem: IdentificationProblem, *, theta0=None, q0=None, optimizer=None,
     names = list(model.param_names)
     warn = list(getattr(problem, "notes", []))  # the data's (e.g. shifts cut short)
     warn += [f"{e.name}: its file gives no shift command time; the loader placed it at "
-             f"t = {e.command_time:.4f} s, {e.metadata.get('command_time_source', '')}; put "
-             "`command_time_s` in its sidecar to set it"
+             f"t = {e.command_time:.4f} s, {e.metadata.get('command_time_source', '')}; "
+             + command_hint(e.metadata.get("source", e.name))
              for e in [*problem.experiments, *validate]
              if e.metadata.get("command_time_located")]  # (not a file import wrote)
     # --- training metrics

@@ -168,6 +168,14 @@ def validate_experiments(result: FitResult, experiments, source: str = "") -> di
     warn: list = []
     if result.status not in ("converged", "max_iter", "line_search_failed"):
         warn.append(f"the fit ended with status `{result.status}` ({result.message})")
+    stab = result.stability if isinstance(result.stability, dict) else {}
+    worst = max((b.get("max_real_eig_1_s", -np.inf) for b in stab.get("blocks", ())
+                 if isinstance(b, dict) and isinstance(b.get("max_real_eig_1_s"), (int, float))),
+                default=-np.inf)
+    if worst > 0:
+        warn.append(f"the fitted model is unstable at its training states (max Re λ = "
+                    f"{worst:+.3g} 1/s): a held-out shift can diverge from it, and small "
+                    "changes of a shift's start move its score a lot")
     prob = _problem(result, exps[:1], src, warn)
     if list(prob.model.param_names) != list(result.param_names):
         raise _bad(src, f"its parameters are not those of the {result.model} model this "
@@ -219,6 +227,9 @@ def validate_files(fit, files, out=None, channel_map=None, check_plausibility: b
     from shiftlab.identify.api import expand_shift_paths, load_shifts
 
     path = fit_json_path(fit)
+    if path.is_dir() and (path / "validation.json").is_file():
+        raise DataError(f"{path}: holds a validation (validation.json), not a fit; pass the "
+                        "folder `identify --out` wrote (validation.json's `fit` names it)")
     result = FitResult.load(path)
     paths = expand_shift_paths(files)
     if not paths:
@@ -250,7 +261,8 @@ def validate_files(fit, files, out=None, channel_map=None, check_plausibility: b
         notes.append("the shifts are read with another channel map than the fit's")
     exps, said = load_shifts(paths, channel_map, rate, check_plausibility)
     v = validate_experiments(result, exps, str(path))
-    v["warnings"][:0] = said + notes
+    v["warnings"][:0] = said
+    v["notes"] = notes  # how the shifts were read (not a problem)
     if len(exps) > MAX_FIGURES and out is not None:
         v["warnings"].append(f"figures are written for the first {MAX_FIGURES} of the "
                              f"{len(exps)} shifts; validation.json scores every one")

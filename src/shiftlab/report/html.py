@@ -100,8 +100,9 @@ def _fit_section(name: str, res: dict) -> str:
 
 def _validation_section(name: str, v: dict) -> str:
     """``shiftlab validate``'s validation.json: a saved fit scored on later shifts."""
-    out = [f"<h3>{html.escape(name)}: fit <code>{html.escape(str(v.get('fit')))}</code> "
-           f"(model <code>{html.escape(str(v.get('model')))}</code>)</h3>"]
+    out = [f"<h3>{html.escape(name)}: fit <code>{html.escape(str(v.get('fit')))}</code></h3>"
+           f"<p>model <code>{html.escape(str(v.get('model')))}</code>, the fit's status "
+           f"<b>{_fmt(v.get('fit_status'))}</b></p>"]
     per = v.get("validate") or {}
     if per:
         rows = [{"shift": f, **dict(ch)} for f, ch in per.items()]
