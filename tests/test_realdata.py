@@ -503,8 +503,8 @@ def test_a_turbine_faster_than_the_engine_is_a_unit_slip(tmp_path):
     df["TurbineSpeed"] = exp["turbine_speed_rpm"] / RPM_PER_RAD_S
     p = tmp_path / "revs.csv"
     df.to_csv(p, index=False)
-    with pytest.raises(DataError, match=r"`turbine_speed_rpm` peaks at .* x the engine's .*"
-                                        r"\{ TurbineSpeed = \"unit\" \}"):
+    with pytest.raises(DataError, match=r"`turbine_speed_rpm` peaks at .* x "
+                                        r"`engine_speed_rpm`'s .*\{ TurbineSpeed = \"unit\" \}"):
         load_shift_files(p, ChannelMap({"TurbineSpeed": ("turbine_speed_rpm", "rev/s")}))
 
 

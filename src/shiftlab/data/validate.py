@@ -543,31 +543,24 @@ def plausibility(exp: Experiment, csv: bool = False, resampled: bool = False,
                 f"(ratio {q / p:.3g}); the values look like {_probable_speed_unit(p)}: "
                 + _unit_hint(exp, c)
             )
-    # too fast against the turbine: no forward gear drives the propshaft above ~1.5 x the
-    # turbine (overdrive 0.677), peak against peak; a unit slip between the two gives
-    # ~9.5 x (rad/s vs rpm); 3 x leaves room for a log that coasts in neutral
-    p, q = peak.get("propshaft_speed_rpm"), peak.get("turbine_speed_rpm")
-    if (p is not None and q is not None and q >= 600.0 and p > 3.0 * q
-            and not flagged & {"propshaft_speed_rpm", "turbine_speed_rpm"}):
-        flagged.add("propshaft_speed_rpm")
+    # too fast against a slower shaft, peak against peak: no forward gear drives the
+    # propshaft above ~1.5 x the turbine (overdrive 0.677; 3 x leaves room for a log that
+    # coasts in neutral), and the converter's turbine runs at most a little above the
+    # engine (coasting: < 1.2 x); a unit slip gives 2 pi x (rad/s read as rev/s) or 9.5 x
+    # (rad/s vs rpm)
+    for c, ref, lim, why in (
+            ("propshaft_speed_rpm", "turbine_speed_rpm", 3.0,
+             "which no forward gear gives (at most ~1.5 x)"),
+            ("turbine_speed_rpm", "engine_speed_rpm", 2.0,
+             "which a torque converter never gives (at most ~1.2 x, coasting)")):
+        p, q = peak.get(c), peak.get(ref)
+        if (p is None or q is None or q < 600.0 or p <= lim * q or flagged & {c, ref}):
+            continue
+        flagged.add(c)
         probs.append(
-            f"`propshaft_speed_rpm` peaks at {p:.4g} rpm, {p / q:.3g} x the turbine's "
-            f"{q:.4g} rpm, which no forward gear gives (at most ~1.5 x); one of the two "
-            "has the wrong unit (rpm declared for rad/s, or the other way round): "
-            + UNIT_HINT
-        )
-    # too fast against the engine: the converter's turbine runs at most a little above
-    # the engine (coasting: < 1.2 x); rad/s read as rev/s gives 2 pi x, rpm as rad/s 9.5 x
-    p, q = peak.get("turbine_speed_rpm"), peak.get("engine_speed_rpm")
-    if (p is not None and q is not None and q >= 600.0 and p > 2.0 * q
-            and not flagged & {"turbine_speed_rpm", "engine_speed_rpm"}):
-        flagged.add("turbine_speed_rpm")
-        probs.append(
-            f"`turbine_speed_rpm` peaks at {p:.4g} rpm, {p / q:.3g} x the engine's {q:.4g} "
-            "rpm, which a torque converter never gives (at most ~1.2 x, coasting); one of "
-            "the two has the wrong unit (e.g. rad/s declared as rev/s, or rpm as rad/s): "
-            + _unit_hint(exp, "turbine_speed_rpm")
-        )
+            f"`{c}` peaks at {p:.4g} rpm, {p / q:.3g} x `{ref}`'s {q:.4g} rpm, {why}; one "
+            "of the two has the wrong unit (e.g. rad/s declared as rev/s or rpm, or rpm as "
+            "rad/s): " + _unit_hint(exp, c))
     for c, p in peak.items():
         if p > 15000.0:
             probs.append(f"`{c}` reaches {p:.4g} rpm, above any road vehicle's; check its unit")
