@@ -291,8 +291,15 @@ def _write(out: Path, result: FitResult, exps, v: dict, payload: dict) -> list:
         if p.parent == out and p.name.startswith("validation_") and p.suffix == ".png":
             p.unlink(missing_ok=True)
     shown = dataclasses.replace(result, fit={"validate": v["validate"]})
-    todo = [(f"validation_{e.name}.png",
-             lambda e=e, i=i: fig3(shown, e, split="validate", states=v["states"][i]))
+    def figure(e, i):  # Fig. 3's layout, titled with the fit and the shift's gain
+        fig = fig3(shown, e, split="validate", states=v["states"][i])
+        gain = ", ".join(f"{k.replace('_', ' ')} gain {g:.4g} (pre-command window)"
+                         for k, g in v["gains"].get(e.name, {}).items())
+        fig.suptitle(f"{result.model} fit {payload['fit']} ({result.status}), validated on "
+                     f"held-out {e.name}" + (f"\n{gain}" if gain else ""), fontsize=10)
+        return fig
+
+    todo = [(f"validation_{e.name}.png", lambda e=e, i=i: figure(e, i))
             for i, e in enumerate(exps[:MAX_FIGURES])]
     files = [str(p) for p in save_figures(todo, out)]
     files.append(str(out / "validation.json"))
