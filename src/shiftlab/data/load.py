@@ -176,23 +176,32 @@ def _filled(exp: Experiment, sparse: dict) -> Experiment:
     return Experiment(exp.time, ch, dict(exp.metadata), exp.name)
 
 
-def resample_table(exp: Experiment, rate: float, span=None) -> Experiment:
+def held_channels(exp: Experiment) -> set[str]:
+    """The channels of a table's ``exp`` held between their values when resampled: the
+    gear, and a command with empty cells logged on change (:func:`_held`)."""
+    return {c for c, x in exp.channels.items() if c in STEP_CHANNELS
+            or (np.isnan(x).any() and _held(c, exp.time, x))}
+
+
+def resample_table(exp: Experiment, rate: float, span=None, held=None) -> Experiment:
     """A table's Experiment resampled to ``rate`` [Hz] (``span``: only its [a, b] [s]).
     Channels with empty cells (NaN, :func:`read_mapped_table` with ``rasters``) are read
     at their own samples: one logged on change is held (its value from before ``span``
     included), one at a slower raster is interpolated; one that holds fewer than two
-    samples in the span is a DataError (:func:`thin_channels` finds them first)."""
+    samples in the span is a DataError (:func:`thin_channels` finds them first).
+    ``held``: :func:`held_channels` of ``exp``, where the caller has them (one log read
+    stretch by stretch), else found here."""
     a, b = (float(exp.time[0]), float(exp.time[-1])) if span is None else span
     if not any(np.isnan(x).any() for x in exp.channels.values()):
         return resample(exp if span is None else exp.slice(a, b), rate)
     src = exp.metadata.get("source", exp.name)
     names = {c: v[0] for c, v in exp.metadata.get("channel_sources", {}).items()}
-    timed, held = {}, set()
+    held = held_channels(exp) if held is None else set(held)
+    timed = {}
     for c, x in exp.channels.items():
         ok = ~np.isnan(x)
         t, v = exp.time[ok], x[ok]
-        if c in STEP_CHANNELS or (not ok.all() and _held(c, exp.time, x)):
-            held.add(c)  # (one value alone: held to the end)
+        if c in held:  # (one value alone: held to the end)
             t, v = (np.r_[t, max(t[-1], b) + 1.0], np.r_[v, v]) if t.size == 1 else (t, v)
         else:
             inside = (t >= a) & (t <= b)
@@ -211,17 +220,18 @@ def resample_table(exp: Experiment, rate: float, span=None) -> Experiment:
         raise DataError(f"{src}: {msg}") from None
 
 
-def thin_channels(exp: Experiment, a: float, b: float) -> list[str]:
+def thin_channels(exp: Experiment, a: float, b: float, held=None) -> list[str]:
     """The file names of ``exp``'s channels with empty cells that [a, b] [s] cannot be
-    resampled for: one held between its values with none at or before ``b``, another
-    with fewer than two samples in [a, b]."""
+    resampled for: one held between its values (``held``, :func:`held_channels`) with
+    none at or before ``b``, another with fewer than two samples in [a, b]."""
     names = {c: v[0] for c, v in exp.metadata.get("channel_sources", {}).items()}
+    held = held_channels(exp) if held is None else held
     out = []
     for c, x in exp.channels.items():
         ok = ~np.isnan(x)
         if ok.all():
             continue
-        if c in STEP_CHANNELS or _held(c, exp.time, x):
+        if c in held:
             thin = not (ok & (exp.time <= b)).any()
         else:
             thin = (ok & (exp.time >= a) & (exp.time <= b)).sum() < 2
@@ -335,8 +345,9 @@ def load_log_stretches(path, channel_map=None, rate: float | None = None,
     parts = [(float(t[a]), float(t[b - 1])) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
     keep = [p for p in parts if p[1] - p[0] >= MIN_STRETCH_S]
     dropped = [list(p) for p in parts if p not in keep and p[1] > p[0]]  # (too short)
+    held = held_channels(whole) if rate is not None else set()  # (once for the log)
     for a, b in list(keep) if rate is not None else ():
-        thin = thin_channels(whole, a, b)
+        thin = thin_channels(whole, a, b, held)
         if thin:  # (a slower channel's samples: too few to resample it there)
             keep.remove((a, b))
             warnings.warn(f"{path}: its stretch {a:.6g}..{b:.6g} s is left out: channel "
@@ -348,7 +359,7 @@ def load_log_stretches(path, channel_map=None, rate: float | None = None,
                         "with every channel logged in it; log without gaps")
     out = []
     for i, (a, b) in enumerate(keep):
-        exp = whole.slice(a, b) if rate is None else resample_table(whole, rate, (a, b))
+        exp = whole.slice(a, b) if rate is None else resample_table(whole, rate, (a, b), held)
         exp.metadata.update(stretch_metadata(i, [a, b], len(keep), dropped))
         out.append(exp)
     return out
