@@ -287,21 +287,13 @@ def row_units(path, side: dict, row: dict) -> dict[str, str]:
     both."""
     from shiftlab.data.channel_map import split_header_unit
 
-    def same(a, b):  # (rpm and 1/min are one unit; an unknown one only as spelled)
-        if not (_units.is_known(a) and _units.is_known(b)):
-            return a.strip() == b.strip()
-        try:
-            return abs(_units.convert(1.0, a, b, reference=1.0) - 1.0) < 1e-12
-        except DataError:  # (another dimension)
-            return False
-
     units = dict(side.get("units", {}))
     for c, u in row.items():
         v, head = units.get(c), split_header_unit(c)[1]
-        if v is not None and not same(u, str(v)):
+        if v is not None and not _units.same_unit(u, str(v)):
             raise DataError(f"{path}: column `{c}` is in `{u}` by the file's units row and in "
                             f"`{v}` by its sidecar ({sidecar_path(path).name}); correct one")
-        if head is not None and not same(u, head):
+        if head is not None and not _units.same_unit(u, head):
             raise DataError(f"{path}: column `{c}` is in `{head}` by its header and in `{u}` "
                             "by the file's units row; correct one")
         units.setdefault(c, u)

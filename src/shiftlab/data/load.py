@@ -266,9 +266,8 @@ def _refuse_map_of_canonical(path: Path, cmap: ChannelMap | None) -> None:
     for src, (canon, unit) in cmap.mapping.items():
         if src not in CANONICAL_COLUMNS:
             continue
-        same_unit = unit is None or abs(_units.convert(
-            1.0, unit, CANONICAL_COLUMNS[src], reference=1.0) - 1.0) < 1e-12  # 1/min = rpm
-        if canon != src or not same_unit:
+        same = unit is None or _units.same_unit(unit, CANONICAL_COLUMNS[src])  # 1/min = rpm
+        if canon != src or not same:
             to = f" as `{canon}`" if canon != src else f" in {unit}"
             raise ConfigError(
                 f"{path}: `[data]` declares its canonical column `{src}`{to}, but a file in "

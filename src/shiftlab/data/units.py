@@ -198,6 +198,17 @@ def is_known(unit: str) -> bool:
     return normalize_unit(unit) in _UNITS
 
 
+def same_unit(a: str, b: str) -> bool:
+    """Whether units ``a`` and ``b`` are one unit (rpm and 1/min are); one shiftlab does
+    not know is the same only as spelled, and two of other dimensions never are."""
+    if not (is_known(a) and is_known(b)):
+        return str(a).strip() == str(b).strip()
+    try:
+        return abs(float(convert(1.0, a, b, reference=1.0)) - 1.0) < 1e-12
+    except DataError:
+        return False
+
+
 def convert(values, from_unit: str, to_unit: str, reference: float | None = None) -> np.ndarray:
     """Convert ``values`` from ``from_unit`` to ``to_unit`` (float64 array).
 
